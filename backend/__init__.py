@@ -1,0 +1,1 @@
+"""Tableside: the localization and operations service for restaurant service robots."""

@@ -1,0 +1,1 @@
+"""The simulated restaurant: kinematics, rendered stereo pixels and wire-level device emulators."""

@@ -1,0 +1,28 @@
+"""The house itself: the CLI, migrations recorded in the database, the health endpoint."""
+import sqlite3
+import subprocess
+import sys
+
+from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.store.migrate import applied, available, migrate
+
+
+def test_migrations_apply_once_and_are_recorded(tmp_path):
+    conn = sqlite3.connect(tmp_path / "t.db")
+    first = migrate(conn)
+    assert first == [n for n, _, _ in available()]
+    assert migrate(conn) == []  # idempotent
+    assert applied(conn) == first
+
+
+def test_health_answers():
+    client = TestClient(create_app())
+    r = client.get("/api/health")
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+
+
+def test_cli_unknown_command_fails():
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "no-such-command"], capture_output=True, text=True)
+    assert r.returncode != 0 and "invalid choice" in r.stderr
