@@ -1,0 +1,159 @@
+"""The printable table-number sign (the paper's artificial landmark, §2.4 and §4.2) and its print sheet.
+
+Design (what is printed is what is read: the reader's templates come from `render_sign`):
+
+* An RGBA square; the sign's outer circle touches the image edges; transparent outside it.
+* Outer ring, radius 1.0 → `RING_INNER_RATIO` (0.70) of the sign radius, in a saturated blue-violet,
+  RGB (170, 0, 255), hue 280° (OpenCV hue 140). Why this colour: a restaurant is full of wood and
+  leather (orange-brown, hue 20–40°), skin (hue 0–30°), red food, sauces, wine and table cloths (hue
+  330–20°), green plants (90–150°) and white/grey crockery (unsaturated). A 280° violet is ≥ 60° of
+  hue away from red and wood and ≥ 40° from typical blues (jeans, uniforms, 220–240°); its green
+  channel is ~0, so its saturation stays near 1 under gain and gamma changes, and white-balance
+  shifts of ±25 % move its hue by less than 15°. HSV segmentation therefore has a wide margin.
+* A white inner disk with the number 1–999 in bold black Hershey Duplex strokes (OpenCV's built-in
+  vector font: every machine with the pinned OpenCV draws exactly the same glyphs). The layout
+  depends only on the number of digits (Hershey digits are monospaced), so a digit count fixes the
+  text box: it is scaled to fit inside 0.88 of the inner disk.
+* Double-sided: the back face is printed as a second, unmirrored copy glued back to back with the
+  same "up", so a camera behind the sign reads the number directly (never mirrored). `synth`
+  renders the back face that way.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+#: Ring colour in RGB and in OpenCV HSV (H in 0–180).
+RING_RGB = (170, 0, 255)
+RING_HUE_OPENCV = 140
+#: Radius of the white inner disk as a fraction of the sign's outer radius.
+RING_INNER_RATIO = 0.70
+#: The text box is kept inside this fraction of the inner disk radius.
+TEXT_RADIUS_RATIO = 0.88
+DEFAULT_DIAMETER_M = 0.30
+MIN_NUMBER, MAX_NUMBER = 1, 999
+
+_FONT = cv2.FONT_HERSHEY_DUPLEX
+_FONT_SCALE = 4.0
+_FONT_THICKNESS = 16  # ~15 % of the digit height: a bold stroke that survives blur and distance
+
+
+def check_number(number) -> int:
+    try:
+        n = int(number)
+    except (TypeError, ValueError):
+        raise ValueError(f"a table number must be an integer, got {number!r}") from None
+    if n != number and not isinstance(number, str):
+        raise ValueError(f"a table number must be an integer, got {number!r}")
+    if not MIN_NUMBER <= n <= MAX_NUMBER:
+        raise ValueError(f"table numbers run from {MIN_NUMBER} to {MAX_NUMBER}, got {n}")
+    return n
+
+
+@lru_cache(maxsize=8)
+def _text_canvas(text: str) -> np.ndarray:
+    """The number drawn once at a large scale (white ink on black, uint8), box by advance widths."""
+    (w, h), _baseline = cv2.getTextSize(text, _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    pad = _FONT_THICKNESS
+    canvas = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)
+    cv2.putText(canvas, text, (pad, h + pad), _FONT, _FONT_SCALE, 255, _FONT_THICKNESS, cv2.LINE_AA)
+    return canvas
+
+
+def text_box(n_digits: int, radius_px: float) -> tuple[float, float]:
+    """(width, height) in pixels of the text box of an `n_digits` number on a sign of outer radius `radius_px`."""
+    canvas = _text_canvas("8" * n_digits)
+    aspect = canvas.shape[1] / canvas.shape[0]
+    r_in = RING_INNER_RATIO * radius_px
+    height = min(r_in, 2.0 * TEXT_RADIUS_RATIO * r_in / np.hypot(aspect, 1.0))
+    return aspect * height, height
+
+
+def render_sign(number: int, size_px: int) -> np.ndarray:
+    """The printable sign of table `number` as an (size_px, size_px, 4) uint8 RGBA image."""
+    n = check_number(number)
+    size = int(size_px)
+    if size < 16:
+        raise ValueError("a sign needs at least 16 pixels")
+    ss = int(max(1, min(4, 2048 // size)))  # supersample small signs for clean anti-aliased edges
+    big = size * ss
+    c = (big - 1) / 2.0
+    radius = big / 2.0
+    rgb = np.full((big, big, 3), 255, np.uint8)
+    alpha = np.zeros((big, big), np.uint8)
+    shift = 4  # sub-pixel circle centres for cv2.circle
+    centre = (int(round(c * (1 << shift))), int(round(c * (1 << shift))))
+    cv2.circle(alpha, centre, int(round(radius * (1 << shift))), 255, -1, cv2.LINE_AA, shift)
+    cv2.circle(rgb, centre, int(round(radius * (1 << shift))), RING_RGB, -1, cv2.LINE_AA, shift)
+    cv2.circle(rgb, centre, int(round(RING_INNER_RATIO * radius * (1 << shift))), (255, 255, 255), -1,
+               cv2.LINE_AA, shift)
+
+    text = str(n)
+    ink = _text_canvas(text)
+    tw, th = text_box(len(text), radius)
+    tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))
+    ink_small = cv2.resize(ink, (tw_i, th_i), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x0 = int(round(c - tw_i / 2.0 + 0.5))
+    y0 = int(round(c - th_i / 2.0 + 0.5))
+    region = rgb[y0:y0 + th_i, x0:x0 + tw_i].astype(np.float32)
+    region *= (1.0 - ink_small)[..., None]
+    rgb[y0:y0 + th_i, x0:x0 + tw_i] = np.clip(region + 0.5, 0, 255).astype(np.uint8)
+
+    rgba = np.dstack([rgb, alpha])
+    if ss > 1:
+        # Resize premultiplied colour so the transparent outside does not bleed into the edge.
+        a = rgba[..., 3:4].astype(np.float32) / 255.0
+        pm = rgba[..., :3].astype(np.float32) * a
+        pm = cv2.resize(pm, (size, size), interpolation=cv2.INTER_AREA)
+        a_small = cv2.resize(a[..., 0], (size, size), interpolation=cv2.INTER_AREA)
+        colour = pm / np.maximum(a_small[..., None], 1e-6)
+        rgba = np.dstack([np.clip(colour + 0.5, 0, 255), np.clip(a_small * 255.0 + 0.5, 0, 255)]).astype(np.uint8)
+    return rgba
+
+
+def render_sheet(numbers, diameter_m: float = DEFAULT_DIAMETER_M, dpi: int = 300,
+                 columns: int = 2) -> np.ndarray:
+    """A print sheet (RGB uint8) holding the signs at their physical size at `dpi`, each labelled.
+
+    Each sign is labelled with its table number and diameter, and the sheet carries a 100 mm scale
+    bar so a printer's scaling can be checked with a ruler.
+    """
+    nums = [check_number(n) for n in numbers]
+    if not nums:
+        raise ValueError("a sheet needs at least one table number")
+    if not 0.02 <= diameter_m <= 2.0:
+        raise ValueError("sign diameter must be between 0.02 and 2.0 m")
+    if not 50 <= dpi <= 1200:
+        raise ValueError("dpi must be between 50 and 1200")
+    px_per_m = dpi / 0.0254
+    d_px = int(round(diameter_m * px_per_m))
+    margin = int(round(0.015 * px_per_m))
+    label_h = int(round(0.012 * px_per_m))
+    columns = max(1, min(int(columns), len(nums)))
+    rows = (len(nums) + columns - 1) // columns
+    bar_h = int(round(0.02 * px_per_m))
+    width = columns * (d_px + margin) + margin
+    height = rows * (d_px + label_h + margin) + margin + bar_h
+    sheet = np.full((height, width, 3), 255, np.uint8)
+    font_scale = label_h / 30.0
+    thick = max(1, int(round(label_h / 15)))
+    for i, n in enumerate(nums):
+        r, col = divmod(i, columns)
+        x0 = margin + col * (d_px + margin)
+        y0 = margin + r * (d_px + label_h + margin)
+        sign = render_sign(n, d_px)
+        a = sign[..., 3:4].astype(np.float32) / 255.0
+        patch = sheet[y0:y0 + d_px, x0:x0 + d_px].astype(np.float32)
+        sheet[y0:y0 + d_px, x0:x0 + d_px] = (patch * (1 - a) + sign[..., :3] * a + 0.5).astype(np.uint8)
+        label = f"table {n}  -  diameter {diameter_m * 1000:.0f} mm  (print at {dpi} dpi, 100 %)"
+        cv2.putText(sheet, label, (x0, y0 + d_px + int(label_h * 0.8)), cv2.FONT_HERSHEY_SIMPLEX,
+                    font_scale, (0, 0, 0), thick, cv2.LINE_AA)
+    # 100 mm scale bar.
+    bar_len = int(round(0.1 * px_per_m))
+    by = height - bar_h // 2 - margin // 2
+    cv2.rectangle(sheet, (margin, by - thick * 2), (margin + bar_len, by + thick * 2), (0, 0, 0), -1)
+    cv2.putText(sheet, "100 mm", (margin + bar_len + margin // 2, by + label_h // 3), cv2.FONT_HERSHEY_SIMPLEX,
+                font_scale, (0, 0, 0), thick, cv2.LINE_AA)
+    return sheet
