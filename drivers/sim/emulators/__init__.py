@@ -1,0 +1,1 @@
+"""Wire-level device emulators over pty pairs, with fault injection (see `base.PtyEmulator`)."""
