@@ -1,0 +1,723 @@
+"""One robot's fused pose: an extended Kalman filter over (x, y, yaw, gyro offset, gyro drift).
+
+Why an EKF: the state is five numbers, every measurement model is smooth and, once the
+robot is localized, the prior is tight (centimetres, a few degrees), so a linearisation at
+the estimate is accurate; an EKF update costs microseconds, which lets late fixes be
+re-applied by re-predicting a few seconds of history. The one strongly non-linear moment,
+the global start from nothing, is not done by the filter but by a batch solve over three
+or more signs (trilateration, paper eq. 5–8, plus the bearings for heading, refined by
+Gauss–Newton on the full stereo points) that also yields the starting covariance. A
+particle filter would only pay off for multi-modal beliefs, which the numbered signs avoid.
+
+The core follows robot_localization: it knows nothing of drivers, images or the web; it
+takes typed, timestamped measurements (`backend.localization.measurements`) and gives
+poses with covariances. Each update passes a Mahalanobis gate (χ², 99 %); a measurement
+that fails it, or that cannot be used, is counted with its reason (`diagnostics()`), never
+silently dropped. Modes:
+
+- LOST: no pose. A fix with ≥ 3 signs starts it (global start).
+- TRACKING: odometry predicts (paper eq. 16–19, exact arc); gyro, one-sign (eq. 11–13),
+  two-or-more-sign and bearing-heading fixes update.
+- PRECISE: tracking with an RFID floor-tag fix (paper §3) in the last few seconds and a
+  position standard deviation under 2 cm.
+
+Past the paper: late fixes are applied at their capture time (a short history of states is
+kept and the later odometry re-applied); when K consecutive fixes fail the gate but agree
+with each other (a kidnapped robot, or an estimate gone wrong) the filter re-initialises
+from them; a staff "set pose" is tentative until the next fixes confirm it, and is rolled
+back if they reject it.
+
+State: X = [x, y, yaw, b, w] in `map`; the gyro reads yaw + b, and b drifts at rate w.
+"""
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend.localization.measurements import (
+    BearingHeading,
+    GyroHeading,
+    LandmarkFix,
+    LandmarkObservation,
+    MultiLandmarkFix,
+    OdometryIncrement,
+    SetPose,
+    TagFix,
+)
+
+LOST, TRACKING, PRECISE = "LOST", "TRACKING", "PRECISE"
+
+# χ² quantiles at 99 % for 1..12 degrees of freedom (Wilson–Hilferty beyond).
+_CHI2_99 = [6.635, 9.210, 11.345, 13.277, 15.086, 16.812, 18.475, 20.090, 21.666, 23.209, 24.725, 26.217]
+
+
+def chi2_99(dof: int) -> float:
+    if dof <= 0:
+        return 0.0
+    if dof <= len(_CHI2_99):
+        return _CHI2_99[dof - 1]
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + 2.326 * math.sqrt(a)) ** 3
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap to (−π, π]."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+def _rot(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def _drot(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[-s, -c], [c, -s]])
+
+
+@dataclass
+class EstimatorConfig:
+    """Noise and policy. Defaults describe a small differential-drive robot on restaurant floors."""
+
+    wheel_base: float = 0.40
+    wheel_sigma_per_sqrt_m: float = 0.02      # per-wheel travel noise: σ² = k²·|d| (slip, carpet)
+    wheel_sigma_floor: float = 1e-4           # m per increment, quantisation of the encoders
+    gyro_offset_rw: float = 5e-4              # rad/√s random walk of the gyro zero
+    gyro_interval_s: float = 0.1              # fuse the gyro at ≤ 10 Hz
+    gyro_scale_sigma: float = 0.01            # relative scale error of the gyro per turn
+    gyro_drift_rw: float = 2e-5               # rad/s/√s random walk of its drift rate
+    gyro_drift_sigma0: float = np.deg2rad(1.0) / 60.0   # prior on drift: 1°/min
+    map_sigma: float = 0.005                  # sign centres as surveyed
+    gate_probability: str = "0.99"
+    history_s: float = 3.0                    # how late a fix may be and still be applied
+    relocalize_after: int = 3                 # K consecutive gated-out fixes that agree
+    confirm_after: int = 2                    # fixes to confirm a staff set pose
+    precise_window_s: float = 3.0
+    precise_sigma: float = 0.02
+    source_window_s: float = 5.0
+
+
+@dataclass
+class _Candidate:
+    """A pose implied by a gated-out fix, kept to detect a kidnapped robot."""
+
+    t: float
+    pose: np.ndarray        # x, y, yaw at t
+    cov: np.ndarray         # 3x3
+    odom: np.ndarray        # dead-reckoned pose at t (odom frame)
+    path: float             # odometer reading at t (m)
+
+
+@dataclass
+class _Core:
+    """Everything a re-prediction must restore."""
+
+    X: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    P: np.ndarray = field(default_factory=lambda: np.eye(5))
+    t: float | None = None
+    localized: bool = False
+    gyro_ready: bool = False
+    last_gyro: tuple[float, float, float] | None = None     # t, raw yaw, variance
+    odom: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    path: float = 0.0
+    last_accept: dict = field(default_factory=dict)           # source -> t
+    candidates: list = field(default_factory=list)
+    tentative: dict | None = None                             # set-pose bookkeeping
+    predicted: bool = False
+    odom_t: float | None = None                               # end of the last odometry increment
+    gyro_disagree: int = 0
+
+    def copy(self) -> "_Core":
+        c = _Core(self.X.copy(), self.P.copy(), self.t, self.localized, self.gyro_ready,
+                  self.last_gyro, self.odom.copy(), self.path, dict(self.last_accept),
+                  list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree)
+        if self.tentative is not None:
+            c.tentative = dict(self.tentative)
+            if self.tentative.get("fallback") is not None:
+                c.tentative["fallback"] = self.tentative["fallback"].copy()
+        return c
+
+
+class Estimator:
+    """The fused pose of one robot. Feed measurements with `process`; read `pose()`."""
+
+    def __init__(self, config: EstimatorConfig | None = None):
+        self.config = config or EstimatorConfig()
+        self.core = _Core()
+        self._history: list[tuple[float, object, _Core]] = []   # (t, measurement, core before it)
+        self._live = True
+        self.accepted: Counter = Counter()
+        self.rejected: Counter = Counter()          # (kind, reason) -> count
+        self.recent_rejections: deque = deque(maxlen=50)
+        self.events: deque = deque(maxlen=100)
+        self.fixes: list[dict] = []                 # accepted absolute fixes, for plots and fix rate
+
+    # ------------------------------------------------------------------ public
+    @property
+    def mode(self) -> str:
+        c = self.core
+        if not c.localized:
+            return LOST
+        last_tag = c.last_accept.get("rfid")
+        if (last_tag is not None and c.t is not None and c.t - last_tag <= self.config.precise_window_s
+                and math.sqrt(max(np.linalg.eigvalsh(c.P[:2, :2]))) < self.config.precise_sigma):
+            return PRECISE
+        return TRACKING
+
+    def process(self, m) -> bool:
+        """Apply one measurement at its capture time. Returns whether it was used."""
+        kind = m.kind
+        now = self.core.t
+        if now is not None and m.t < now - 1e-9 and not isinstance(m, OdometryIncrement):
+            return self._insert_late(m)
+        odom_t = self.core.odom_t
+        if isinstance(m, OdometryIncrement) and odom_t is not None and m.t <= odom_t:
+            self._reject(m, "out_of_order", "odometry increment older than the state")
+            return False
+        before = self.core.copy()
+        ok = self._apply(m)
+        self._history.append((m.t, m, before))
+        self._prune()
+        return ok
+
+    def pose(self) -> dict | None:
+        """The current pose: {t, x, y, yaw, cov[9], mode, sources}, or None while LOST."""
+        c = self.core
+        if not c.localized:
+            return None
+        cov = c.P[:3, :3]
+        return {
+            "t": c.t, "x": float(c.X[0]), "y": float(c.X[1]), "yaw": wrap_angle(float(c.X[2])),
+            "cov": [float(v) for v in cov.reshape(-1)], "mode": self.mode, "sources": self.sources(),
+        }
+
+    def sources(self) -> list[str]:
+        c = self.core
+        if c.t is None:
+            return []
+        window = self.config.source_window_s
+        src = {k for k, t in c.last_accept.items() if c.t - t <= window}
+        if c.predicted:
+            src.add("odometry")
+        if c.tentative is not None:
+            src.add("set_pose")
+        return sorted(src)
+
+    @property
+    def gyro_offset(self) -> tuple[float, float]:
+        return float(self.core.X[3]), float(self.core.P[3, 3])
+
+    def diagnostics(self) -> dict:
+        return {
+            "mode": self.mode,
+            "t": self.core.t,
+            "accepted": dict(self.accepted),
+            "rejected": {f"{k}:{r}": n for (k, r), n in self.rejected.items()},
+            "recent_rejections": list(self.recent_rejections),
+            "events": list(self.events),
+            "gyro_offset": self.gyro_offset[0] if self.core.gyro_ready else None,
+            "gyro_drift": float(self.core.X[4]) if self.core.gyro_ready else None,
+            "set_pose_pending": self.core.tentative is not None,
+        }
+
+    # ------------------------------------------------------------------ time
+    def _insert_late(self, m) -> bool:
+        if not self._history or m.t < self._history[0][0]:
+            self._reject(m, "too_late", f"captured {self.core.t - m.t:.2f} s ago, beyond the history")
+            return False
+        times = [h[0] for h in self._history]
+        i = bisect_right(times, m.t)
+        tail = self._history[i:]
+        # An odometry increment spanning the fix's time is split so the fix lands exactly then.
+        if tail and isinstance(tail[0][1], OdometryIncrement) and tail[0][1].t0 < m.t < tail[0][1].t:
+            inc = tail[0][1]
+            a = (m.t - inc.t0) / (inc.t - inc.t0)
+            first = OdometryIncrement(m.t, inc.t0, a * inc.d_left, a * inc.d_right)
+            second = OdometryIncrement(inc.t, m.t, (1 - a) * inc.d_left, (1 - a) * inc.d_right)
+            self.core = tail[0][2]
+            del self._history[i:]
+            self._history.append((first.t, first, self.core.copy()))
+            self._apply_quiet(first)
+            replay = [second] + [h[1] for h in tail[1:]]
+        else:
+            self.core = tail[0][2] if tail else self.core
+            del self._history[i:]
+            replay = [h[1] for h in tail]
+        before = self.core.copy()
+        ok = self._apply(m)
+        self._history.append((m.t, m, before))
+        for r in replay:
+            b = self.core.copy()
+            self._apply_quiet(r)
+            self._history.append((r.t, r, b))
+        self._prune()
+        return ok
+
+    def _apply_quiet(self, m) -> None:
+        live, self._live = self._live, False
+        try:
+            self._apply(m)
+        finally:
+            self._live = live
+
+    def _prune(self) -> None:
+        if self.core.t is None:
+            return
+        horizon = self.core.t - self.config.history_s
+        k = 0
+        while k < len(self._history) and self._history[k][0] < horizon:
+            k += 1
+        if k:
+            del self._history[:k]
+
+    # ------------------------------------------------------------------ dispatch
+    def _apply(self, m) -> bool:
+        c = self.core
+        if isinstance(m, OdometryIncrement):
+            self._predict(m)
+            return True
+        if c.t is None or m.t > c.t:
+            c.t = m.t
+        if isinstance(m, GyroHeading):
+            return self._gyro(m)
+        if isinstance(m, SetPose):
+            return self._set_pose(m)
+        if isinstance(m, (LandmarkFix, MultiLandmarkFix)):
+            return self._landmarks(m)
+        if isinstance(m, TagFix):
+            return self._tag(m)
+        if isinstance(m, BearingHeading):
+            return self._bearing(m)
+        raise TypeError(f"not a measurement: {type(m).__name__}")
+
+    def _accept(self, m, source: str, detail: dict | None = None) -> None:
+        self.core.last_accept[source] = m.t
+        if self._live:
+            self.accepted[source] += 1
+            if source not in ("gyro",):
+                self.fixes.append({"t": m.t, "source": source, **(detail or {})})
+
+    def _reject(self, m, reason: str, detail: str = "") -> None:
+        if not self._live:
+            return
+        self.rejected[(m.kind, reason)] += 1
+        self.recent_rejections.append({"t": m.t, "kind": m.kind, "reason": reason, "detail": detail})
+
+    def _event(self, t: float, kind: str, **data) -> None:
+        if self._live:
+            self.events.append({"t": t, "event": kind, **data})
+
+    # ------------------------------------------------------------------ prediction
+    def _predict(self, m: OdometryIncrement) -> None:
+        c, cfg = self.core, self.config
+        dt = 0.0 if c.t is None else max(0.0, m.t - c.t)
+        d = 0.5 * (m.d_left + m.d_right)
+        dth = (m.d_right - m.d_left) / cfg.wheel_base
+        # Dead reckoning in `odom` (for kidnap candidates), exact arc (eq. 18).
+        c.odom = self._arc(c.odom, d, dth)
+        c.path += abs(d)
+        c.t = m.t if c.t is None else max(c.t, m.t)
+        c.odom_t = m.t
+        if not c.localized:
+            return
+        X, P = c.X, c.P
+        mid = X[2] + 0.5 * dth
+        X[0] += d * math.cos(mid)
+        X[1] += d * math.sin(mid)
+        X[2] = wrap_angle(X[2] + dth)
+        X[3] += X[4] * dt
+        F = np.eye(5)
+        F[0, 2] = -d * math.sin(mid)
+        F[1, 2] = d * math.cos(mid)
+        F[3, 4] = dt
+        G = np.zeros((5, 2))
+        for j, (dd, ddth) in enumerate(((0.5, -1.0 / cfg.wheel_base), (0.5, 1.0 / cfg.wheel_base))):
+            G[0, j] = math.cos(mid) * dd - 0.5 * d * math.sin(mid) * ddth
+            G[1, j] = math.sin(mid) * dd + 0.5 * d * math.cos(mid) * ddth
+            G[2, j] = ddth
+        k2 = cfg.wheel_sigma_per_sqrt_m ** 2
+        f2 = cfg.wheel_sigma_floor ** 2
+        Q = np.diag([k2 * abs(m.d_left) + f2, k2 * abs(m.d_right) + f2])
+        P[:] = F @ P @ F.T + G @ Q @ G.T
+        # The gyro's zero wanders with time and, through its scale error, with each turn.
+        P[3, 3] += cfg.gyro_offset_rw ** 2 * dt + (cfg.gyro_scale_sigma * dth) ** 2
+        P[4, 4] += cfg.gyro_drift_rw ** 2 * dt
+        c.predicted = True
+        if c.tentative is not None and c.tentative.get("fallback") is not None:
+            # The pose before a staff set-pose keeps moving with the robot, for a roll-back.
+            fb = c.tentative["fallback"]
+            saved, self.core = self.core, fb
+            live, self._live = self._live, False
+            self._predict(m)
+            self._live, self.core = live, saved
+
+    @staticmethod
+    def _arc(pose: np.ndarray, d: float, dth: float) -> np.ndarray:
+        mid = pose[2] + 0.5 * dth
+        return np.array([pose[0] + d * math.cos(mid), pose[1] + d * math.sin(mid), wrap_angle(pose[2] + dth)])
+
+    # ------------------------------------------------------------------ updates
+    def _update(self, z_res: np.ndarray, H: np.ndarray, R: np.ndarray) -> tuple[bool, float, int]:
+        """Gated EKF update (Joseph form). Returns (accepted, mahalanobis², dof)."""
+        P = self.core.P
+        S = H @ P @ H.T + R
+        try:
+            Si = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return False, float("inf"), len(z_res)
+        d2 = float(z_res @ Si @ z_res)
+        dof = len(z_res)
+        if not math.isfinite(d2) or d2 > chi2_99(dof):
+            return False, d2, dof
+        K = P @ H.T @ Si
+        self.core.X = self.core.X + K @ z_res
+        self.core.X[2] = wrap_angle(self.core.X[2])
+        I_KH = np.eye(5) - K @ H
+        self.core.P = I_KH @ P @ I_KH.T + K @ R @ K.T
+        self.core.P = 0.5 * (self.core.P + self.core.P.T)
+        return True, d2, dof
+
+    def _gyro(self, m: GyroHeading) -> bool:
+        c = self.core
+        c.last_gyro = (m.t, m.yaw, m.variance)
+        if not c.localized:
+            return True       # remembered: its zero is set at the global start
+        if not c.gyro_ready:
+            self._init_gyro_offset()
+            return True
+        last = c.last_accept.get("gyro")
+        if last is not None and m.t - last < self.config.gyro_interval_s:
+            # Successive readings share most of their error (the heading is integrated on the
+            # chip): fusing each one would count the same information many times over.
+            if self._live:
+                self.accepted["gyro_decimated"] += 1
+            return True
+        H = np.zeros((1, 5))
+        H[0, 2] = 1.0
+        H[0, 3] = 1.0
+        res = np.array([wrap_angle(m.yaw - (c.X[2] + c.X[3]))])
+        ok, d2, _ = self._update(res, H, np.array([[m.variance]]))
+        if ok:
+            self._accept(m, "gyro")
+        else:
+            self._reject(m, "gate", f"d2={d2:.1f}")
+            # A gyro that keeps disagreeing has jumped (re-zeroed, reset): re-learn its zero.
+            c.gyro_disagree += 1
+            if c.gyro_disagree >= 25:
+                c.gyro_disagree = 0
+                self._init_gyro_offset()
+                self._event(m.t, "gyro_rezeroed")
+            return False
+        c.gyro_disagree = 0
+        return True
+
+    def _init_gyro_offset(self) -> None:
+        """b = g − yaw with the joint covariance, so the first reading carries no information."""
+        c = self.core
+        if c.last_gyro is None:
+            return
+        _, g, var = c.last_gyro
+        J = np.zeros((5, 5))
+        J[:3, :3] = np.eye(3)
+        J[3, 2] = -1.0
+        J[4, 4] = 1.0
+        X = c.X.copy()
+        X[3] = wrap_angle(g - X[2])
+        X[4] = 0.0
+        P = c.P.copy()
+        P[3, :] = 0.0
+        P[:, 3] = 0.0
+        P[4, :] = 0.0
+        P[:, 4] = 0.0
+        P = J @ P @ J.T
+        P[3, 3] += var
+        P[4, 4] = self.config.gyro_drift_sigma0 ** 2
+        c.X, c.P = X, P
+        c.gyro_ready = True
+
+    def _bearing(self, m: BearingHeading) -> bool:
+        c = self.core
+        if not c.localized:
+            self._reject(m, "lost", "a heading alone cannot start localization")
+            return False
+        H = np.zeros((1, 5))
+        H[0, 2] = 1.0
+        res = np.array([wrap_angle(m.yaw - c.X[2])])
+        ok, d2, _ = self._update(res, H, np.array([[m.variance]]))
+        if ok:
+            self._accept(m, "bearing_heading")
+            return True
+        self._reject(m, "gate", f"d2={d2:.1f}")
+        return False
+
+    def _tag(self, m: TagFix) -> bool:
+        c = self.core
+        if not c.localized:
+            self._reject(m, "lost", "a floor tag alone does not give a heading")
+            return False
+        yaw = c.X[2]
+        pred = c.X[:2] + _rot(yaw) @ m.reader_xy_base
+        H = np.zeros((2, 5))
+        H[:, :2] = np.eye(2)
+        H[:, 2] = _drot(yaw) @ m.reader_xy_base
+        ok, d2, _ = self._update(m.tag_xy - pred, H, m.cov)
+        if ok:
+            self._accept(m, "rfid", {"uid": m.uid, "reader": m.reader, "x": float(m.tag_xy[0]), "y": float(m.tag_xy[1])})
+            self._confirm(m)
+            return True
+        self._reject(m, "gate", f"tag {m.uid} d2={d2:.1f}")
+        if c.tentative is not None:
+            c.tentative["rejects"] = c.tentative.get("rejects", 0) + 1
+            self.check_set_pose_rejection()
+        return False
+
+    def _obs_model(self, obs: list[LandmarkObservation], X: np.ndarray):
+        """Stacked z_i = R(yaw)ᵀ(L_i − p) in base_link (eq. 13 inverted), with Jacobian and noise."""
+        n = len(obs)
+        yaw = X[2]
+        Rt = _rot(yaw).T
+        dRt = _drot(yaw).T
+        z = np.zeros(2 * n)
+        zhat = np.zeros(2 * n)
+        H = np.zeros((2 * n, 5))
+        R = np.zeros((2 * n, 2 * n))
+        ms2 = self.config.map_sigma ** 2
+        for i, o in enumerate(obs):
+            diff = o.landmark_xy - X[:2]
+            z[2 * i:2 * i + 2] = o.p_base
+            zhat[2 * i:2 * i + 2] = Rt @ diff
+            H[2 * i:2 * i + 2, :2] = -Rt
+            H[2 * i:2 * i + 2, 2] = dRt @ diff
+            R[2 * i:2 * i + 2, 2 * i:2 * i + 2] = o.cov_base + ms2 * np.eye(2)
+        return z, zhat, H, R
+
+    def _landmarks(self, m) -> bool:
+        c = self.core
+        obs = list(m.observations)
+        if not c.localized:
+            if len(obs) < 3:
+                self._reject(m, "lost", f"global start needs ≥ 3 signs, saw {len(obs)}")
+                return False
+            sol = self.solve_global(obs)
+            if sol is None:
+                self._reject(m, "inconsistent", "the signs do not agree on one pose")
+                return False
+            pose, cov, used = sol
+            self._initialise(m.t, pose, cov)
+            self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]), "signs": used})
+            self._event(m.t, "global_start", x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2]), signs=used)
+            return True
+        z, zhat, H, R = self._obs_model(obs, c.X)
+        ok, d2, dof = self._update(z - zhat, H, R)
+        source = "landmark" if len(obs) == 1 else "landmarks"
+        numbers = [o.number for o in obs]
+        if ok:
+            c.candidates = []
+            self._accept(m, source, {"signs": numbers, "x": float(c.X[0]), "y": float(c.X[1])})
+            self._confirm(m)
+            return True
+        self._reject(m, "gate", f"signs {numbers} d2={d2:.1f} > {chi2_99(dof):.1f}")
+        if c.tentative is not None:
+            c.tentative["rejects"] = c.tentative.get("rejects", 0) + 1
+        self._consider_relocalization(m, obs)
+        self.check_set_pose_rejection()
+        return False
+
+    # ------------------------------------------------------------------ global start / relocalization
+    def solve_global(self, obs: list[LandmarkObservation], yaw_prior: tuple[float, float] | None = None):
+        """Pose from ≥ 2 signs (or 1 with a heading prior): initial guess, Gauss–Newton, χ² check.
+
+        Returns (pose[3], cov[3x3], numbers used) or None when they disagree. With ≥ 4 signs a
+        single misread one is dropped (leave-one-out) rather than spoiling the fix.
+        """
+        sol = self._solve(obs, yaw_prior)
+        if sol is not None or len(obs) < 4:
+            return None if sol is None else sol[:3]
+        best = None
+        for k in range(len(obs)):
+            s = self._solve(obs[:k] + obs[k + 1:], yaw_prior)
+            if s is not None and (best is None or s[3] < best[3]):
+                best = s
+        return best[:3] if best is not None else None
+
+    def _solve(self, obs, yaw_prior):
+        if len(obs) == 1 and yaw_prior is None:
+            return None
+        x0 = self._initial_guess(obs, yaw_prior)
+        if x0 is None:
+            return None
+        X = np.zeros(5)
+        X[:3] = x0
+        for _ in range(10):
+            z, zhat, H, R = self._obs_model(obs, X)
+            H3 = H[:, :3]
+            W = np.linalg.inv(R)
+            r = z - zhat
+            A = H3.T @ W @ H3
+            b = H3.T @ W @ r
+            if yaw_prior is not None:
+                A[2, 2] += 1.0 / yaw_prior[1]
+                b[2] += wrap_angle(yaw_prior[0] - X[2]) / yaw_prior[1]
+            try:
+                dx = np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                return None
+            X[:3] += dx
+            X[2] = wrap_angle(X[2])
+            if np.max(np.abs(dx)) < 1e-9:
+                break
+        z, zhat, H, R = self._obs_model(obs, X)
+        H3 = H[:, :3]
+        W = np.linalg.inv(R)
+        r = z - zhat
+        chi2 = float(r @ W @ r)
+        A = H3.T @ W @ H3
+        if yaw_prior is not None:
+            A[2, 2] += 1.0 / yaw_prior[1]
+            chi2 += wrap_angle(yaw_prior[0] - X[2]) ** 2 / yaw_prior[1]
+        dof = 2 * len(obs) - 3 + (1 if yaw_prior is not None else 0)
+        if dof > 0 and chi2 > chi2_99(dof):
+            return None
+        try:
+            cov = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(cov)) or np.any(np.linalg.eigvalsh(cov) <= 0):
+            return None
+        return X[:3].copy(), 0.5 * (cov + cov.T), [o.number for o in obs], chi2
+
+    @staticmethod
+    def _initial_guess(obs, yaw_prior):
+        L = np.array([o.landmark_xy for o in obs])
+        B = np.array([o.p_base for o in obs])
+        if len(obs) >= 2:
+            # Closed-form 2-D rigid registration of base_link points onto map points.
+            Lc, Bc = L.mean(axis=0), B.mean(axis=0)
+            M = (B - Bc).T @ (L - Lc)
+            yaw = math.atan2(M[0, 1] - M[1, 0], M[0, 0] + M[1, 1])
+            if len(obs) >= 3:
+                try:
+                    # Paper eq. 5–8 and a bearing heading, through GEOMETRY, when it agrees.
+                    from backend.localization.trilateration import trilaterate
+                    from backend.localization.heading import heading_from_bearings
+                    fix = trilaterate(L, np.hypot(B[:, 0], B[:, 1]))
+                    yaw_b, _ = heading_from_bearings(fix.xy, L, np.arctan2(B[:, 1], B[:, 0]))
+                    return np.array([fix.xy[0], fix.xy[1], yaw_b])
+                except Exception:  # noqa: BLE001 — collinear signs etc.: the registration still holds
+                    pass
+            p = Lc - _rot(yaw) @ Bc
+            return np.array([p[0], p[1], yaw])
+        yaw = yaw_prior[0]
+        p = L[0] - _rot(yaw) @ B[0]
+        return np.array([p[0], p[1], yaw])
+
+    def _initialise(self, t: float, pose, cov3) -> None:
+        c = self.core
+        c.X = np.zeros(5)
+        c.X[:3] = pose
+        c.P = np.zeros((5, 5))
+        c.P[:3, :3] = cov3
+        c.P[3, 3] = 1.0
+        c.P[4, 4] = self.config.gyro_drift_sigma0 ** 2
+        c.localized = True
+        c.gyro_ready = False
+        c.candidates = []
+        c.t = t if c.t is None else max(c.t, t)
+        self._init_gyro_offset()
+
+    def _consider_relocalization(self, m, obs) -> None:
+        """Kidnapped robot: K consecutive gated-out fixes that agree with each other re-initialise."""
+        c, cfg = self.core, self.config
+        yaw_prior = (float(c.X[2]), float(c.P[2, 2]) + np.deg2rad(2.0) ** 2) if len(obs) == 1 else None
+        sol = self.solve_global(obs, yaw_prior)
+        if sol is None:
+            return
+        pose, cov, _ = sol
+        c.candidates = c.candidates + [_Candidate(m.t, pose, cov, c.odom.copy(), c.path)]
+        if len(c.candidates) < cfg.relocalize_after:
+            return
+        c.candidates = c.candidates[-cfg.relocalize_after:]
+        now = [self._carry(cd) for cd in c.candidates]
+        ref_pose, ref_cov = now[-1]
+        agree = True
+        for pose_i, cov_i in now[:-1]:
+            e = pose_i - ref_pose
+            e[2] = wrap_angle(e[2])
+            S = cov_i + ref_cov
+            d2 = float(e @ np.linalg.solve(S, e))
+            if d2 > chi2_99(3):
+                agree = False
+                break
+        if not agree:
+            c.candidates = c.candidates[1:]
+            return
+        was_tentative = c.tentative is not None
+        self._initialise(c.t, ref_pose, ref_cov)
+        c.tentative = None
+        c.last_accept["relocalization"] = m.t
+        self._event(m.t, "set_pose_rejected" if was_tentative else "relocalized",
+                    x=float(ref_pose[0]), y=float(ref_pose[1]), yaw=float(ref_pose[2]))
+        if self._live:
+            self.fixes.append({"t": m.t, "source": "relocalization", "x": float(ref_pose[0]), "y": float(ref_pose[1])})
+
+    def _carry(self, cd: _Candidate):
+        """A candidate pose carried to now by the odometry since, with the odometry's growth of doubt."""
+        c, cfg = self.core, self.config
+        o0 = cd.odom
+        d = c.odom[:2] - o0[:2]
+        rel = _rot(-o0[2]) @ d
+        dyaw = wrap_angle(c.odom[2] - o0[2])
+        pose = np.array([*(cd.pose[:2] + _rot(cd.pose[2]) @ rel), wrap_angle(cd.pose[2] + dyaw)])
+        travelled = max(0.0, c.path - cd.path)
+        k2 = cfg.wheel_sigma_per_sqrt_m ** 2 * travelled
+        rel_norm = float(np.hypot(*rel))
+        cov = cd.cov.copy()
+        cov[2, 2] += 2 * k2 / cfg.wheel_base ** 2
+        cov[:2, :2] += (k2 + cov[2, 2] * rel_norm ** 2) * np.eye(2)
+        return pose, cov
+
+    # ------------------------------------------------------------------ staff set pose
+    def _set_pose(self, m: SetPose) -> bool:
+        c = self.core
+        fallback = c.copy() if c.localized else None
+        if fallback is not None:
+            fallback.tentative = None
+        self._initialise(m.t, np.array([m.x, m.y, m.yaw]), m.cov)
+        self.core.tentative = {"t": m.t, "confirms": 0, "rejects": 0, "fallback": fallback,
+                               "pose": [m.x, m.y, m.yaw]}
+        self.core.last_accept["set_pose"] = m.t
+        if self._live:
+            self.accepted["set_pose"] += 1
+        self._event(m.t, "set_pose", x=m.x, y=m.y, yaw=m.yaw)
+        return True
+
+    def _confirm(self, m) -> None:
+        tv = self.core.tentative
+        if tv is None:
+            return
+        tv["confirms"] += 1
+        if tv["confirms"] >= self.config.confirm_after:
+            self.core.tentative = None
+            self._event(m.t, "set_pose_confirmed", x=float(self.core.X[0]), y=float(self.core.X[1]))
+
+    def check_set_pose_rejection(self) -> None:
+        """Called after each fix: a set pose that K fixes contradicted (and no relocalization) rolls back."""
+        tv = self.core.tentative
+        if tv is None or tv.get("rejects", 0) < self.config.relocalize_after:
+            return
+        fb = tv.get("fallback")
+        t = self.core.t
+        if fb is not None:
+            fb.t = t
+            self.core = fb
+        else:
+            self.core.localized = False
+        self.core.tentative = None
+        self._event(t, "set_pose_rejected", rolled_back=fb is not None)

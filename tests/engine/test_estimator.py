@@ -1,0 +1,241 @@
+"""The estimator on synthetic measurement streams with known truth (no images)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from backend.localization.estimator import LOST, PRECISE, TRACKING, Estimator, EstimatorConfig
+from backend.localization.measurements import (
+    BearingHeading, GyroHeading, LandmarkFix, LandmarkObservation, MultiLandmarkFix, OdometryIncrement,
+    SetPose, TagFix,
+)
+from engine_synthetic import SIGNS, WHEEL_BASE, SyntheticRun, nees_xy, rot, run_stream
+
+
+def make() -> Estimator:
+    return Estimator(EstimatorConfig(wheel_base=WHEEL_BASE))
+
+
+def position_error(run: SyntheticRun, pose: dict) -> float:
+    return float(math.hypot(pose["x"] - run.pose[0], pose["y"] - run.pose[1]))
+
+
+def test_lost_until_three_signs_then_global_start():
+    est = make()
+    run = SyntheticRun(1)
+    est.process(run.step())
+    obs = run.observations()
+    assert len(obs) >= 3
+    est.process(MultiLandmarkFix(run.t, tuple(obs[:2])))
+    assert est.mode == LOST and est.pose() is None
+    assert est.rejected[("landmarks", "lost")] == 1
+    est.process(MultiLandmarkFix(run.t, tuple(obs[:3])))
+    assert est.mode == TRACKING
+    pose = est.pose()
+    assert position_error(run, pose) < 0.1
+    assert "trilateration" in pose["sources"]
+    assert any(e["event"] == "global_start" for e in est.events)
+
+
+def test_covariance_is_consistent_over_many_runs():
+    """The 95 % ellipse holds the truth 90–98 % of the time (mean over 24 independent runs)."""
+    inside, nees = [], []
+    for seed in range(24):
+        est = make()
+        run = SyntheticRun(1000 + seed, start=(4.0, 2.0, 0.3 + 0.2 * seed))
+        pairs = run_stream(est, run, 12.0)
+        values = [nees_xy(t, p) for t, p in pairs[::10]]
+        inside += [v < 5.991 for v in values]
+        nees += values
+    frac = float(np.mean(inside))
+    assert 0.88 <= frac <= 0.99, frac
+    assert 1.0 <= float(np.mean(nees)) <= 3.0     # 2-D NEES averages 2 when honest
+
+
+def test_overconfident_measurements_are_gated_with_reason():
+    est = make()
+    run = SyntheticRun(2)
+    run_stream(est, run, 3.0)
+    assert est.mode == TRACKING
+    before = est.pose()
+    # A sign misread as another table: its point lands 3 m away from where the map says.
+    obs = run.observations()[0]
+    wrong = LandmarkObservation(obs.number, obs.landmark_xy + np.array([3.0, 0.0]), obs.p_base, obs.cov_base)
+    assert est.process(LandmarkFix(run.t, wrong)) is False
+    after = est.pose()
+    assert after["x"] == pytest.approx(before["x"]) and after["y"] == pytest.approx(before["y"])
+    assert est.rejected[("landmark", "gate")] >= 1
+    reasons = [r for r in est.recent_rejections if r["kind"] == "landmark"]
+    assert reasons and "d2=" in reasons[-1]["detail"]
+    diag = est.diagnostics()
+    assert diag["rejected"]["landmark:gate"] >= 1
+
+
+def test_late_fix_applied_at_capture_time_matches_timely_fix():
+    def feed(late: bool):
+        est = make()
+        run = SyntheticRun(3)
+        run_stream(est, run, 2.0)
+        held = None
+        for k in range(40):
+            est.process(run.step())
+            est.process(run.gyro())
+            if k == 5:
+                held = run.fix()
+                assert held is not None
+                if not late:
+                    est.process(held)
+        if late:
+            est.process(held)   # 0.7 s after it was captured
+        return est.pose()
+
+    timely, late = feed(False), feed(True)
+    assert late["x"] == pytest.approx(timely["x"], abs=2e-3)
+    assert late["y"] == pytest.approx(timely["y"], abs=2e-3)
+    assert np.allclose(late["cov"], timely["cov"], atol=1e-6, rtol=0.05)
+
+
+def test_fix_older_than_history_is_rejected_too_late():
+    est = make()
+    run = SyntheticRun(4)
+    run_stream(est, run, 2.0)
+    old = run.fix()
+    run_stream(est, run, est.config.history_s + 1.0)
+    assert est.process(old) is False
+    assert est.rejected[(old.kind, "too_late")] == 1
+
+
+def test_kidnapped_robot_relocalizes_from_agreeing_fixes():
+    est = make()
+    run = SyntheticRun(5)
+    run_stream(est, run, 5.0)
+    assert position_error(run, est.pose()) < 0.1
+    # Lifted and put down 2 m away (wheels and gyro notice nothing but the turn).
+    run.pose = run.pose + np.array([-2.0, 1.5, 0.0])
+    pairs = run_stream(est, run, 5.0)
+    assert any(e["event"] == "relocalized" for e in est.events)
+    assert position_error(run, est.pose()) < 0.1
+    assert est.rejected[("landmarks", "gate")] + est.rejected[("landmark", "gate")] >= est.config.relocalize_after
+    assert pairs[-1][1]["mode"] == TRACKING
+
+
+def test_set_pose_confirmed_by_next_fixes():
+    est = make()
+    run = SyntheticRun(6)
+    est.process(run.step())
+    est.process(run.gyro())
+    est.process(SetPose(run.t, run.pose[0] + 0.1, run.pose[1] - 0.1, run.pose[2] + 0.05))
+    assert est.mode == TRACKING and "set_pose" in est.pose()["sources"]
+    assert est.diagnostics()["set_pose_pending"]
+    run_stream(est, run, 3.0)
+    assert any(e["event"] == "set_pose_confirmed" for e in est.events)
+    assert not est.diagnostics()["set_pose_pending"]
+    assert position_error(run, est.pose()) < 0.1
+
+
+def test_wrong_set_pose_is_rejected_by_fixes():
+    est = make()
+    run = SyntheticRun(7)
+    run_stream(est, run, 3.0)
+    # Staff click the wrong spot, 2.5 m away, and claim to be sure of it.
+    est.process(SetPose(run.t, run.pose[0] + 2.5, run.pose[1], run.pose[2],
+                        np.diag([0.05 ** 2, 0.05 ** 2, 0.02 ** 2])))
+    run_stream(est, run, 5.0)
+    assert any(e["event"] == "set_pose_rejected" for e in est.events)
+    assert not any(e["event"] == "set_pose_confirmed" for e in est.events)
+    assert position_error(run, est.pose()) < 0.1
+
+
+def test_gyro_offset_and_drift_are_estimated():
+    est = make()
+    run = SyntheticRun(8, gyro_offset=-2.4, gyro_drift=3e-4)
+    run_stream(est, run, 40.0)
+    b, var = est.gyro_offset
+    true_b = run.gyro_offset + run.gyro_drift * run.t
+    assert math.remainder(b - true_b, 2 * math.pi) == pytest.approx(0.0, abs=max(3 * math.sqrt(var), 2e-3))
+    assert math.sqrt(var) < math.radians(1.0)
+
+
+def test_heading_held_by_gyro_between_sparse_fixes():
+    """With fixes only every 3 s, fusing the gyro at least halves the heading error of odometry alone."""
+    def rms_yaw(use_gyro: bool) -> float:
+        est = make()
+        run = SyntheticRun(9)
+        errs = []
+        for k in range(1500):
+            est.process(run.step())
+            if use_gyro:
+                est.process(run.gyro())
+            if k % 150 == 0:
+                f = run.fix()
+                if f is not None:
+                    est.process(f)
+            p = est.pose()
+            if p is not None:
+                errs.append(math.remainder(p["yaw"] - run.pose[2], 2 * math.pi))
+        return float(np.sqrt(np.mean(np.square(errs))))
+
+    with_gyro, without = rms_yaw(True), rms_yaw(False)
+    assert with_gyro < 0.5 * without, (with_gyro, without)
+    assert with_gyro < math.radians(1.5)
+
+
+def test_rfid_tags_make_it_precise():
+    est = make()
+    run = SyntheticRun(10)
+    run_stream(est, run, 3.0)
+    for _ in range(8):
+        for _ in range(5):
+            est.process(run.step(v=0.1, w=0.0))
+            est.process(run.gyro())
+        est.process(run.tag(0.004))
+    pose = est.pose()
+    assert pose["mode"] == PRECISE
+    assert "rfid" in pose["sources"]
+    assert position_error(run, pose) < 0.012
+    # A tag read far from the estimate (wrong map entry) is gated, not believed.
+    far = TagFix(run.t, "left", "deadbeef", run.pose[:2] + np.array([1.0, 0.0]), np.array([0.1, 0.05]))
+    assert est.process(far) is False
+    assert est.rejected[("rfid", "gate")] == 1
+
+
+def test_bearing_heading_corrects_yaw():
+    est = make()
+    run = SyntheticRun(11)
+    est.process(run.step())
+    est.process(SetPose(run.t, run.pose[0], run.pose[1], run.pose[2] + 0.1,
+                        np.diag([0.01, 0.01, 0.2 ** 2])))
+    est.process(BearingHeading(run.t, run.pose[2], 0.01 ** 2))
+    assert abs(math.remainder(est.pose()["yaw"] - run.pose[2], 2 * math.pi)) < 0.02
+    lost = make()
+    assert lost.process(BearingHeading(0.0, 0.0, 0.01)) is False
+    assert lost.rejected[("bearing_heading", "lost")] == 1
+
+
+def test_bad_measurements_raise_clear_errors():
+    with pytest.raises(ValueError, match="finite"):
+        OdometryIncrement(1.0, 0.9, float("nan"), 0.0)
+    with pytest.raises(ValueError, match="before it starts"):
+        OdometryIncrement(0.5, 0.9, 0.0, 0.0)
+    with pytest.raises(ValueError, match="positive definite"):
+        LandmarkObservation(1, [0, 0], [1, 0], np.diag([1e-4, -1e-4]))
+    with pytest.raises(ValueError, match="twice"):
+        o = LandmarkObservation(1, [0, 0], [1, 0], np.eye(2) * 1e-4)
+        MultiLandmarkFix(0.0, (o, o))
+    with pytest.raises(ValueError, match="positive"):
+        GyroHeading(0.0, 0.1, 0.0)
+
+
+def test_misread_sign_is_dropped_at_global_start():
+    est = make()
+    run = SyntheticRun(12, start=(4.0, 4.0, 0.0), fov=math.pi)
+    obs = run.observations()
+    assert len(obs) >= 4
+    bad = LandmarkObservation(obs[0].number, obs[0].landmark_xy + np.array([1.5, -1.0]), obs[0].p_base, obs[0].cov_base)
+    est.process(MultiLandmarkFix(0.0, (bad, *obs[1:])))
+    assert est.mode == TRACKING
+    assert position_error(run, est.pose()) < 0.05
+    start = [e for e in est.events if e["event"] == "global_start"][0]
+    assert obs[0].number not in start["signs"]
