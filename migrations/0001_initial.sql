@@ -1,4 +1,4 @@
--- Placeholder foundation schema: the service issue adds maps, tables, tags, robots, users.
+-- Foundation: a key/value table for facts about the database itself.
 CREATE TABLE IF NOT EXISTS meta (
   key   TEXT PRIMARY KEY,
   value TEXT NOT NULL

@@ -1,4 +1,8 @@
-"""Ordered SQL migrations (`migrations/NNNN_name.sql`), each recorded in the database."""
+"""Ordered SQL migrations (`migrations/NNNN_name.sql`), each recorded in the database.
+
+Datasette-style: plain numbered SQL files, applied in order, each file and its record in one
+transaction, so a crash mid-migration leaves the database at the previous version.
+"""
 from __future__ import annotations
 
 import re
@@ -7,6 +11,10 @@ from pathlib import Path
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 _NAME = re.compile(r"^(\d{4})_([a-z0-9_]+)\.sql$")
+
+
+class MigrationError(RuntimeError):
+    """The database cannot be brought to the code's schema (named migration failed, or it is newer)."""
 
 
 def available(directory: Path = MIGRATIONS_DIR) -> list[tuple[int, str, Path]]:
@@ -31,18 +39,37 @@ def applied(conn: sqlite3.Connection) -> list[int]:
     return [row[0] for row in conn.execute("SELECT version FROM schema_migrations ORDER BY version")]
 
 
+def current_version(conn: sqlite3.Connection) -> int:
+    done = applied(conn)
+    return max(done) if done else 0
+
+
 def migrate(conn: sqlite3.Connection, directory: Path = MIGRATIONS_DIR, target: int | None = None) -> list[int]:
     """Apply every pending migration in order, each in its own transaction. Returns those applied."""
     done = set(applied(conn))
+    files = available(directory)
+    known = {n for n, _, _ in files}
+    unknown = sorted(done - known)
+    if unknown:
+        raise MigrationError(
+            f"the database has migrations {unknown} this code does not know; it was written by a newer "
+            f"Tableside — upgrade the code or restore a backup")
     newly = []
-    for number, name, path in available(directory):
+    for number, name, path in files:
         if number in done or (target is not None and number > target):
             continue
         sql = path.read_text()
         # executescript commits first; wrap the file and its record in one explicit transaction
         # so a crash leaves either both or neither.
-        conn.executescript(
-            "BEGIN IMMEDIATE;\n" + sql + f"\nINSERT INTO schema_migrations(version, name) VALUES ({number}, '{name}');\nCOMMIT;"
-        )
+        try:
+            conn.executescript(
+                "BEGIN IMMEDIATE;\n" + sql
+                + f"\nINSERT INTO schema_migrations(version, name) VALUES ({number}, '{name}');\nCOMMIT;"
+            )
+        except sqlite3.Error as exc:
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
+            raise MigrationError(f"migration {path.name} failed: {exc}; the database is left at version "
+                                 f"{max(done | set(newly), default=0)}") from exc
         newly.append(number)
     return newly

@@ -1,0 +1,158 @@
+"""The bus between pipelines (threads) and clients (asyncio, viz, the pose recorder).
+
+Publishers are threads; `publish_pose` never blocks on a subscriber. Each subscriber keeps only
+the latest pose per robot (coalescing: a slow client skips poses, it never falls behind) and a
+bounded queue of events (map changes, device faults) whose oldest entries are dropped and
+counted when a client does not keep up.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import threading
+from collections import deque
+from typing import Callable
+
+log = logging.getLogger(__name__)
+
+
+class Subscription:
+    def __init__(self, bus: "Bus", max_events: int = 256):
+        self._bus = bus
+        self._lock = threading.Lock()
+        self._poses: dict[str, dict] = {}
+        self._events: deque[dict] = deque(maxlen=max_events)
+        self._wakers: list[Callable[[], None]] = []
+        self._sync_ready = threading.Event()
+        self.coalesced_poses = 0
+        self.dropped_events = 0
+        self.closed = False
+
+    # -- bus side -------------------------------------------------------------------------
+    def _offer_pose(self, pose: dict) -> None:
+        with self._lock:
+            if pose["robot"] in self._poses:
+                self.coalesced_poses += 1
+            self._poses[pose["robot"]] = pose
+        self._wake()
+
+    def _offer_event(self, message: dict) -> None:
+        with self._lock:
+            if len(self._events) == self._events.maxlen:
+                self.dropped_events += 1
+            self._events.append(message)
+        self._wake()
+
+    def _wake(self) -> None:
+        self._sync_ready.set()
+        for w in list(self._wakers):
+            w()
+
+    # -- subscriber side ------------------------------------------------------------------
+    def pending(self) -> int:
+        with self._lock:
+            return len(self._poses) + len(self._events)
+
+    def drain(self) -> list[dict]:
+        """Everything pending, events first, then the latest pose of each robot."""
+        with self._lock:
+            out = list(self._events) + [{"type": "pose", "data": p} for p in self._poses.values()]
+            self._events.clear()
+            self._poses.clear()
+            self._sync_ready.clear()
+        return out
+
+    def wait(self, timeout: float | None = None) -> list[dict]:
+        """Block (a thread) until something is pending or `timeout`; returns the drained batch."""
+        self._sync_ready.wait(timeout)
+        return self.drain()
+
+    async def next_batch(self) -> list[dict]:
+        """Await (asyncio) the next non-empty batch."""
+        loop = asyncio.get_running_loop()
+        ready = asyncio.Event()
+
+        def waker() -> None:
+            try:
+                loop.call_soon_threadsafe(ready.set)
+            except RuntimeError:  # loop closed while a pipeline published
+                pass
+
+        self._wakers.append(waker)
+        try:
+            while True:
+                batch = self.drain()
+                if batch:
+                    return batch
+                await ready.wait()
+                ready.clear()
+        finally:
+            self._wakers.remove(waker)
+
+    def close(self) -> None:
+        self.closed = True
+        self._bus._unsubscribe(self)
+        self._wake()
+
+
+class Bus:
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._latest: dict[str, dict] = {}
+        self._subs: list[Subscription] = []
+        self.rejected_poses = 0
+
+    def publish_pose(self, pose: dict) -> None:
+        """A pose in DESIGN.md's REST shape; a pose without a robot or with non-finite numbers is
+        dropped with a warning so one bad estimate cannot poison every client."""
+        try:
+            robot = str(pose["robot"])
+            nums = [float(pose[k]) for k in ("x", "y", "yaw", "stamp")] + [float(c) for c in pose["cov"]]
+            if len(pose["cov"]) != 9 or not all(math.isfinite(v) for v in nums):
+                raise ValueError("non-finite value or a covariance that is not 9 numbers")
+        except (KeyError, TypeError, ValueError) as exc:
+            self.rejected_poses += 1
+            log.warning("bus: dropped a malformed pose (%s)", exc)
+            return
+        pose = dict(pose, robot=robot, frame=pose.get("frame", "map"))
+        with self._lock:
+            self._latest[robot] = pose
+            subs = list(self._subs)
+        for s in subs:
+            s._offer_pose(pose)
+
+    def publish_event(self, kind: str, data: dict) -> None:
+        """`{"type": kind, **data}`, e.g. ("map", {"version": 3}) or ("device", {"robot", "device", "status", "message"})."""
+        message = {"type": kind, **data}
+        with self._lock:
+            subs = list(self._subs)
+        for s in subs:
+            s._offer_event(message)
+
+    def latest_pose(self, robot: str) -> dict | None:
+        with self._lock:
+            return self._latest.get(robot)
+
+    def latest_poses(self) -> dict[str, dict]:
+        with self._lock:
+            return dict(self._latest)
+
+    def subscribe(self, max_events: int = 256, replay_latest: bool = True) -> Subscription:
+        sub = Subscription(self, max_events=max_events)
+        with self._lock:
+            self._subs.append(sub)
+            latest = list(self._latest.values()) if replay_latest else []
+        for p in latest:
+            sub._offer_pose(p)
+        return sub
+
+    def _unsubscribe(self, sub: Subscription) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+
+    @property
+    def subscriber_count(self) -> int:
+        with self._lock:
+            return len(self._subs)

@@ -1,0 +1,205 @@
+"""Map validation that names the problem: duplicates, things outside the walls, overlapping
+tables, a sign that no aisle can see. Pure functions over a map dict (any shape: this is also
+what `POST /api/map/validate` runs on arbitrary JSON, so nothing here trusts types).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from backend.store.maps import normalize_walls
+
+# A service robot's footprint radius (m): an aisle is floor at least this far from tables and walls.
+ROBOT_RADIUS = 0.25
+# Where a robot can read a sign from: distances (m) and angles off the sign's normal (rad).
+VIEW_DISTANCES = [0.6 + 0.2 * i for i in range(13)]          # 0.6 .. 3.0 m
+VIEW_ANGLES = [math.radians(a) for a in range(-50, 51, 10)]   # a sign turned ±50° still reads
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _bounds(walls: list[list[float]]) -> tuple[float, float, float, float] | None:
+    if not walls:
+        return None
+    xs = [c for w in walls for c in (w[0], w[2])]
+    ys = [c for w in walls for c in (w[1], w[3])]
+    return min(xs), min(ys), max(xs), max(ys)
+
+
+def _segments_cross(p, q, a, b) -> bool:
+    def orient(o, s, t):
+        return (s[0] - o[0]) * (t[1] - o[1]) - (s[1] - o[1]) * (t[0] - o[0])
+    d1, d2 = orient(a, b, p), orient(a, b, q)
+    d3, d4 = orient(p, q, a), orient(p, q, b)
+    return (d1 * d2 < 0) and (d3 * d4 < 0)
+
+
+def _in_pantry(pt, pantry, margin=0.0) -> bool:
+    if not pantry:
+        return False
+    dx, dy = pt[0] - pantry["x"], pt[1] - pantry["y"]
+    c, s = math.cos(pantry["yaw"]), math.sin(pantry["yaw"])
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    return abs(lx) <= pantry["width"] / 2 + margin and abs(ly) <= pantry["depth"] / 2 + margin
+
+
+def _wall_distance(pt, w) -> float:
+    ax, ay, bx, by = w
+    vx, vy = bx - ax, by - ay
+    L2 = vx * vx + vy * vy
+    t = 0.0 if L2 == 0 else max(0.0, min(1.0, ((pt[0] - ax) * vx + (pt[1] - ay) * vy) / L2))
+    return math.hypot(pt[0] - ax - t * vx, pt[1] - ay - t * vy)
+
+
+def _problem(kind: str, message: str, **where) -> dict:
+    return {"kind": kind, "message": message, **where}
+
+
+def validate_map(map_file: Any) -> list[dict]:
+    """Every problem found in `map_file`, each `{"kind", "message", "table"|"tag"?}`; [] when fine."""
+    if not isinstance(map_file, dict):
+        return [_problem("invalid", "a map must be a JSON object with name, tables, tags and pantry")]
+    problems: list[dict] = []
+    try:
+        walls = normalize_walls(map_file.get("walls"))
+    except ValueError as exc:
+        problems.append(_problem("invalid", str(exc)))
+        walls = []
+    bounds = _bounds(walls)
+
+    sd = map_file.get("sign_diameter", 0.30)
+    if sd is not None and (_num(sd) is None or _num(sd) <= 0):
+        problems.append(_problem("invalid", f"sign_diameter must be a positive number of metres, not {sd!r}"))
+
+    # -- tables
+    tables: list[dict] = []
+    seen: set[int] = set()
+    raw_tables = map_file.get("tables") or []
+    if not isinstance(raw_tables, list):
+        problems.append(_problem("invalid", "tables must be a list"))
+        raw_tables = []
+    for i, t in enumerate(raw_tables):
+        if not isinstance(t, dict):
+            problems.append(_problem("invalid", f"table entry {i} is not an object"))
+            continue
+        n = t.get("number")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            problems.append(_problem("invalid", f"table entry {i}: number must be a positive integer, not {n!r}"))
+            continue
+        vals = {k: _num(t.get(k)) for k in ("x", "y", "radius", "sign_height", "sign_yaw")}
+        bad = [k for k, v in vals.items() if v is None]
+        if bad:
+            problems.append(_problem("invalid", f"table {n}: {', '.join(bad)} must be finite numbers (metres, radians)",
+                                     table=n))
+            continue
+        if vals["radius"] <= 0:
+            problems.append(_problem("invalid", f"table {n}: radius must be positive, not {vals['radius']}", table=n))
+            continue
+        if not 0 < vals["sign_height"] <= 4.0:
+            problems.append(_problem("invalid", f"table {n}: sign_height {vals['sign_height']} m is not between 0 and 4 m",
+                                     table=n))
+            continue
+        if t.get("sign_diameter") is not None and (_num(t["sign_diameter"]) is None or _num(t["sign_diameter"]) <= 0):
+            problems.append(_problem("invalid", f"table {n}: sign_diameter must be a positive number", table=n))
+        if n in seen:
+            problems.append(_problem("duplicate_table", f"table number {n} is used twice; numbers must be unique",
+                                     table=n))
+            continue
+        seen.add(n)
+        tables.append({"number": n, **vals})
+
+    # -- pantry
+    pantry = map_file.get("pantry")
+    if pantry is not None:
+        pv = {k: _num(pantry.get(k)) if isinstance(pantry, dict) else None for k in ("x", "y", "yaw", "width", "depth")}
+        if any(v is None for v in pv.values()) or pv["width"] <= 0 or pv["depth"] <= 0:
+            problems.append(_problem("invalid", "pantry needs finite x, y, yaw and positive width, depth (metres, radians)"))
+            pantry = None
+        else:
+            pantry = pv
+            if bounds:
+                c, s = math.cos(pv["yaw"]), math.sin(pv["yaw"])
+                corners = [(pv["x"] + c * a - s * b, pv["y"] + s * a + c * b)
+                           for a in (-pv["width"] / 2, pv["width"] / 2) for b in (-pv["depth"] / 2, pv["depth"] / 2)]
+                if any(not (bounds[0] - 1e-9 <= cx <= bounds[2] + 1e-9 and bounds[1] - 1e-9 <= cy <= bounds[3] + 1e-9)
+                       for cx, cy in corners):
+                    problems.append(_problem("pantry_outside", "the pantry reaches outside the walls"))
+
+    # -- tables against walls and each other
+    for t in tables:
+        if bounds and not (bounds[0] + t["radius"] - 1e-9 <= t["x"] <= bounds[2] - t["radius"] + 1e-9
+                           and bounds[1] + t["radius"] - 1e-9 <= t["y"] <= bounds[3] - t["radius"] + 1e-9):
+            problems.append(_problem("table_outside",
+                                     f"table {t['number']} at ({t['x']:.2f}, {t['y']:.2f}) m is not inside the walls "
+                                     f"x {bounds[0]:.2f}..{bounds[2]:.2f}, y {bounds[1]:.2f}..{bounds[3]:.2f}",
+                                     table=t["number"]))
+        if pantry and _in_pantry((t["x"], t["y"]), pantry, margin=t["radius"]):
+            problems.append(_problem("table_overlap", f"table {t['number']} overlaps the pantry", table=t["number"]))
+    for i, a in enumerate(tables):
+        for b in tables[i + 1:]:
+            gap = math.hypot(a["x"] - b["x"], a["y"] - b["y"]) - a["radius"] - b["radius"]
+            if gap < 0:
+                problems.append(_problem("table_overlap",
+                                         f"tables {a['number']} and {b['number']} overlap by {-gap * 100:.0f} cm",
+                                         table=b["number"], other=a["number"]))
+
+    # -- signs an aisle can see
+    def free(pt) -> bool:
+        if bounds:
+            if not (bounds[0] + ROBOT_RADIUS <= pt[0] <= bounds[2] - ROBOT_RADIUS
+                    and bounds[1] + ROBOT_RADIUS <= pt[1] <= bounds[3] - ROBOT_RADIUS):
+                return False
+            if any(_wall_distance(pt, w) < ROBOT_RADIUS for w in walls):
+                return False
+        if any(math.hypot(pt[0] - o["x"], pt[1] - o["y"]) < o["radius"] + ROBOT_RADIUS for o in tables):
+            return False
+        return not _in_pantry(pt, pantry, margin=ROBOT_RADIUS)
+
+    for t in tables:
+        sign = (t["x"], t["y"])
+        visible = False
+        for face in (0.0, math.pi):  # the sign is double-sided
+            for a in VIEW_ANGLES:
+                direction = t["sign_yaw"] + face + a
+                for d in VIEW_DISTANCES:
+                    pt = (sign[0] + d * math.cos(direction), sign[1] + d * math.sin(direction))
+                    if free(pt) and not any(_segments_cross(pt, sign, w[:2], w[2:]) for w in walls):
+                        visible = True
+                        break
+                if visible:
+                    break
+            if visible:
+                break
+        if not visible:
+            problems.append(_problem("sign_hidden",
+                                     f"no aisle can see the sign of table {t['number']}: no free floor within 3 m "
+                                     f"in front of either face; turn it (sign_yaw) or move the table",
+                                     table=t["number"]))
+
+    # -- tags
+    seen_tags: set[str] = set()
+    raw_tags = map_file.get("tags") or []
+    if not isinstance(raw_tags, list):
+        problems.append(_problem("invalid", "tags must be a list"))
+        raw_tags = []
+    for i, g in enumerate(raw_tags):
+        if not isinstance(g, dict) or not isinstance(g.get("uid"), str) or not g["uid"]:
+            problems.append(_problem("invalid", f"tag entry {i} needs a uid (hex string)"))
+            continue
+        uid = g["uid"]
+        x, y = _num(g.get("x")), _num(g.get("y"))
+        if x is None or y is None:
+            problems.append(_problem("invalid", f"tag {uid}: x and y must be finite numbers (metres)", tag=uid))
+            continue
+        if uid.lower() in seen_tags:
+            problems.append(_problem("duplicate_tag", f"tag uid {uid} is used twice; uids must be unique", tag=uid))
+            continue
+        seen_tags.add(uid.lower())
+        if bounds and not (bounds[0] <= x <= bounds[2] and bounds[1] <= y <= bounds[3]):
+            problems.append(_problem("tag_outside", f"tag {uid} at ({x:.2f}, {y:.2f}) m is outside the map", tag=uid))
+    return problems
