@@ -13,11 +13,12 @@ a 10 m x 8 m dining room, origin at its south-west corner, x east, y north.
   §3, Fig. 6): 2.8 x 2.8 cm tags on a 5 cm pitch, every other row shifted by half a pitch so
   a 2.2 cm antenna crossing the grid at any lateral offset passes over tags. The paper's
   Fig. 16 reads (2 cm across, 5 cm along) are the same kind of staggered pattern.
-- `walls` (an extra key, ignored by readers that do not know it): the room outline as
-  segments `{"x0", "y0", "x1", "y1"}` in metres; the simulator renders them and the route
-  planner keeps clear of them.
-- `id` (extra key): the map id written into every tag (drivers/tag_format.py), so a tag
-  from another restaurant is rejected.
+- `walls` (an extra key the store keeps): the room outline as segments `[x0, y0, x1, y1]`
+  in metres, the store's canonical form (`backend.store.maps.normalize_walls`); the
+  simulator renders them and the route planner keeps clear of them. `wall_segments()`
+  reads any of the shapes the store accepts.
+- The tags store their map coordinates in `drivers/tag_format.py`'s record with the map id
+  `tag_format.map_id_for(map["name"])`, so a tag from another restaurant is rejected.
 
 `demo_robot(name)` returns a robot file (DESIGN.md) with the paper's reader offsets
 (§3.2: l1 = 149.51 mm, l2 = 119.51 mm, d = 45 mm) and a head whose left camera sits 6 cm
@@ -34,7 +35,6 @@ import numpy as np
 
 ROOM_WIDTH = 10.0   # m, along x
 ROOM_DEPTH = 8.0    # m, along y
-DEMO_MAP_ID = 0x5AB1  # 16-bit map id stored in the tags
 
 TAG_SIZE = 0.028          # m, square tag side (paper §4.1)
 TAG_PITCH = 0.05          # m, centre-to-centre in a row and between rows
@@ -78,6 +78,29 @@ def pantry_tag_grid(pantry: dict, lane_half_width: float = 0.175, near: float = 
     return tags
 
 
+def wall_segments(map_file: dict) -> list[tuple[float, float, float, float]]:
+    """The map's walls as (x0, y0, x1, y1) segments, from any shape the store accepts:
+    [x0, y0, x1, y1], [[x0, y0], [x1, y1]], {"x0", "y0", "x1", "y1"}, or one closed
+    outline [[x, y], ...]."""
+    walls = map_file.get("walls") or []
+    if len(walls) >= 3 and all(isinstance(p, (list, tuple)) and len(p) == 2
+                               and all(isinstance(c, (int, float)) for c in p) for p in walls):
+        pts = [tuple(map(float, p)) for p in walls]
+        return [(*pts[i], *pts[(i + 1) % len(pts)]) for i in range(len(pts))]
+    out = []
+    for i, w in enumerate(walls):
+        if isinstance(w, dict):
+            seg = (w["x0"], w["y0"], w["x1"], w["y1"])
+        elif isinstance(w, (list, tuple)) and len(w) == 2:
+            seg = (*w[0], *w[1])
+        elif isinstance(w, (list, tuple)) and len(w) == 4:
+            seg = tuple(w)
+        else:
+            raise ValueError(f"wall {i} is not a segment [x0, y0, x1, y1]: {w!r}")
+        out.append(tuple(float(c) for c in seg))
+    return out
+
+
 def demo_map() -> dict:
     """The demo dining room in the map-file format (see module doc)."""
     cx, cy = ROOM_WIDTH / 2, ROOM_DEPTH / 2
@@ -94,16 +117,13 @@ def demo_map() -> dict:
             "sign_height": heights[i % 3],
             "sign_yaw": round(math.atan2(cy - y, cx - x), 4),
         })
-    pantry = {"x": 5.0, "y": 7.6, "yaw": -math.pi / 2, "width": 1.6, "depth": 0.6}
-    walls = [
-        {"x0": 0.0, "y0": 0.0, "x1": ROOM_WIDTH, "y1": 0.0},
-        {"x0": ROOM_WIDTH, "y0": 0.0, "x1": ROOM_WIDTH, "y1": ROOM_DEPTH},
-        {"x0": ROOM_WIDTH, "y0": ROOM_DEPTH, "x1": 0.0, "y1": ROOM_DEPTH},
-        {"x0": 0.0, "y0": ROOM_DEPTH, "x1": 0.0, "y1": 0.0},
-    ]
+    # Square, so its footprint is the same whichever of width/depth a reader takes to run
+    # along `yaw` (the store's validator and the dashboard disagree on that; see report).
+    pantry = {"x": 5.0, "y": 7.45, "yaw": -math.pi / 2, "width": 0.9, "depth": 0.9}
+    walls = [[0.0, 0.0, ROOM_WIDTH, 0.0], [ROOM_WIDTH, 0.0, ROOM_WIDTH, ROOM_DEPTH],
+             [ROOM_WIDTH, ROOM_DEPTH, 0.0, ROOM_DEPTH], [0.0, ROOM_DEPTH, 0.0, 0.0]]
     return {
         "name": "Tableside demo dining room",
-        "id": DEMO_MAP_ID,
         "sign_diameter": 0.30,
         "tables": tables,
         "tags": pantry_tag_grid(pantry),

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from drivers.sim.demo import ROBOT_RADIUS
+from drivers.sim.demo import ROBOT_RADIUS, wall_segments
 from drivers.sim.kinematics import wrap_angle
 
 GRID_RES = 0.05              # m per occupancy cell
@@ -62,9 +62,9 @@ class FreeSpace:
                  margin: float = CLEARANCE_MARGIN, res: float = GRID_RES):
         self.res = res
         self.inflation = robot_radius + margin
-        walls = map_file.get("walls") or []
-        xs = [w[k] for w in walls for k in ("x0", "x1")]
-        ys = [w[k] for w in walls for k in ("y0", "y1")]
+        walls = wall_segments(map_file)
+        xs = [c for w in walls for c in (w[0], w[2])]
+        ys = [c for w in walls for c in (w[1], w[3])]
         if not xs:   # no walls: a box around the tables and the pantry
             pts = [(t["x"], t["y"]) for t in map_file["tables"]]
             if map_file.get("pantry"):
@@ -82,7 +82,7 @@ class FreeSpace:
         if map_file.get("pantry"):
             cv2.fillPoly(img, [self._cells(pantry_corners(map_file["pantry"]))], 0)
         for w in walls:
-            cv2.line(img, self._cell(w["x0"], w["y0"]), self._cell(w["x1"], w["y1"]), 0, 2)
+            cv2.line(img, self._cell(w[0], w[1]), self._cell(w[2], w[3]), 0, 2)
         if not walls:
             img[0, :] = img[-1, :] = 0
             img[:, 0] = img[:, -1] = 0
