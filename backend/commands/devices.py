@@ -1,0 +1,142 @@
+"""Device commands: `tableside tag-write` (program a floor tag) and `tableside record` (sensor log)."""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+from backend.commands import CliError, emit
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("tag-write", help="write a floor tag's map coordinates through a PN532 reader")
+    p.add_argument("--port", required=True, help="serial port or URL of the PN532 (pty path, /dev/ttyUSB0, socket://...)")
+    p.add_argument("--map-id", required=True,
+                   help="map id 0..65535, or a map name (its id is CRC-16/XMODEM of the name)")
+    p.add_argument("--x", required=True, type=float, help="tag x in the map frame, metres")
+    p.add_argument("--y", required=True, type=float, help="tag y in the map frame, metres")
+    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a tag on the reader")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tag_write)
+
+    p = subparsers.add_parser("record", help="record a device set to a sensor log")
+    p.add_argument("--config", required=True, help="device config JSON (see drivers.devices)")
+    p.add_argument("--out", required=True, help="log directory to create")
+    p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
+    p.add_argument("--robot", default=None, help="robot.json to store with the log")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_record)
+
+
+def _map_id(text: str) -> int:
+    from drivers.tag_format import map_id_for
+
+    text = text.strip()
+    if not text:
+        raise CliError("--map-id must not be empty")
+    if text.lstrip("-").isdigit():
+        value = int(text)
+        if not 0 <= value <= 0xFFFF:
+            raise CliError(f"--map-id {value} is outside 0..65535")
+        return value
+    return map_id_for(text)
+
+
+def cmd_tag_write(args) -> int:
+    import serial
+
+    from drivers import tag_format
+    from drivers.pn532 import PN532Client
+    from drivers.transport import ProtocolError
+
+    map_id = _map_id(args.map_id)
+    for axis, value in (("x", args.x), ("y", args.y)):
+        if not math.isfinite(value):
+            raise CliError(f"--{axis} must be a finite number of metres")
+    try:
+        block = tag_format.encode_record(map_id, args.x, args.y)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        port = serial.serial_for_url(args.port, baudrate=115200, timeout=0.05)
+    except (serial.SerialException, OSError, ValueError) as exc:
+        raise CliError(f"cannot open {args.port}: {exc}") from None
+    try:
+        client = PN532Client(port, ack_timeout=0.2, reply_timeout=0.5)
+        try:
+            client.setup()
+            client.firmware_version()
+        except ProtocolError as exc:
+            raise CliError(f"no PN532 answering on {args.port}: {exc}") from None
+        deadline = time.monotonic() + args.wait
+        target = None
+        while target is None:
+            try:
+                target = client.list_target()
+            except ProtocolError:
+                target = None
+            if target is None:
+                if time.monotonic() >= deadline:
+                    raise CliError(f"no tag on the reader within {args.wait:g} s; place the tag on the antenna")
+                time.sleep(0.05)
+        try:
+            client.write_block(tag_format.USER_PAGE, block, verify=True)
+            record = tag_format.decode_record(client.read(tag_format.USER_PAGE))
+        except (ProtocolError, tag_format.TagRecordError) as exc:
+            raise CliError(f"writing tag {target.uid_hex} failed: {exc}; the tag may be locked or moved") from None
+    finally:
+        port.close()
+    result = {"uid": target.uid_hex, "map_id": record.map_id, "x": record.x, "y": record.y,
+              "pages": list(range(tag_format.USER_PAGE, tag_format.USER_PAGE + 4))}
+    emit(result, args.json, f"tag {target.uid_hex}: map {record.map_id}, ({record.x:.3f}, {record.y:.3f}) m")
+    return 0
+
+
+def cmd_record(args) -> int:
+    from drivers.devices import DeviceSet, record
+    from drivers.log import LOG_NAME, LogWriter
+
+    try:
+        config = json.loads(Path(args.config).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"cannot read {args.config}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{args.config} is not JSON: {exc}") from None
+    robot = None
+    if args.robot:
+        try:
+            robot = json.loads(Path(args.robot).read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CliError(f"cannot read robot file {args.robot}: {exc}") from None
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise CliError("--duration must be a positive number of seconds")
+    out = Path(args.out)
+    if (out / LOG_NAME).exists():
+        raise CliError(f"{out} already holds a log; choose a new directory")
+    try:
+        devices = DeviceSet.from_config(config)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if not devices.drivers:
+        raise CliError(f"{args.config} configures no devices")
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if threading.current_thread() is threading.main_thread() else None
+    writer = LogWriter(out, robot_file=robot)
+    started = time.monotonic()
+    try:
+        devices.start()
+        counts = record(devices, writer, duration=args.duration, stop=stop)
+        health = devices.health()
+    finally:
+        devices.close()
+        writer.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    result = {"out": str(out), "seconds": round(time.monotonic() - started, 3), "lines": counts,
+              "devices": {name: {"connected": h["connected"], "frames": h["frames"], "errors": h["errors"]}
+                          for name, h in health.items()}}
+    emit(result, args.json, f"recorded {sum(counts.values())} lines to {out}: {counts}")
+    return 0
