@@ -1,0 +1,353 @@
+"""Replay sensor logs through the engine and score the poses against the simulator's truth.
+
+`replay(logdir)` runs a log through `backend.pipeline.Localizer` synchronously (vision on
+every stereo pair, in order), so two replays give identical poses; it writes DESIGN.md's
+POSES.jsonl (a pose at every wheels line once localized). `score(...)` compares poses to
+truth: errors overall, within 2 m of a sign and at the pantry, the paper's Table 3 figures
+(x and y repeatability of the stop at the pantry, mean velocity), time to first fix, fix
+rate and covariance consistency (fraction of poses whose 95 % ellipse holds the truth, NEES).
+`plot(...)` draws truth, estimate and fixes over the map with OpenCV.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+CHI2_2D_95 = 5.991            # 95 % quantile of χ² with 2 degrees of freedom
+NEAR_SIGN_M = 2.0
+PANTRY_MARGIN_M = 0.05        # around the tag grid's bounding box
+
+
+class EvaluationError(ValueError):
+    """A log or poses file that cannot be scored (no truth, no robot file, bad JSON)."""
+
+
+@dataclass
+class ReplayResult:
+    logdir: Path
+    poses: list[dict]
+    truth: np.ndarray               # (N, 4): t, x, y, yaw
+    fixes: list[dict]
+    diagnostics: dict
+    map_file: dict | None
+    log_duration: float
+    wall_time: float
+    frames: int = 0
+    start_t: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def _load_json(path: Path, what: str) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EvaluationError(f"{what} {path} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise EvaluationError(f"{what} {path} is not valid JSON: {exc}") from None
+
+
+def load_log_files(logdir: Path) -> tuple[dict, dict | None, object]:
+    """The robot file of a log, its map file and its calibration (None when absent)."""
+    logdir = Path(logdir)
+    if not (logdir / "log.jsonl").is_file():
+        raise EvaluationError(f"{logdir} is not a sensor log: log.jsonl is missing")
+    robot = _load_json(logdir / "robot.json", "robot file")
+    map_file = None
+    if robot.get("map"):
+        map_file = _load_json(logdir / robot["map"], "map file")
+    calib = None
+    if robot.get("calibration") and (logdir / robot["calibration"]).is_file():
+        from backend.vision.calibration import StereoCalibration
+        calib = StereoCalibration.load(logdir / robot["calibration"])
+    return robot, map_file, calib
+
+
+def replay(logdir, locate=None, use_vision: bool = True) -> ReplayResult:
+    """Run one sensor log through the engine; deterministic for a given log."""
+    from drivers.log import read_log
+    from backend.pipeline import Localizer
+
+    logdir = Path(logdir)
+    robot, map_file, calib = load_log_files(logdir)
+    if use_vision and locate is None:
+        try:
+            from backend.vision.locate import locate as vision_locate
+            locate = vision_locate
+        except ImportError:
+            locate = None
+    loc = Localizer(robot, map_file or {"tables": []}, calib if use_vision else None,
+                    locate=locate if use_vision else None)
+    poses: list[dict] = []
+    truth: list[tuple[float, float, float, float]] = []
+    first_t = last_t = None
+    wall0 = time.perf_counter()
+    for ev in read_log(logdir, load_images=use_vision and locate is not None):
+        first_t = ev.t if first_t is None else first_t
+        last_t = ev.t
+        name = type(ev).__name__
+        if name == "Truth":
+            truth.append((ev.t, ev.x, ev.y, ev.yaw))
+            continue
+        loc.handle(ev)
+        if name == "WheelTicks":
+            p = loc.pose()
+            if p is not None:
+                p = dict(p)
+                p["t"] = ev.t
+                poses.append(p)
+    loc.flush()
+    wall = time.perf_counter() - wall0
+    return ReplayResult(logdir, poses, np.array(truth, dtype=float).reshape(-1, 4),
+                        list(loc.estimator.fixes), loc.diagnostics(), map_file,
+                        0.0 if first_t is None else last_t - first_t, wall,
+                        frames=loc.counters["frames"], start_t=first_t or 0.0)
+
+
+def write_poses(poses: list[dict], path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", encoding="utf-8") as fh:
+        for p in poses:
+            fh.write(json.dumps({k: p[k] for k in ("t", "x", "y", "yaw", "cov", "mode", "sources")},
+                                separators=(",", ":")) + "\n")
+
+
+def read_poses(path) -> list[dict]:
+    out = []
+    with Path(path).open("r", encoding="utf-8") as fh:
+        for n, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                p = json.loads(line)
+                for k in ("t", "x", "y", "yaw"):
+                    float(p[k])
+                if len(p["cov"]) != 9:
+                    raise ValueError("cov must have 9 numbers")
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                raise EvaluationError(f"{path}:{n}: not a pose line ({exc})") from None
+            out.append(p)
+    return out
+
+
+def read_truth(logdir) -> np.ndarray:
+    from drivers.log import read_log
+    rows = [(e.t, e.x, e.y, e.yaw) for e in read_log(logdir, load_images=False) if type(e).__name__ == "Truth"]
+    return np.array(rows, dtype=float).reshape(-1, 4)
+
+
+def truth_at(truth: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Truth (x, y, yaw) interpolated at times t."""
+    yaw = np.unwrap(truth[:, 3])
+    return np.stack([np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2]),
+                     np.interp(t, truth[:, 0], yaw)], axis=1)
+
+
+def _pct(v, q) -> float | None:
+    v = np.asarray(v, dtype=float)
+    return None if v.size == 0 else float(np.percentile(v, q))
+
+
+def _stats(v) -> dict:
+    v = np.asarray(v, dtype=float)
+    if v.size == 0:
+        return {"n": 0, "mean": None, "p50": None, "p95": None, "max": None}
+    return {"n": int(v.size), "mean": float(v.mean()), "p50": _pct(v, 50), "p95": _pct(v, 95), "max": float(v.max())}
+
+
+def pantry_zone(map_file: dict | None):
+    """Bounding box (xmin, ymin, xmax, ymax) of the pantry's tag grid, with a margin."""
+    if not map_file or not map_file.get("tags"):
+        return None
+    xy = np.array([[t["x"], t["y"]] for t in map_file["tags"]], dtype=float)
+    lo, hi = xy.min(axis=0) - PANTRY_MARGIN_M, xy.max(axis=0) + PANTRY_MARGIN_M
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def score(poses: list[dict], truth: np.ndarray, map_file: dict | None, fixes: list[dict] | None = None,
+          start_t: float | None = None) -> dict:
+    """Figures of one run. Poses outside the truth's time span are not scored."""
+    if truth.size == 0:
+        raise EvaluationError("the log has no truth lines: only simulated logs can be scored")
+    start_t = float(truth[0, 0]) if start_t is None else start_t
+    end_t = float(truth[-1, 0])
+    poses = [p for p in poses if truth[0, 0] <= p["t"] <= truth[-1, 0]]
+    out: dict = {"duration_s": end_t - start_t, "poses": len(poses)}
+    if not poses:
+        out.update({"localized": False, "time_to_first_fix_s": None})
+        return out
+    t = np.array([p["t"] for p in poses])
+    est = np.array([[p["x"], p["y"], p["yaw"]] for p in poses])
+    cov = np.array([p["cov"] for p in poses], dtype=float).reshape(-1, 3, 3)
+    tr = truth_at(truth, t)
+    e_xy = est[:, :2] - tr[:, :2]
+    err = np.hypot(e_xy[:, 0], e_xy[:, 1])
+    e_yaw = np.abs(np.remainder(est[:, 2] - tr[:, 2] + np.pi, 2 * np.pi) - np.pi)
+    P = cov[:, :2, :2]
+    try:
+        nees = np.einsum("ni,nij,nj->n", e_xy, np.linalg.inv(P), e_xy)
+    except np.linalg.LinAlgError:
+        nees = np.full(len(t), np.inf)
+    near = np.zeros(len(t), dtype=bool)
+    if map_file and map_file.get("tables"):
+        signs = np.array([[tb["x"], tb["y"]] for tb in map_file["tables"]], dtype=float)
+        dmin = np.min(np.hypot(tr[:, None, 0] - signs[None, :, 0], tr[:, None, 1] - signs[None, :, 1]), axis=1)
+        near = dmin <= NEAR_SIGN_M
+    zone = pantry_zone(map_file)
+    at_pantry = np.zeros(len(t), dtype=bool)
+    if zone is not None:
+        at_pantry = (tr[:, 0] >= zone[0]) & (tr[:, 0] <= zone[2]) & (tr[:, 1] >= zone[1]) & (tr[:, 1] <= zone[3])
+    # Speed from truth (the robot's actual motion).
+    speed = np.hypot(np.diff(truth[:, 1]), np.diff(truth[:, 2])) / np.maximum(np.diff(truth[:, 0]), 1e-9)
+    in_zone_truth = None
+    if zone is not None:
+        mid = 0.5 * (truth[1:, 1:3] + truth[:-1, 1:3])
+        in_zone_truth = (mid[:, 0] >= zone[0]) & (mid[:, 0] <= zone[2]) & (mid[:, 1] >= zone[1]) & (mid[:, 1] <= zone[3])
+    moving = speed > 0.02
+    fixes = fixes or []
+    absolute = [f for f in fixes if f.get("source") in ("landmark", "landmarks", "trilateration", "rfid",
+                                                       "relocalization")]
+    localized_s = max(end_t - float(t[0]), 1e-9)
+    modes: dict[str, int] = {}
+    for p in poses:
+        modes[p["mode"]] = modes.get(p["mode"], 0) + 1
+    final = {"dx": float(e_xy[-1, 0]), "dy": float(e_xy[-1, 1]), "error": float(err[-1]),
+             "mode": poses[-1]["mode"], "at_pantry": bool(at_pantry[-1]),
+             "sigma_x": float(math.sqrt(cov[-1, 0, 0])), "sigma_y": float(math.sqrt(cov[-1, 1, 1]))}
+    out.update({
+        "localized": True,
+        "time_to_first_fix_s": float(t[0] - start_t),
+        "error_m": _stats(err),
+        "error_near_sign_m": _stats(err[near]),
+        "error_at_pantry_m": _stats(err[at_pantry]),
+        "yaw_error_rad": _stats(e_yaw),
+        "final": final,
+        "mean_velocity_mps": float(np.mean(speed[moving])) if moving.any() else 0.0,
+        "mean_velocity_at_pantry_mps": (float(np.mean(speed[in_zone_truth & moving]))
+                                        if in_zone_truth is not None and (in_zone_truth & moving).any() else None),
+        "fixes": len(absolute),
+        "fix_rate_hz": len(absolute) / localized_s,
+        "fixes_by_source": {s: sum(1 for f in absolute if f["source"] == s)
+                            for s in sorted({f["source"] for f in absolute})},
+        "consistency": {"inside_95": float(np.mean(nees <= CHI2_2D_95)), "mean_nees": float(np.mean(nees)),
+                        "n": int(len(nees))},
+        "modes": modes,
+    })
+    out["_samples"] = {"err": err, "near": near, "at_pantry": at_pantry, "nees": nees}
+    return out
+
+
+def aggregate(runs: list[dict]) -> dict:
+    """Figures over many runs: pooled percentiles, per-run start times, Table 3 repeatability."""
+    localized = [r for r in runs if r.get("localized")]
+    pooled = {k: np.concatenate([r["_samples"][k] for r in localized]) if localized else np.zeros(0)
+              for k in ("err", "near", "at_pantry", "nees")}
+    err = pooled["err"]
+    near = pooled["near"].astype(bool)
+    pan = pooled["at_pantry"].astype(bool)
+    finals = [r["final"] for r in localized if r["final"]["at_pantry"]]
+    dx = np.array([f["dx"] for f in finals])
+    dy = np.array([f["dy"] for f in finals])
+    ttff = [r["time_to_first_fix_s"] for r in localized]
+    return {
+        "runs": len(runs),
+        "localized_runs": len(localized),
+        "time_to_first_fix_s": {"max": max(ttff) if ttff else None, "mean": float(np.mean(ttff)) if ttff else None,
+                                "under_15s": int(sum(1 for v in ttff if v < 15.0))},
+        "error_m": _stats(err),
+        "error_near_sign_m": _stats(err[near]) if err.size else _stats([]),
+        "error_at_pantry_m": _stats(err[pan]) if err.size else _stats([]),
+        "final_at_pantry": {
+            "runs": len(finals),
+            "error_p95_m": _pct(np.hypot(dx, dy), 95) if len(finals) else None,
+            # Paper Table 3: repeatability of the stop in x and y (spread of the errors).
+            "repeatability_x_m": float(np.std(dx)) if len(finals) else None,
+            "repeatability_y_m": float(np.std(dy)) if len(finals) else None,
+            "max_abs_dx_m": float(np.max(np.abs(dx))) if len(finals) else None,
+            "max_abs_dy_m": float(np.max(np.abs(dy))) if len(finals) else None,
+        },
+        "mean_velocity_mps": float(np.mean([r["mean_velocity_mps"] for r in localized])) if localized else None,
+        "mean_velocity_at_pantry_mps": (float(np.mean([r["mean_velocity_at_pantry_mps"] for r in localized
+                                                        if r["mean_velocity_at_pantry_mps"] is not None]))
+                                        if any(r.get("mean_velocity_at_pantry_mps") for r in localized) else None),
+        "fix_rate_hz": float(np.mean([r["fix_rate_hz"] for r in localized])) if localized else None,
+        "consistency": {"inside_95": float(np.mean(pooled["nees"] <= CHI2_2D_95)) if err.size else None,
+                        "mean_nees": float(np.mean(pooled["nees"])) if err.size else None},
+    }
+
+
+def public(run: dict) -> dict:
+    """A run's figures without the raw samples (for JSON)."""
+    return {k: v for k, v in run.items() if not k.startswith("_")}
+
+
+# ---------------------------------------------------------------------- plot
+def plot(path, map_file: dict | None, truth: np.ndarray, poses: list[dict], fixes: list[dict] | None = None,
+         px_per_m: float = 80.0) -> Path:
+    """A PNG of the map with truth (green), estimate (blue) and fixes (red: signs, magenta: RFID)."""
+    import cv2
+
+    pts = [truth[:, 1:3]] if truth.size else []
+    if poses:
+        pts.append(np.array([[p["x"], p["y"]] for p in poses]))
+    tables = (map_file or {}).get("tables", [])
+    if tables:
+        pts.append(np.array([[tb["x"], tb["y"]] for tb in tables]))
+    tags = (map_file or {}).get("tags", [])
+    if tags:
+        pts.append(np.array([[tg["x"], tg["y"]] for tg in tags]))
+    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
+    lo = allp.min(axis=0) - 0.7
+    hi = allp.max(axis=0) + 0.7
+    W = int(math.ceil((hi[0] - lo[0]) * px_per_m))
+    H = int(math.ceil((hi[1] - lo[1]) * px_per_m))
+    img = np.full((H, W, 3), 255, np.uint8)
+
+    def px(x, y):
+        return int(round((x - lo[0]) * px_per_m)), int(round((hi[1] - y) * px_per_m))  # y up
+
+    for gx in np.arange(math.floor(lo[0]), hi[0] + 1e-9, 1.0):
+        cv2.line(img, px(gx, lo[1]), px(gx, hi[1]), (235, 235, 235), 1)
+    for gy in np.arange(math.floor(lo[1]), hi[1] + 1e-9, 1.0):
+        cv2.line(img, px(lo[0], gy), px(hi[0], gy), (235, 235, 235), 1)
+    for tb in tables:
+        c = px(tb["x"], tb["y"])
+        cv2.circle(img, c, max(2, int(tb.get("radius", 0.4) * px_per_m)), (200, 200, 200), -1)
+        cv2.putText(img, str(tb["number"]), (c[0] - 8, c[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (60, 60, 60), 1,
+                    cv2.LINE_AA)
+    pantry = (map_file or {}).get("pantry")
+    if pantry:
+        c, s, yaw = (pantry["x"], pantry["y"]), (pantry.get("width", 1.0), pantry.get("depth", 0.6)), pantry.get("yaw", 0.0)
+        box = cv2.boxPoints(((0, 0), s, 0.0))
+        R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        box = box @ R.T + np.asarray(c)
+        cv2.polylines(img, [np.array([px(*b) for b in box], np.int32)], True, (120, 120, 120), 2)
+    for tg in tags:
+        cv2.circle(img, px(tg["x"], tg["y"]), 1, (180, 180, 180), -1)
+    if truth.size:
+        cv2.polylines(img, [np.array([px(x, y) for x, y in truth[:, 1:3]], np.int32)], False, (40, 160, 40), 2,
+                      cv2.LINE_AA)
+    if poses:
+        cv2.polylines(img, [np.array([px(p["x"], p["y"]) for p in poses], np.int32)], False, (200, 80, 20), 1,
+                      cv2.LINE_AA)
+        cv2.circle(img, px(poses[0]["x"], poses[0]["y"]), 5, (200, 80, 20), 2)
+    for f in fixes or []:
+        if "x" in f and "y" in f:
+            colour = (200, 0, 200) if f["source"] == "rfid" else (30, 30, 220)
+            cv2.circle(img, px(f["x"], f["y"]), 3, colour, -1)
+    legend = [("truth", (40, 160, 40)), ("estimate", (200, 80, 20)), ("sign fix", (30, 30, 220)),
+              ("RFID tag", (200, 0, 200))]
+    for i, (label, colour) in enumerate(legend):
+        y = 18 + 18 * i
+        cv2.line(img, (10, y - 4), (30, y - 4), colour, 3)
+        cv2.putText(img, label, (36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img):
+        raise EvaluationError(f"cannot write the plot to {path}")
+    return path

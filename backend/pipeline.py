@@ -1,0 +1,490 @@
+"""Drives one robot: device events in, fused poses out (Moonraker-style: factory + start/close).
+
+Two layers:
+
+- `Localizer` is synchronous and deterministic: it turns device events (`drivers.events`)
+  into typed measurements (`backend.localization.measurements`) — wheel ticks into odometry
+  increments, gyro readings, floor-tag reads (a pass over one tag becomes one fix at the
+  pass's middle), stereo pairs through VISION's `locate` into sign observations carried to
+  `base_link` by GEOMETRY's head chain — and feeds the estimator. Replay uses it directly,
+  so two replays of a log give identical poses.
+- `RobotPipeline` runs a `Localizer` over a live `DeviceSet`: an event thread, a vision
+  worker that always takes the newest stereo pair (stale ones are dropped and counted, never
+  queued), a pose publisher at ≥ 50 Hz, and the head command that turns the camera when the
+  robot is LOST and sees fewer than three signs.
+
+A failed optional device (camera, head, RFID) is a warning in `device_health()`, never a crash.
+"""
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from backend.localization.estimator import LOST, Estimator, EstimatorConfig
+from backend.localization.measurements import (
+    GyroHeading,
+    LandmarkFix,
+    MultiLandmarkFix,
+    OdometryIncrement,
+    SetPose,
+    TagFix,
+    observation_from_camera,
+)
+
+log = logging.getLogger(__name__)
+
+PUBLISH_PERIOD_S = 0.02            # ≥ 50 Hz
+TAG_PASS_GAP_S = 0.35              # reads of one tag closer than this are one pass over it
+SIGN_HEIGHT_TOLERANCE = 0.35       # m: a "sign" far off its table's sign height is not that sign
+HEAD_SEARCH_STEP = math.radians(50.0)
+HEAD_SEARCH_LIMIT = math.radians(150.0)
+HEAD_SEARCH_HOLD_S = 1.2           # let the servo settle and a frame or two arrive
+
+
+@dataclass
+class LocalizerConfig:
+    """Sensor noise that is not in the measurements themselves."""
+
+    gyro_sigma: float = math.radians(0.25)
+    tag_sigma: float = 0.008            # m per axis: where in the reader's field the tag was
+    min_stereo_sigma: float = 0.005     # m floor on the stereo point's standard deviation
+    head_sigma: float = math.radians(0.3)
+
+
+class Localizer:
+    """Events → measurements → estimator, synchronously. Not thread-safe: one caller at a time."""
+
+    def __init__(self, robot_file: dict, map_file: dict, calib=None, locate: Callable | None = None,
+                 config: LocalizerConfig | None = None, estimator_config: EstimatorConfig | None = None):
+        from backend.localization.frames import RobotGeometry
+
+        self.geometry = RobotGeometry.from_robot_file(robot_file)
+        self.config = config or LocalizerConfig()
+        ec = estimator_config or EstimatorConfig()
+        ec.wheel_base = self.geometry.wheel_base
+        self.estimator = Estimator(ec)
+        self.calib = calib
+        self._locate = locate
+        self.tables: dict[int, dict] = {}
+        self.update_map(map_file)
+        self._last_ticks: tuple[float, int, int] | None = None
+        self._head: list[tuple[float, float, float]] = []     # (t, pan, tilt), recent
+        self._tag_pass: dict[str, dict] = {}                    # reader -> current pass
+        self.counters = {"frames": 0, "frames_dropped": 0, "signs_seen": 0, "signs_unknown": 0,
+                         "signs_unreadable": 0, "signs_wrong_height": 0, "signs_duplicated": 0,
+                         "vision_errors": 0, "tag_reads": 0, "tag_unknown_reader": 0, "faults": 0}
+        self.last_signs_in_view = 0
+        self.last_frame_t: float | None = None
+        self.faults: list[dict] = []
+
+    # ------------------------------------------------------------------ map
+    def update_map(self, map_file: dict) -> None:
+        tables = {}
+        for tb in map_file.get("tables", []):
+            try:
+                n = int(tb["number"])
+                x, y = float(tb["x"]), float(tb["y"])
+                h = float(tb.get("sign_height", 1.2))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"map file: a table entry is invalid ({exc}): {tb!r}") from None
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(h)):
+                raise ValueError(f"map file: table {n} has non-finite coordinates")
+            tables[n] = {"x": x, "y": y, "sign_height": h}
+        self.tables = tables
+
+    # ------------------------------------------------------------------ events
+    def handle(self, event) -> None:
+        """Feed one device event (any type of `drivers.events`)."""
+        name = type(event).__name__
+        if name == "WheelTicks":
+            self.on_wheels(event)
+        elif name == "GyroYaw":
+            self.estimator.process(GyroHeading(event.t, float(event.yaw), self.config.gyro_sigma ** 2))
+        elif name == "HeadAngles":
+            self.on_head(event)
+        elif name == "TagRead":
+            self.on_tag(event)
+        elif name == "StereoFrame":
+            self.on_frame(event)
+        elif name == "DeviceFault":
+            self.counters["faults"] += 1
+            self.faults.append({"t": event.t, "device": event.device, "message": event.message})
+            del self.faults[:-20]
+        # Truth, TagRejected and unknown events carry nothing for the estimator.
+
+    def on_wheels(self, ev) -> None:
+        self._flush_tag_passes(ev.t)
+        if self._last_ticks is None:
+            self._last_ticks = (ev.t, int(ev.left_ticks), int(ev.right_ticks))
+            return
+        t0, l0, r0 = self._last_ticks
+        if ev.t <= t0:
+            return
+        g = self.geometry
+        k = 2.0 * math.pi * g.wheel_radius / g.ticks_per_rev
+        dl, dr = (int(ev.left_ticks) - l0) * k, (int(ev.right_ticks) - r0) * k
+        self._last_ticks = (ev.t, int(ev.left_ticks), int(ev.right_ticks))
+        if abs(dl) > 2.0 or abs(dr) > 2.0:      # > 2 m in one step: an encoder reset, not motion
+            log.warning("wheel ticks jumped by %.2f/%.2f m at t=%.3f; ignoring that step", dl, dr, ev.t)
+            self.counters["faults"] += 1
+            return
+        self.estimator.process(OdometryIncrement(ev.t, t0, dl, dr))
+
+    def on_head(self, ev) -> None:
+        self._head.append((ev.t, float(ev.pan), float(ev.tilt)))
+        if len(self._head) > 400:
+            del self._head[:200]
+
+    def head_at(self, t: float) -> tuple[float, float] | None:
+        """Head angles at time t, interpolated between readings."""
+        if not self._head:
+            return None
+        times = [h[0] for h in self._head]
+        i = bisect.bisect_left(times, t)
+        if i <= 0:
+            return self._head[0][1:]
+        if i >= len(self._head):
+            return self._head[-1][1:]
+        (ta, pa, la), (tb, pb, lb) = self._head[i - 1], self._head[i]
+        a = 0.0 if tb <= ta else (t - ta) / (tb - ta)
+        return pa + a * (pb - pa), la + a * (lb - la)
+
+    def on_tag(self, ev) -> None:
+        self.counters["tag_reads"] += 1
+        if ev.reader not in self.geometry.readers:
+            self.counters["tag_unknown_reader"] += 1
+            return
+        cur = self._tag_pass.get(ev.reader)
+        if cur is not None and (cur["uid"] != ev.uid or ev.t - cur["t1"] > TAG_PASS_GAP_S):
+            self._emit_tag_pass(ev.reader)
+            cur = None
+        if cur is None:
+            self._tag_pass[ev.reader] = {"uid": ev.uid, "t0": ev.t, "t1": ev.t, "x": ev.x, "y": ev.y}
+        else:
+            cur["t1"] = ev.t
+
+    def _flush_tag_passes(self, t: float) -> None:
+        for reader, cur in list(self._tag_pass.items()):
+            if t - cur["t1"] > TAG_PASS_GAP_S:
+                self._emit_tag_pass(reader)
+
+    def _emit_tag_pass(self, reader: str) -> None:
+        cur = self._tag_pass.pop(reader)
+        # The reader was over the tag for the whole pass; its middle is the best single time.
+        t_mid = 0.5 * (cur["t0"] + cur["t1"])
+        s = self.config.tag_sigma
+        self.estimator.process(TagFix(t_mid, reader, cur["uid"], (cur["x"], cur["y"]),
+                                      self.geometry.readers[reader], np.eye(2) * s * s))
+
+    def flush(self) -> None:
+        """End of input: emit what is pending."""
+        for reader in list(self._tag_pass):
+            self._emit_tag_pass(reader)
+
+    def on_frame(self, ev) -> None:
+        if self._locate is None or self.calib is None:
+            return
+        self.counters["frames"] += 1
+        try:
+            signs = self._locate(ev.left, ev.right, self.calib)
+        except Exception as exc:  # noqa: BLE001 — a bad frame is the camera's fault, not ours
+            self.counters["vision_errors"] += 1
+            log.warning("vision failed on the frame at t=%.3f: %s", ev.t, exc)
+            return
+        self.observe(ev.t, signs)
+
+    def observe(self, t: float, signs) -> None:
+        """Sign observations of the stereo pair captured at t → a landmark fix (possibly late)."""
+        self.last_frame_t = t
+        head = self.head_at(t)
+        if head is None:
+            head = (0.0, 0.0)
+        pan, tilt = head
+        cfg = self.config
+        observations = []
+        numbers = [s.number for s in signs if s.number is not None]
+        dup = {n for n in numbers if numbers.count(n) > 1}
+        for s in signs:
+            self.counters["signs_seen"] += 1
+            if s.number is None:
+                self.counters["signs_unreadable"] += 1
+                continue
+            if s.number in dup:
+                self.counters["signs_duplicated"] += 1
+                continue
+            table = self.tables.get(int(s.number))
+            if table is None:
+                self.counters["signs_unknown"] += 1
+                continue
+            p_cam = np.asarray(s.position, dtype=float).reshape(3)
+            cov_cam = np.asarray(s.cov, dtype=float).reshape(3, 3)
+            if not (np.all(np.isfinite(p_cam)) and np.all(np.isfinite(cov_cam))) or p_cam[2] <= 0:
+                self.counters["signs_unreadable"] += 1
+                continue
+            cov_cam = 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
+            try:
+                obs = observation_from_camera(int(s.number), (table["x"], table["y"]), p_cam, cov_cam,
+                                              pan, tilt, self.geometry.head, cfg.head_sigma)
+            except ValueError:
+                self.counters["signs_unreadable"] += 1
+                continue
+            z = float(self.geometry.T_base_camera(pan, tilt).apply(p_cam)[2])
+            if abs(z - table["sign_height"]) > SIGN_HEIGHT_TOLERANCE + 3 * math.sqrt(cov_cam[1, 1]):
+                self.counters["signs_wrong_height"] += 1
+                continue
+            observations.append(obs)
+        self.last_signs_in_view = len(observations)
+        if not observations:
+            return
+        if len(observations) == 1:
+            fix = LandmarkFix(t, observations[0], p_camera=None, pan=pan, tilt=tilt)
+        else:
+            fix = MultiLandmarkFix(t, tuple(observations))
+        self.estimator.process(fix)
+
+    def set_pose(self, t: float, x: float, y: float, yaw: float, cov=None) -> None:
+        kw = {} if cov is None else {"cov": np.asarray(cov, dtype=float).reshape(3, 3)}
+        self.estimator.process(SetPose(t, float(x), float(y), float(yaw), **kw))
+
+    def pose(self) -> dict | None:
+        return self.estimator.pose()
+
+    def diagnostics(self) -> dict:
+        d = self.estimator.diagnostics()
+        d.update({"counters": dict(self.counters), "signs_in_view": self.last_signs_in_view,
+                  "faults": list(self.faults)})
+        return d
+
+
+class RobotPipeline:
+    """One robot, live: a DeviceSet's events through a Localizer, poses to `publish`."""
+
+    def __init__(self, name: str, robot_file: dict, map_file: dict, calib, devices,
+                 publish: Callable[[dict], None], on_event: Callable[[str, dict], None] | None = None,
+                 locate: Callable | None = None, clock: Callable[[], float] = time.time):
+        if locate is None and calib is not None:
+            try:
+                from backend.vision.locate import locate as vision_locate
+                locate = vision_locate
+            except ImportError:
+                log.warning("vision is not available: robot %s runs on odometry and RFID only", name)
+        self.name = name
+        self.devices = devices
+        self.publish = publish
+        self.on_event = on_event
+        self.clock = clock
+        self.localizer = Localizer(robot_file, map_file, calib, locate=None)
+        self._locate = locate
+        self.calib = calib
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._frame_ready = threading.Condition()
+        self._pending_frame = None
+        self._threads: list[threading.Thread] = []
+        self._last_publish = 0.0
+        self._published = 0
+        self._events_seen = 0
+        self._n_events_reported = 0
+        self._head_search = {"t": -1e9, "pan": 0.0, "dir": 1.0}
+        self.warnings: list[str] = []
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        try:
+            self.devices.start()
+        except Exception as exc:  # noqa: BLE001 — the robot keeps running on what works
+            self.warnings.append(f"device set did not start cleanly: {exc}")
+            log.warning("robot %s: device set did not start cleanly: %s", self.name, exc)
+        self._stop.clear()
+        self._threads = [threading.Thread(target=self._event_loop, name=f"{self.name}-events", daemon=True),
+                         threading.Thread(target=self._vision_loop, name=f"{self.name}-vision", daemon=True)]
+        for th in self._threads:
+            th.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._frame_ready:
+            self._frame_ready.notify_all()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        self._threads = []
+        try:
+            self.devices.close()
+        except Exception as exc:  # noqa: BLE001
+            log.warning("robot %s: closing devices: %s", self.name, exc)
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ------------------------------------------------------------------ API
+    def update_map(self, map_file: dict) -> None:
+        with self._lock:
+            self.localizer.update_map(map_file)
+
+    def set_pose(self, x: float, y: float, yaw: float, cov=None) -> None:
+        with self._lock:
+            t = self.localizer.estimator.core.t
+            self.localizer.set_pose(self.clock() if t is None else t, x, y, yaw, cov)
+        self._emit_events()
+
+    def pose(self) -> dict | None:
+        with self._lock:
+            p = self.localizer.pose()
+        return None if p is None else self._rest_pose(p)
+
+    def diagnostics(self) -> dict:
+        with self._lock:
+            d = self.localizer.diagnostics()
+        d.update({"robot": self.name, "published": self._published, "events": self._events_seen,
+                  "warnings": list(self.warnings)})
+        return d
+
+    def device_health(self) -> dict:
+        try:
+            health = dict(self.devices.health())
+        except Exception as exc:  # noqa: BLE001
+            health = {"devices": {"connected": False, "error": str(exc)}}
+        for name, h in health.items():
+            if isinstance(h, dict) and not h.get("connected", True):
+                h.setdefault("warning", f"{name} is not connected; localization continues without it")
+        return health
+
+    # ------------------------------------------------------------------ threads
+    def _rest_pose(self, p: dict) -> dict:
+        return {"robot": self.name, "stamp": p["t"], "frame": "map", "x": p["x"], "y": p["y"],
+                "yaw": p["yaw"], "cov": p["cov"], "mode": p["mode"], "sources": p["sources"]}
+
+    def _event_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ev = self.devices.get(timeout=PUBLISH_PERIOD_S / 2)
+            except Exception as exc:  # noqa: BLE001
+                log.warning("robot %s: reading devices: %s", self.name, exc)
+                time.sleep(PUBLISH_PERIOD_S)
+                ev = None
+            if ev is not None:
+                self._events_seen += 1
+                if type(ev).__name__ == "StereoFrame":
+                    with self._frame_ready:
+                        if self._pending_frame is not None:
+                            self.localizer.counters["frames_dropped"] += 1
+                        self._pending_frame = ev
+                        self._frame_ready.notify()
+                else:
+                    try:
+                        with self._lock:
+                            self.localizer.handle(ev)
+                    except Exception as exc:  # noqa: BLE001 — one bad event never stops the robot
+                        log.warning("robot %s: event %s rejected: %s", self.name, type(ev).__name__, exc)
+                    if type(ev).__name__ == "DeviceFault" and self.on_event is not None:
+                        self.on_event("device_fault", {"robot": self.name, "device": ev.device,
+                                                       "message": ev.message})
+            now = time.monotonic()
+            if now - self._last_publish >= PUBLISH_PERIOD_S:
+                self._last_publish = now
+                with self._lock:
+                    p = self.localizer.pose()
+                if p is not None:
+                    self._published += 1
+                    try:
+                        self.publish(self._rest_pose(p))
+                    except Exception as exc:  # noqa: BLE001
+                        log.warning("robot %s: publish failed: %s", self.name, exc)
+                self._emit_events()
+
+    def _vision_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._frame_ready:
+                while self._pending_frame is None and not self._stop.is_set():
+                    self._frame_ready.wait(timeout=0.5)
+                frame, self._pending_frame = self._pending_frame, None
+            if frame is None or self._locate is None:
+                continue
+            try:
+                signs = self._locate(frame.left, frame.right, self.calib)
+            except Exception as exc:  # noqa: BLE001
+                self.localizer.counters["vision_errors"] += 1
+                log.warning("robot %s: vision failed: %s", self.name, exc)
+                continue
+            with self._lock:
+                self.localizer.counters["frames"] += 1
+                self.localizer.observe(frame.t, signs)
+                lost = self.localizer.estimator.mode == LOST
+                n = self.localizer.last_signs_in_view
+            if lost and n < 3:
+                self._search_with_head(frame.t)
+
+    def _search_with_head(self, t: float) -> None:
+        """LOST with fewer than three signs in view: turn the head to the next bearing."""
+        hs = self._head_search
+        if t - hs["t"] < HEAD_SEARCH_HOLD_S:
+            return
+        pan = hs["pan"] + hs["dir"] * HEAD_SEARCH_STEP
+        if abs(pan) > HEAD_SEARCH_LIMIT:
+            hs["dir"] = -hs["dir"]
+            pan = hs["pan"] + hs["dir"] * HEAD_SEARCH_STEP
+        hs.update(t=t, pan=pan)
+        try:
+            self.devices.command_head(pan, math.radians(5.0))
+        except Exception as exc:  # noqa: BLE001 — a head that will not turn is a warning
+            msg = f"head command failed: {exc}"
+            if msg not in self.warnings:
+                self.warnings.append(msg)
+            log.warning("robot %s: %s", self.name, msg)
+
+    def _emit_events(self) -> None:
+        if self.on_event is None:
+            return
+        events = list(self.localizer.estimator.events)
+        new = events[self._n_events_reported:] if self._n_events_reported <= len(events) else events
+        self._n_events_reported = len(events)
+        for e in new:
+            try:
+                self.on_event("localization", {"robot": self.name, **e})
+            except Exception as exc:  # noqa: BLE001
+                log.warning("robot %s: on_event failed: %s", self.name, exc)
+
+
+class Fleet:
+    """The simulated restaurant and one pipeline per robot."""
+
+    def __init__(self, restaurant, pipelines: dict[str, RobotPipeline]):
+        self.restaurant = restaurant
+        self.pipelines = pipelines
+
+    def close(self) -> None:
+        for p in self.pipelines.values():
+            p.close()
+        if self.restaurant is not None and hasattr(self.restaurant, "close"):
+            self.restaurant.close()
+
+
+def start_sim_fleet(map_file: dict, publish: Callable[[dict], None], on_event=None, robots: int = 2,
+                    seed: int = 0) -> Fleet:
+    """SIM's restaurant with `robots` robots over emulated devices, each with its pipeline, started."""
+    from drivers.sim.restaurant import SimRestaurant
+
+    restaurant = SimRestaurant(map_file, robots=robots, seed=seed)
+    restaurant.start()
+    pipelines: dict[str, RobotPipeline] = {}
+    try:
+        for robot in restaurant.robots:
+            pipe = RobotPipeline(robot.name, robot.robot_file, map_file, robot.calibration,
+                                 robot.devices, publish, on_event)
+            pipe.start()
+            pipelines[robot.name] = pipe
+    except Exception:
+        Fleet(restaurant, pipelines).close()
+        raise
+    return Fleet(restaurant, pipelines)

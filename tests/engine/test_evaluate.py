@@ -1,0 +1,119 @@
+"""`tableside evaluate` figures on logs whose errors are known exactly, and users' mistakes."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from backend.cli import main
+from backend.evaluation import aggregate, read_truth, score
+
+ROBOT = {"wheel_radius": 0.05, "wheel_base": 0.3, "ticks_per_rev": 4096,
+         "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+         "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]},
+         "calibration": "calib.yaml", "map": "map.json"}
+MAP = {"name": "strip", "sign_diameter": 0.3,
+       "tables": [{"number": 1, "x": 0.0, "y": 0.0, "radius": 0.4, "sign_height": 1.2, "sign_yaw": 0.0}],
+       "tags": [{"uid": f"04{i:012X}", "x": 4.0 + 0.05 * i, "y": 0.0} for i in range(21)],
+       "pantry": {"x": 5.5, "y": 0.0, "yaw": math.pi, "width": 1.0, "depth": 0.6}}
+
+
+def write_log(logdir: Path, speed=0.5, duration=10.0) -> np.ndarray:
+    """A straight run along y = 0 from x = 0 at `speed`, truth every 20 ms."""
+    logdir.mkdir(parents=True)
+    (logdir / "robot.json").write_text(json.dumps(ROBOT))
+    (logdir / "map.json").write_text(json.dumps(MAP))
+    rows = []
+    with (logdir / "log.jsonl").open("w") as fh:
+        for k in range(int(duration / 0.02) + 1):
+            t = 0.02 * k
+            x = speed * t
+            ticks = int(x / (2 * math.pi * 0.05) * 4096)
+            fh.write(json.dumps({"t": t, "type": "wheels", "left_ticks": ticks, "right_ticks": ticks}) + "\n")
+            fh.write(json.dumps({"t": t, "type": "truth", "x": x, "y": 0.0, "yaw": 0.0}) + "\n")
+            rows.append((t, x, 0.0, 0.0))
+    return np.array(rows)
+
+
+def write_poses(path: Path, truth: np.ndarray, dx: float, dy: float, sigma: float, t_first: float) -> None:
+    with path.open("w") as fh:
+        for t, x, y, yaw in truth:
+            if t < t_first:
+                continue
+            cov = [sigma ** 2, 0, 0, 0, sigma ** 2, 0, 0, 0, 0.01]
+            fh.write(json.dumps({"t": t, "x": x + dx, "y": y + dy, "yaw": yaw, "cov": cov,
+                                 "mode": "TRACKING", "sources": ["odometry"]}) + "\n")
+
+
+def test_figures_match_the_known_errors(tmp_path, capsys, artifacts_dir):
+    runs = []
+    for i, (dx, dy, sigma) in enumerate([(0.03, -0.04, 0.05), (-0.006, 0.008, 0.002)]):
+        logdir = tmp_path / f"log{i}"
+        truth = write_log(logdir)
+        write_poses(tmp_path / f"poses{i}.jsonl", truth, dx, dy, sigma, t_first=3.0)
+        runs.append(logdir)
+    plot = artifacts_dir / "engine_evaluate_known.png"
+    rc = main(["evaluate", str(runs[0]), str(runs[1]), "--poses", str(tmp_path / "poses0.jsonl"),
+               str(tmp_path / "poses1.jsonl"), "--json", "--plot", str(plot)])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    r0, r1 = out["runs"]
+    assert r0["error_m"]["p95"] == pytest.approx(0.05, abs=1e-9)
+    assert r1["error_m"]["max"] == pytest.approx(0.01, abs=1e-9)
+    assert r0["time_to_first_fix_s"] == pytest.approx(3.0)
+    # 0.05 m off with σ = 0.05 m: NEES 1 → inside; 0.01 m off with σ = 2 mm: NEES 25 → outside.
+    assert r0["consistency"]["inside_95"] == 1.0 and r0["consistency"]["mean_nees"] == pytest.approx(1.0)
+    assert r1["consistency"]["inside_95"] == 0.0 and r1["consistency"]["mean_nees"] == pytest.approx(25.0)
+    # Near the sign at the origin means truth x ≤ 2 m: after t_first = 3 s that is x ∈ [1.5, 2].
+    assert r0["error_near_sign_m"]["n"] == 51   # t = 3.00 … 4.00 s in 20 ms steps
+    assert r0["final"]["at_pantry"] and r0["final"]["dx"] == pytest.approx(0.03)
+    assert r0["mean_velocity_mps"] == pytest.approx(0.5, rel=1e-6)
+    s = out["summary"]
+    assert s["final_at_pantry"]["runs"] == 2
+    assert s["final_at_pantry"]["repeatability_x_m"] == pytest.approx(np.std([0.03, -0.006]))
+    assert s["final_at_pantry"]["repeatability_y_m"] == pytest.approx(np.std([-0.04, 0.008]))
+    assert s["consistency"]["inside_95"] == pytest.approx(0.5)
+    img = cv2.imread(str(plot))
+    assert img is not None and img.shape[0] > 50 and img.shape[1] > 300
+    # The truth line (green) is drawn where the path is.
+    assert np.any(np.all(img == (40, 160, 40), axis=2))
+
+
+def test_score_rejects_a_log_without_truth(tmp_path):
+    from backend.evaluation import EvaluationError
+    with pytest.raises(EvaluationError, match="truth"):
+        score([], np.zeros((0, 4)), MAP)
+
+
+def test_evaluate_users_mistakes(tmp_path, capsys):
+    assert main(["evaluate", str(tmp_path / "nope")]) != 0
+    assert "not a directory" in capsys.readouterr().err
+    logdir = tmp_path / "log"
+    truth = write_log(logdir, duration=1.0)
+    write_poses(tmp_path / "p.jsonl", truth, 0, 0, 0.01, 0)
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "p.jsonl"), str(tmp_path / "p.jsonl")]) != 0
+    assert "one file per LOGDIR" in capsys.readouterr().err
+    (tmp_path / "bad.jsonl").write_text('{"t": 0, "x": 1}\n')
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "bad.jsonl")]) != 0
+    assert "bad.jsonl:1" in capsys.readouterr().err
+    # A malformed log line is named by its number.
+    with (logdir / "log.jsonl").open("a") as fh:
+        fh.write('{"t": 99, "type": "wheels", "left_ticks": "x"}\n')
+    assert main(["replay", str(logdir), "--out", str(tmp_path / "o.jsonl")]) != 0
+    err = capsys.readouterr().err
+    assert "log.jsonl:" in err and "left_ticks" in err
+
+
+def test_replay_without_fixes_stays_lost_and_writes_no_pose(tmp_path, capsys):
+    logdir = tmp_path / "log"
+    write_log(logdir, duration=2.0)
+    out = tmp_path / "poses.jsonl"
+    assert main(["replay", str(logdir), "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["mode"] == "LOST" and summary["poses"] == 0
+    assert out.read_text() == ""
+    assert read_truth(logdir).shape == (101, 4)
