@@ -1,0 +1,876 @@
+// The staff dashboard: wires the map view, robot panels, editor, history, 3D view and login together.
+import { api, ApiError } from './api.js';
+import { MapDraft } from './editor.js';
+import { gridPoints, pantryApproach } from './geometry.js';
+import { MapView } from './mapview.js';
+import { describeDevice, describeState, formatPlusMinus, errorBound, LEVEL_COLOURS } from './words.js';
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const DEG = 180 / Math.PI;
+
+const state = {
+  role: 'none', // none | viewer | editor | admin
+  user: null,
+  map: null, // the active map from the server (with .version)
+  draft: null, // MapDraft while editing
+  editing: false,
+  tool: 'select',
+  selected: null, // {kind: 'table'|'tag', id}
+  problems: [],
+  robots: new Map(), // id -> {id, name, pose, receivedAt, card, diag, devices}
+  ws: null,
+  wsBackoff: 500,
+  pickPoseFor: null,
+  historySelected: null,
+};
+
+const canEdit = () => state.role === 'editor' || state.role === 'admin';
+
+// ---------------------------------------------------------------------------------------------
+// Messages: every failure says what happened and what to do.
+function showBanner(kind, title, text = '', problems = []) {
+  const b = $('#banner');
+  b.dataset.kind = kind;
+  $('#banner-title').textContent = title;
+  $('#banner-text').textContent = text;
+  const ul = $('#banner-problems');
+  ul.replaceChildren(...problems.map((p) => { const li = document.createElement('li'); li.textContent = problemText(p); return li; }));
+  b.hidden = false;
+  if (kind === 'ok') setTimeout(() => { if ($('#banner-title').textContent === title) b.hidden = true; }, 4000);
+}
+
+function showError(err, what) {
+  if (err instanceof ApiError) {
+    showBanner('error', `${what}: ${err.message}`, err.advice, err.problems);
+  } else {
+    showBanner('error', `${what}: ${err?.message || err}`, 'Reload the page; if it persists tell the manager.');
+  }
+}
+
+function problemText(p) {
+  const where = p.table != null ? `Table ${p.table}: ` : p.tag != null ? `Tag ${p.tag}: ` : '';
+  return `${where}${p.message || p.kind || JSON.stringify(p)}`;
+}
+
+$('#banner-close').addEventListener('click', () => { $('#banner').hidden = true; });
+
+// ---------------------------------------------------------------------------------------------
+// Tabs
+function selectTab(name) {
+  document.body.dataset.tab = name;
+  for (const b of document.querySelectorAll('.tabs [role=tab]')) b.setAttribute('aria-selected', String(b.dataset.tab === name));
+  for (const p of document.querySelectorAll('.tab-page')) p.hidden = p.dataset.page !== name;
+  if (name === 'viz') loadViz();
+  if (name === 'history') loadHistory();
+  if (name === 'map') mapView.fit();
+}
+for (const b of document.querySelectorAll('.tabs [role=tab]')) b.addEventListener('click', () => selectTab(b.dataset.tab));
+
+// ---------------------------------------------------------------------------------------------
+// Login
+async function refreshMe() {
+  try {
+    const { data } = await api.get('/api/auth/me');
+    state.user = data?.name || null;
+    state.role = data?.role || 'viewer';
+  } catch (e) {
+    state.user = null;
+    state.role = 'none';
+  }
+  document.body.dataset.role = state.role;
+  $('#who').textContent = state.user ? `${state.user} (${state.role})` : 'Not logged in';
+  $('#login-button').hidden = !!state.user;
+  $('#logout-button').hidden = !state.user;
+  if (!canEdit() && state.editing) stopEditing(true);
+  renderRobotCards();
+}
+
+$('#login-button').addEventListener('click', () => { $('#login-error').textContent = ''; $('#login-dialog').showModal(); });
+$('#login-form').addEventListener('submit', async (e) => {
+  const submitter = e.submitter?.value;
+  if (submitter === 'cancel') return;
+  e.preventDefault();
+  const f = new FormData(e.target);
+  try {
+    await api.post('/api/auth/login', { name: String(f.get('name')).trim(), token: String(f.get('token')).trim() });
+    $('#login-dialog').close();
+    e.target.reset();
+    await refreshMe();
+    showBanner('ok', `Logged in as ${state.user}.`, canEdit() ? 'You can edit the map.' : 'You can look at everything; editing needs an editor account.');
+    if (!state.map) await loadMap();
+  } catch (err) {
+    $('#login-error').textContent = err.status === 401 || err.status === 403
+      ? 'That name and token do not match. Check the token you were given (it is case-sensitive).'
+      : `${err.message}. ${err.advice || ''}`;
+  }
+});
+$('#logout-button').addEventListener('click', async () => {
+  if (state.editing && state.draft?.dirty && !confirm('Log out and lose your unsaved map changes?')) return;
+  try { await api.post('/api/auth/logout', {}); } catch (e) { /* already logged out */ }
+  await refreshMe();
+});
+
+// ---------------------------------------------------------------------------------------------
+// The map
+const svg = $('#map');
+const mapView = new MapView(svg, {
+  onItemDown: (item, world) => {
+    if (!state.editing) return false;
+    if (state.tool !== 'select') return false;
+    if (item.kind === 'table' || item.kind === 'tag' || item.kind === 'turn') {
+      state.draft.checkpoint(item.kind === 'turn' ? `turn table ${item.id}` : `move ${item.kind} ${item.id}`);
+      const sel = item.kind === 'turn' ? { kind: 'table', id: item.id } : item;
+      if (state.selected?.kind !== sel.kind || state.selected?.id !== sel.id) { state.selected = sel; renderDraft(); }
+      // Drag keeps the grab offset so the table does not jump under the finger.
+      const obj = item.kind === 'tag' ? state.draft.tag(item.id) : state.draft.table(item.id);
+      state.dragOffset = obj ? [obj.x - world[0], obj.y - world[1]] : [0, 0];
+      return true;
+    }
+    return false;
+  },
+  onItemDrag: (item, world) => {
+    const [dx, dy] = state.dragOffset || [0, 0];
+    if (item.kind === 'table') state.draft.moveTable(item.id, world[0] + dx, world[1] + dy);
+    else if (item.kind === 'tag') state.draft.moveTag(item.id, world[0] + dx, world[1] + dy);
+    else if (item.kind === 'turn') {
+      const t = state.draft.table(item.id);
+      if (t) state.draft.turnTable(item.id, Math.atan2(world[1] - t.y, world[0] - t.x));
+    }
+    mapView.setMap(state.draft.map, { selected: state.selected, problems: [], editing: true });
+  },
+  onItemUp: () => {
+    state.draft.dropCheckpointIfUnchanged();
+    renderDraft();
+    scheduleValidate();
+  },
+  onSelect: (item) => {
+    if (state.editing && (item.kind === 'table' || item.kind === 'tag')) {
+      state.selected = item;
+      renderDraft();
+    } else if (item.kind === 'table') {
+      const t = state.map?.tables?.find((x) => x.number === item.id);
+      if (t) showBanner('info', `Table ${t.number}`, `at x ${t.x.toFixed(2)} m, y ${t.y.toFixed(2)} m; sign faces ${Math.round((t.sign_yaw || 0) * DEG)}°.`);
+    }
+  },
+  onMapClick: (world) => {
+    if (state.pickPoseFor) {
+      const form = state.pickPoseFor;
+      form.x.value = world[0].toFixed(2);
+      form.y.value = world[1].toFixed(2);
+      state.pickPoseFor = null;
+      svg.classList.remove('picking');
+      return;
+    }
+    if (!state.editing) return;
+    if (state.tool === 'add-table') {
+      const t = state.draft.addTable(world[0], world[1]);
+      state.selected = { kind: 'table', id: t.number };
+      setTool('select');
+    } else if (state.tool === 'add-tag') {
+      const g = state.draft.addTag(world[0], world[1]);
+      state.selected = { kind: 'tag', id: g.uid };
+    } else {
+      state.selected = null;
+    }
+    renderDraft();
+    scheduleValidate();
+  },
+});
+
+$('#fit').addEventListener('click', () => mapView.fit());
+$('#zoom-in').addEventListener('click', () => mapView.zoom(1.4));
+$('#zoom-out').addEventListener('click', () => mapView.zoom(1 / 1.4));
+
+async function loadMap() {
+  try {
+    const { data, etag } = await api.get('/api/map');
+    data.version = data.version ?? etag;
+    state.map = data;
+    document.body.dataset.mapVersion = String(data.version);
+    if (!state.editing) mapView.setMap(data);
+    svg.dataset.tables = String((data.tables || []).length);
+  } catch (err) {
+    if (err.status === 401) { showBanner('info', 'Log in to see the map.', 'This restaurant requires a login even to look.'); $('#login-dialog').showModal(); }
+    else showError(err, 'Could not load the map');
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Editing
+function setTool(tool) {
+  state.tool = tool;
+  for (const b of document.querySelectorAll('.tool')) b.setAttribute('aria-pressed', String(b.dataset.tool === tool));
+  svg.dataset.tool = tool;
+}
+for (const b of document.querySelectorAll('.tool')) b.addEventListener('click', () => setTool(b.dataset.tool));
+
+function startEditing() {
+  if (!canEdit() || !state.map) return;
+  state.editing = true;
+  state.draft = new MapDraft(state.map);
+  state.selected = null;
+  state.problems = [];
+  document.body.classList.add('editing');
+  $('#edit-tools').hidden = false;
+  $('#editor-panel').hidden = false;
+  $('#edit-toggle').textContent = 'Stop editing';
+  setTool('select');
+  fillPantryForms();
+  renderDraft();
+}
+
+function stopEditing(force = false) {
+  if (!force && state.draft?.dirty && !confirm('Stop editing and throw away your unsaved changes?')) return;
+  state.editing = false;
+  state.draft = null;
+  state.selected = null;
+  document.body.classList.remove('editing');
+  $('#edit-tools').hidden = true;
+  $('#editor-panel').hidden = true;
+  $('#edit-toggle').textContent = 'Edit map';
+  mapView.showPreviewPoints([]);
+  if (state.map) mapView.setMap(state.map);
+}
+
+$('#edit-toggle').addEventListener('click', () => (state.editing ? stopEditing() : startEditing()));
+$('#undo').addEventListener('click', () => undoRedo('undo'));
+$('#redo').addEventListener('click', () => undoRedo('redo'));
+$('#discard').addEventListener('click', () => {
+  if (state.draft?.dirty && !confirm('Throw away all unsaved changes?')) return;
+  state.draft.reset(state.map); state.selected = null; state.problems = []; renderDraft();
+});
+document.addEventListener('keydown', (e) => {
+  if (!state.editing || e.target.closest('input, textarea, select')) return;
+  if ((e.ctrlKey || e.metaKey) && e.key.toLowerCase() === 'z') { e.preventDefault(); undoRedo(e.shiftKey ? 'redo' : 'undo'); }
+  else if ((e.ctrlKey || e.metaKey) && e.key.toLowerCase() === 'y') { e.preventDefault(); undoRedo('redo'); }
+  else if ((e.key === 'Delete' || e.key === 'Backspace') && state.selected) { e.preventDefault(); deleteSelected(); }
+});
+
+function undoRedo(which) {
+  const what = state.draft?.[which]();
+  if (!what) return;
+  if (state.selected && !(state.selected.kind === 'table' ? state.draft.table(state.selected.id) : state.draft.tag(state.selected.id))) state.selected = null;
+  renderDraft();
+  scheduleValidate();
+  showBanner('ok', `${which === 'undo' ? 'Undone' : 'Redone'}: ${what}.`);
+}
+
+function deleteSelected() {
+  const s = state.selected;
+  if (!s) return;
+  if (s.kind === 'table') state.draft.deleteTable(s.id);
+  else state.draft.deleteTag(s.id);
+  state.selected = null;
+  renderDraft();
+  scheduleValidate();
+}
+
+function renderDraft() {
+  const d = state.draft;
+  if (!d) return;
+  mapView.setMap(d.map, { selected: state.selected, problems: state.problems, editing: true });
+  $('#draft-version').textContent = String(d.version);
+  const changes = d.summary();
+  $('#draft-status').textContent = changes.length ? `Unsaved: ${changes.join('; ')}.` : 'No changes yet. Drag a table to move it, use its round handle to turn it, or pick a tool above.';
+  $('#undo').disabled = d.undoStack.length === 0;
+  $('#redo').disabled = d.redoStack.length === 0;
+  $('#save').disabled = !d.dirty;
+  $('#draft-problems').replaceChildren(...state.problems.map((p) => {
+    const li = document.createElement('li'); li.textContent = problemText(p); return li;
+  }));
+  renderSelectionForm();
+}
+
+function field(name, labelText, value, attrs = {}) {
+  const l = document.createElement('label');
+  l.textContent = labelText + ' ';
+  const i = document.createElement('input');
+  i.name = name;
+  i.value = value ?? '';
+  for (const [k, v] of Object.entries({ type: 'number', step: '0.01', ...attrs })) i.setAttribute(k, v);
+  l.appendChild(i);
+  return l;
+}
+
+function renderSelectionForm() {
+  const box = $('#selection-form');
+  box.replaceChildren();
+  const s = state.selected;
+  if (!s) return;
+  const form = document.createElement('form');
+  form.className = 'grid-form selection';
+  form.noValidate = true; // our own messages say what is wrong, in words
+  if (s.kind === 'table') {
+    const t = state.draft.table(s.id);
+    if (!t) return;
+    form.dataset.table = String(t.number);
+    form.append(
+      Object.assign(document.createElement('h3'), { textContent: `Table ${t.number}` }),
+      field('number', 'Number', t.number, { step: '1', min: '1', max: '999', required: '' }),
+      field('x', 'x (m)', t.x), field('y', 'y (m)', t.y),
+      field('radius', 'Radius (m)', t.radius, { min: '0.05' }),
+      field('sign_yaw', 'Sign faces (°)', Math.round((t.sign_yaw || 0) * DEG), { step: '1' }),
+      field('sign_height', 'Sign height (m)', t.sign_height, { min: '0' }),
+      field('sign_diameter', 'Sign diameter (m, blank = map default)', t.sign_diameter ?? '', { min: '0.05' }),
+      field('sign_colour', 'Sign colour (blank = default)', t.sign_colour ?? '', { type: 'text', step: null, placeholder: '#d01010' }),
+    );
+  } else {
+    const g = state.draft.tag(s.id);
+    if (!g) return;
+    form.dataset.tag = g.uid;
+    form.append(
+      Object.assign(document.createElement('h3'), { textContent: `Tag ${g.uid}` }),
+      field('uid', 'UID (hex, as printed on the tag)', g.uid, { type: 'text', step: null, pattern: '[0-9A-Fa-f]{2,32}', required: '' }),
+      field('x', 'x (m)', g.x), field('y', 'y (m)', g.y),
+    );
+  }
+  const row = document.createElement('div');
+  row.className = 'row';
+  row.append(
+    Object.assign(document.createElement('button'), { className: 'btn primary', textContent: 'Apply', type: 'submit' }),
+    Object.assign(document.createElement('button'), { className: 'btn danger', textContent: 'Delete', type: 'button', onclick: deleteSelected }),
+  );
+  form.appendChild(row);
+  form.addEventListener('submit', (e) => { e.preventDefault(); applySelectionForm(form); });
+  box.appendChild(form);
+}
+
+function applySelectionForm(form) {
+  const s = state.selected;
+  const f = Object.fromEntries(new FormData(form));
+  if (s.kind === 'table') {
+    const number = Number(f.number);
+    if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return; }
+    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A sign colour is written like #d01010.', 'Leave it blank for the standard sign.'); return; }
+    if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return; }
+    const fields = {
+      number, x: Number(f.x), y: Number(f.y), radius: Number(f.radius), sign_height: Number(f.sign_height),
+      sign_yaw: Math.round((Number(f.sign_yaw) / DEG) * 1e4) / 1e4,
+      sign_diameter: f.sign_diameter === '' ? null : Number(f.sign_diameter),
+      sign_colour: f.sign_colour.trim() === '' ? null : f.sign_colour.trim(),
+    };
+    for (const k of ['x', 'y', 'radius', 'sign_height', 'sign_yaw']) {
+      if (!Number.isFinite(fields[k])) { showBanner('error', `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).'); return; }
+    }
+    state.draft.updateTable(s.id, fields);
+    state.selected = { kind: 'table', id: number };
+  } else {
+    const uid = String(f.uid).trim().toUpperCase();
+    if (!/^[0-9A-F]{2,32}$/.test(uid)) { showBanner('error', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.'); return; }
+    if (uid !== s.id && state.draft.tag(uid)) { showBanner('error', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.'); return; }
+    state.draft.updateTag(s.id, { uid, x: Number(f.x), y: Number(f.y) });
+    state.selected = { kind: 'tag', id: uid };
+  }
+  renderDraft();
+  scheduleValidate();
+}
+
+let validateTimer = null;
+function scheduleValidate() {
+  clearTimeout(validateTimer);
+  validateTimer = setTimeout(runValidate, 350);
+}
+
+async function runValidate() {
+  if (!state.draft) return null;
+  try {
+    const res = await state.draft.validate();
+    state.problems = res.problems;
+    renderDraft();
+    return res;
+  } catch (err) {
+    if (err.status === 422) { state.problems = err.problems; renderDraft(); return { ok: false, problems: err.problems }; }
+    showError(err, 'Could not check the map');
+    return null;
+  }
+}
+
+$('#check').addEventListener('click', async () => {
+  const res = await runValidate();
+  if (res?.ok) showBanner('ok', 'The map is fine.', 'Save it to make it the active version.');
+  else if (res) showBanner('error', `The map has ${res.problems.length} problem(s).`, 'Fix them before saving; they are circled in red.', res.problems);
+});
+
+$('#save').addEventListener('click', async () => {
+  const d = state.draft;
+  if (!d?.dirty) return;
+  const res = await runValidate();
+  if (!res) return;
+  if (!res.ok) {
+    showBanner('error', 'Not saved: the map has problems.', 'Fix the problems circled in red, then save again.', res.problems);
+    return;
+  }
+  $('#save').disabled = true;
+  try {
+    const message = d.summary().join('; ');
+    const { version } = await d.save(message);
+    await loadMap();
+    state.draft.reset(state.map);
+    state.problems = [];
+    renderDraft();
+    showBanner('ok', `Saved as version ${version ?? state.map.version}.`, 'The robots use it from now on.');
+  } catch (err) {
+    if (err.status === 409 || err.status === 412) {
+      showError(err, 'Not saved');
+      $('#banner-text').textContent = err.advice + ' Your changes are still here: press "Discard changes" to load the new map, or "Check" to compare.';
+    } else if (err.status === 422) {
+      state.problems = err.problems;
+      renderDraft();
+      showError(err, 'Not saved');
+    } else showError(err, 'Not saved');
+  } finally {
+    $('#save').disabled = !state.draft?.dirty;
+  }
+});
+
+function fillPantryForms() {
+  const p = state.draft?.map.pantry;
+  const pf = $('#pantry-form');
+  if (p) {
+    pf.x.value = p.x; pf.y.value = p.y; pf.yaw.value = Math.round((p.yaw || 0) * DEG); pf.width.value = p.width; pf.depth.value = p.depth;
+    // The grid goes on the floor in front of the pantry's service face by default.
+    const a = pantryApproach(p);
+    const gf = $('#grid-form');
+    gf.x0.value = a.x0.toFixed(2); gf.x1.value = a.x1.toFixed(2);
+    gf.y0.value = a.y0.toFixed(2); gf.y1.value = a.y1.toFixed(2);
+  }
+}
+
+$('#pantry-form').addEventListener('submit', (e) => {
+  e.preventDefault();
+  const f = Object.fromEntries(new FormData(e.target));
+  const fields = { x: Number(f.x), y: Number(f.y), yaw: Math.round((Number(f.yaw) / DEG) * 1e4) / 1e4, width: Number(f.width), depth: Number(f.depth) };
+  if (!Object.values(fields).every(Number.isFinite) || fields.width <= 0 || fields.depth <= 0) {
+    showBanner('error', 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.'); return;
+  }
+  state.draft.updatePantry(fields);
+  renderDraft();
+  scheduleValidate();
+});
+
+function gridRequest() {
+  const f = Object.fromEntries(new FormData($('#grid-form')));
+  return { x0: Number(f.x0), y0: Number(f.y0), x1: Number(f.x1), y1: Number(f.y1), spacing: Number(f.spacing) / 100 };
+}
+$('#grid-preview').addEventListener('click', () => {
+  const g = gridRequest();
+  const pts = gridPoints(g.x0, g.y0, g.x1, g.y1, g.spacing);
+  mapView.showPreviewPoints(pts);
+  showBanner('info', `${pts.length} tags would be added.`, 'They are shown as hollow dots. Press "Generate tags" to add them as a new version.');
+});
+$('#grid-form').addEventListener('submit', async (e) => {
+  e.preventDefault();
+  if (state.draft?.dirty) { showBanner('error', 'Save or discard your other changes first.', 'The tag grid is added as its own map version.'); return; }
+  const g = gridRequest();
+  if (![g.x0, g.y0, g.x1, g.y1].every(Number.isFinite) || !(g.spacing > 0)) { showBanner('error', 'The grid needs its corners and a spacing.', 'Type numbers; spacing in centimetres.'); return; }
+  try {
+    const { data } = await api.post('/api/tags/grid', g, { ifMatch: state.draft.version });
+    mapView.showPreviewPoints([]);
+    await loadMap();
+    state.draft.reset(state.map);
+    renderDraft();
+    const n = Array.isArray(data?.added) ? data.added.length : Array.isArray(data?.tags) ? data.tags.length : null;
+    showBanner('ok', `Tag grid added${n != null ? ` (${n} tags)` : ''}, version ${state.map.version}.`);
+  } catch (err) { if (err.status === 422) { state.problems = err.problems; renderDraft(); } showError(err, 'Tag grid not added'); }
+});
+
+// ---------------------------------------------------------------------------------------------
+// Robots
+async function loadRobots() {
+  try {
+    const { data } = await api.get('/api/robots');
+    const list = Array.isArray(data) ? data : Object.values(data || {});
+    const ids = new Set();
+    for (const r of list) {
+      const id = String(r.id ?? r.name);
+      ids.add(id);
+      const rec = robotRecord(id, r.name);
+      if (r.pose && (!rec.pose || (r.pose.stamp ?? 0) >= (rec.pose.stamp ?? 0))) acceptPose(id, r.pose);
+      else if (!r.pose && !rec.pose) refreshRobot(id);
+    }
+    for (const id of state.robots.keys()) if (!ids.has(id)) { state.robots.get(id).card?.remove(); state.robots.delete(id); }
+    mapView.removeMissingRobots(ids);
+    if (list.length === 0) $('#robots').replaceChildren(Object.assign(document.createElement('p'), { className: 'muted', textContent: 'No robots are running.' }));
+    else $('#robots > p.muted')?.remove();
+  } catch (err) { /* shown by the connection indicator */ }
+}
+
+function robotRecord(id, name) {
+  let r = state.robots.get(id);
+  if (!r) {
+    r = { id, name: name || id, pose: null, receivedAt: 0, card: null, diag: null, devices: null };
+    state.robots.set(id, r);
+    renderRobotCards();
+  }
+  return r;
+}
+
+function acceptPose(id, pose) {
+  const r = robotRecord(id);
+  r.pose = pose;
+  r.receivedAt = performance.now() / 1000;
+  refreshRobot(id);
+}
+
+function refreshRobot(id) {
+  const r = state.robots.get(id);
+  if (!r) return;
+  const age = r.pose ? performance.now() / 1000 - r.receivedAt : 0;
+  const s = describeState(r.pose, { ageSec: age });
+  mapView.updateRobot(id, r.pose, s.level);
+  const c = r.card;
+  if (!c) return;
+  c.dataset.level = s.level;
+  c.style.setProperty('--level', LEVEL_COLOURS[s.level]);
+  $('.headline', c).textContent = s.headline;
+  $('.detail', c).textContent = s.detail;
+  const p = r.pose;
+  $('.pose', c).textContent = p
+    ? `x ${p.x.toFixed(2)} m · y ${p.y.toFixed(2)} m · heading ${Math.round((p.yaw || 0) * DEG)}° · 95 % within ${formatPlusMinus(errorBound(p))}${p.mode ? ` · mode "${p.mode}"` : ''}${Array.isArray(p.sources) && p.sources.length ? ` · from ${p.sources.join(', ')}` : ''}`
+    : '';
+}
+
+function renderRobotCards() {
+  const box = $('#robots');
+  for (const r of state.robots.values()) {
+    if (!r.card) {
+      r.card = buildRobotCard(r);
+      box.appendChild(r.card);
+    }
+    $('.set-pose', r.card).hidden = !canEdit();
+    refreshRobot(r.id);
+  }
+}
+
+function buildRobotCard(r) {
+  const c = document.createElement('section');
+  c.className = 'card robot-card';
+  c.dataset.robot = r.id;
+  c.innerHTML = `
+    <header class="robot-head"><span class="dot"></span><h2></h2><button class="btn small centre">Show</button></header>
+    <p class="headline"></p>
+    <p class="detail muted"></p>
+    <p class="pose mono"></p>
+    <div class="views">
+      <figure><img class="camera" alt="Camera view with the signs it found"><figcaption>Camera, with signs found</figcaption><p class="img-msg muted"></p></figure>
+      <figure><img class="depth" alt="Depth view"><figcaption>Depth (near = warm)</figcaption><p class="img-msg muted"></p></figure>
+    </div>
+    <details class="why" open><summary>Why it thinks so — last fixes</summary><div class="diag"></div></details>
+    <details class="devs" open><summary>Devices</summary><ul class="devices"></ul></details>
+    <details class="set-pose"><summary>Set its position by hand</summary>
+      <form class="grid-form">
+        <label>x (m) <input name="x" type="number" step="0.01" required></label>
+        <label>y (m) <input name="y" type="number" step="0.01" required></label>
+        <label>heading (°) <input name="yaw" type="number" step="1" required></label>
+        <div class="row"><button type="button" class="btn pick">Pick on map</button><button class="btn primary">Set position</button></div>
+      </form>
+    </details>`;
+  $('h2', c).textContent = r.name;
+  $('.centre', c).addEventListener('click', () => {
+    if (!r.pose) return;
+    const [w, h] = mapView.size();
+    mapView.view = { scale: Math.max(mapView.view.scale, 80), tx: 0, ty: 0 };
+    mapView.view.tx = w / 2 - mapView.view.scale * r.pose.x;
+    mapView.view.ty = h / 2 + mapView.view.scale * r.pose.y;
+    mapView.userMovedView = true;
+    mapView.applyView();
+  });
+  const form = $('.set-pose form', c);
+  $('.set-pose', c).addEventListener('toggle', () => {
+    if (r.pose && !form.x.value) { form.x.value = r.pose.x.toFixed(2); form.y.value = r.pose.y.toFixed(2); form.yaw.value = Math.round(r.pose.yaw * DEG); }
+  });
+  $('.pick', c).addEventListener('click', () => {
+    state.pickPoseFor = form; svg.classList.add('picking');
+    showBanner('info', `Tap the map where ${r.name} stands.`, 'Then type its heading (0° = along x, 90° = along y) and press "Set position".');
+  });
+  form.addEventListener('submit', async (e) => {
+    e.preventDefault();
+    const body = { x: Number(form.x.value), y: Number(form.y.value), yaw: Number(form.yaw.value) / DEG };
+    try {
+      await api.post(`/api/robots/${encodeURIComponent(r.id)}/set-pose`, body);
+      showBanner('ok', `${r.name}'s position set.`, 'It refines it at the next table sign.');
+    } catch (err) { showError(err, 'Position not set'); }
+  });
+  for (const [cls, file] of [['camera', 'camera.jpg'], ['depth', 'depth.png']]) {
+    const img = $(`img.${cls}`, c);
+    const msg = img.parentElement.querySelector('.img-msg');
+    img.addEventListener('load', () => { img.hidden = false; msg.textContent = ''; img.dataset.loaded = String(Number(img.dataset.loaded || 0) + 1); });
+    img.addEventListener('error', () => { img.hidden = true; msg.textContent = 'No picture yet (camera starting or not connected).'; });
+    img.dataset.src = `/api/robots/${encodeURIComponent(r.id)}/${file}`;
+  }
+  return c;
+}
+
+let tick = 0;
+function refreshImages() {
+  tick += 1;
+  if (document.hidden || document.body.dataset.tab !== 'map') return;
+  for (const r of state.robots.values()) {
+    if (!r.card) continue;
+    for (const img of r.card.querySelectorAll('img[data-src]')) {
+      if (img.dataset.pending === '1') continue;
+      // The depth view is computed per request on the server: refresh it less often than the camera.
+      if (img.classList.contains('depth') && tick % 3 !== 0) continue;
+      // Load off-screen first so the picture never flashes blank between frames.
+      const next = new Image();
+      img.dataset.pending = '1';
+      next.onload = () => { img.src = next.src; img.dataset.pending = '0'; };
+      next.onerror = () => { img.dataset.pending = '0'; img.dispatchEvent(new Event('error')); };
+      next.src = `${img.dataset.src}?t=${Date.now()}`;
+    }
+  }
+}
+
+async function refreshDiagnostics() {
+  if (document.hidden) return;
+  for (const r of state.robots.values()) {
+    if (!r.card) continue;
+    const id = encodeURIComponent(r.id);
+    try { const { data } = await api.get(`/api/robots/${id}/diagnostics`); renderDiagnostics($('.diag', r.card), data); }
+    catch (err) { $('.diag', r.card).textContent = err.status === 503 ? 'No fixes yet.' : `Not available: ${err.message}`; }
+    try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data); }
+    catch (err) { $('.devices', r.card).replaceChildren(Object.assign(document.createElement('li'), { textContent: `Not available: ${err.message}` })); }
+    refreshRobot(r.id);
+  }
+}
+
+function fmt(v) {
+  if (typeof v === 'number') return Number.isInteger(v) ? String(v) : v.toFixed(Math.abs(v) < 1 ? 3 : 2);
+  if (Array.isArray(v)) return v.map(fmt).join(', ');
+  if (v && typeof v === 'object') return Object.entries(v).map(([k, x]) => `${k} ${fmt(x)}`).join(', ');
+  return String(v);
+}
+
+// Words for one fix: "table 4 (score 0.91), table 7 (0.88) · residuals 1.2 cm, 3.0 cm".
+export function describeFix(f) {
+  if (!f || typeof f !== 'object') return fmt(f);
+  const parts = [];
+  const kind = f.kind || f.source || f.type;
+  const signs = f.signs || f.numbers || f.landmarks || f.tables;
+  if (Array.isArray(signs) && signs.length) {
+    parts.push(signs.map((s) => (typeof s === 'object' ? `table ${s.number ?? s.table ?? '?'}${s.score != null ? ` (score ${Number(s.score).toFixed(2)})` : ''}` : `table ${s}`)).join(', '));
+  }
+  const tags = f.tags || f.uids;
+  if (Array.isArray(tags) && tags.length) parts.push('tags ' + tags.map((t) => (typeof t === 'object' ? `${t.uid}${t.reader ? ` (${t.reader})` : ''}` : t)).join(', '));
+  if (Array.isArray(f.residuals) && f.residuals.length) parts.push('residuals ' + f.residuals.map((x) => `${(Number(x) * 100).toFixed(1)} cm`).join(', '));
+  const reason = f.reason || f.why;
+  if (reason) parts.push(`because ${reason}`);
+  const shown = new Set(['kind', 'source', 'type', 'signs', 'numbers', 'landmarks', 'tables', 'tags', 'uids', 'residuals', 'reason', 'why', 't', 'stamp', 'cov']);
+  for (const [k, v] of Object.entries(f)) if (!shown.has(k) && v != null && typeof v !== 'object') parts.push(`${k.replaceAll('_', ' ')} ${fmt(v)}`);
+  return `${kind ? kind + ': ' : ''}${parts.join(' · ') || fmt(f)}`;
+}
+
+function renderDiagnostics(box, d) {
+  box.replaceChildren();
+  if (!d || typeof d !== 'object') { box.textContent = 'No fixes yet.'; return; }
+  const section = (title, items, cls) => {
+    if (!items || (Array.isArray(items) && !items.length)) return;
+    const h = Object.assign(document.createElement('h3'), { textContent: title });
+    const ul = document.createElement('ul');
+    ul.className = cls || '';
+    for (const it of (Array.isArray(items) ? items : [items]).slice(-8).reverse()) ul.appendChild(Object.assign(document.createElement('li'), { textContent: describeFix(it) }));
+    box.append(h, ul);
+  };
+  const used = new Set();
+  const take = (...keys) => { for (const k of keys) if (d[k] != null) { used.add(k); return d[k]; } return null; };
+  section('Accepted fixes', take('last_fixes', 'fixes', 'accepted'), 'fixes');
+  section('Table signs read', take('signs', 'numbers', 'landmarks'), 'signs');
+  section('Floor tags read', take('tags', 'rfid'), 'tags');
+  section('Rejected — and why', take('rejected', 'rejections'), 'rejected');
+  const rest = Object.entries(d).filter(([k, v]) => !used.has(k) && v != null);
+  if (rest.length) {
+    const dl = document.createElement('dl');
+    for (const [k, v] of rest) dl.append(Object.assign(document.createElement('dt'), { textContent: k.replaceAll('_', ' ') }), Object.assign(document.createElement('dd'), { textContent: fmt(v) }));
+    box.appendChild(dl);
+  }
+}
+
+function renderDevices(ul, devices) {
+  const entries = Array.isArray(devices) ? devices.map((d) => [d.name || d.device, d]) : Object.entries(devices?.devices || devices || {});
+  ul.replaceChildren(...entries.map(([name, d]) => {
+    const s = describeDevice(name, d);
+    const li = Object.assign(document.createElement('li'), { textContent: s.text });
+    li.className = s.ok ? 'ok' : 'bad';
+    return li;
+  }));
+  if (!entries.length) ul.replaceChildren(Object.assign(document.createElement('li'), { textContent: 'No devices reported.' }));
+}
+
+// ---------------------------------------------------------------------------------------------
+// WebSocket: live poses, map changes, device events. Reconnects with backoff; REST polling covers gaps.
+function connectWs() {
+  const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/ws`;
+  let ws;
+  try { ws = new WebSocket(url); } catch { scheduleReconnect(); return; }
+  state.ws = ws;
+  ws.onopen = () => { state.wsBackoff = 500; setConnection('live', 'Live'); };
+  ws.onmessage = (ev) => {
+    let msg;
+    try { msg = JSON.parse(ev.data); } catch { return; }
+    if (msg.type === 'pose' && msg.data) acceptPose(String(msg.data.robot), msg.data);
+    else if (msg.type === 'map') onMapChanged(msg.version);
+    else if (msg.type === 'device') onDeviceEvent(msg);
+  };
+  ws.onclose = () => { setConnection('down', 'Reconnecting…'); scheduleReconnect(); };
+  ws.onerror = () => ws.close();
+}
+function scheduleReconnect() {
+  setTimeout(connectWs, state.wsBackoff);
+  state.wsBackoff = Math.min(state.wsBackoff * 2, 10000);
+}
+function setConnection(s, text) { const c = $('#connection'); c.dataset.state = s; c.textContent = text; }
+
+async function onMapChanged(version) {
+  if (state.map && String(version) === String(state.map.version)) return;
+  if (state.editing && state.draft?.dirty) {
+    showBanner('info', `Someone saved map version ${version} while you edit version ${state.draft.version}.`,
+      'Saving yours would be refused; press "Discard changes" to load theirs, then redo your change.');
+    await loadMap();
+    return;
+  }
+  await loadMap();
+  if (state.editing && state.draft) { state.draft.reset(state.map); renderDraft(); }
+}
+
+function onDeviceEvent(msg) {
+  const r = state.robots.get(String(msg.robot));
+  if (!r?.card) return;
+  const li = Object.assign(document.createElement('li'), { textContent: `${msg.device}: ${msg.status}${msg.message ? ' — ' + msg.message : ''}` });
+  li.className = /ok|connected|recovered/i.test(msg.status) ? 'ok' : 'bad';
+  $('.devices', r.card).prepend(li);
+}
+
+// ---------------------------------------------------------------------------------------------
+// The 3D view (viser has its own server; the iframe points at it).
+let vizLoaded = false;
+async function loadViz() {
+  if (vizLoaded) return;
+  try {
+    const { data } = await api.get('/api/viz');
+    const u = new URL(data.url, location.href);
+    // A server bound to all interfaces reports 0.0.0.0; the tablet reaches it by our host name.
+    if (['0.0.0.0', '::', ''].includes(u.hostname)) u.hostname = location.hostname;
+    $('#viz-frame').src = u.toString();
+    $('#viz-status').textContent = `3D view from ${u.host}. Drag to orbit, scroll to zoom. It only shows; edit in the Live map tab.`;
+    vizLoaded = true;
+  } catch (err) {
+    $('#viz-status').textContent = `The 3D view is not available: ${err.message}. ${err.advice || ''}`;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Map history: versions, diff against the active one, roll back.
+async function loadHistory() {
+  try {
+    const { data } = await api.get('/api/map/versions');
+    const tbody = $('#versions tbody');
+    const rows = (Array.isArray(data) ? data : data?.versions || []).slice().sort((a, b) => b.version - a.version);
+    tbody.replaceChildren(...rows.map((v) => {
+      const tr = document.createElement('tr');
+      tr.dataset.version = String(v.version);
+      if (v.active) tr.classList.add('active');
+      for (const text of [String(v.version), formatWhen(v.created_at), v.author || '', v.message || '', v.active ? 'active' : '']) {
+        tr.appendChild(Object.assign(document.createElement('td'), { textContent: text }));
+      }
+      tr.addEventListener('click', () => showDiff(v, rows.find((x) => x.active)));
+      return tr;
+    }));
+  } catch (err) { showError(err, 'Could not load the map history'); }
+}
+
+function formatWhen(t) {
+  if (t == null || t === '') return '';
+  const d = typeof t === 'number' ? new Date(t < 1e12 ? t * 1000 : t) : new Date(String(t).replace(' ', 'T'));
+  return Number.isNaN(d.getTime()) ? String(t) : d.toLocaleString();
+}
+
+async function showDiff(v, active) {
+  state.historySelected = v;
+  for (const tr of document.querySelectorAll('#versions tbody tr')) tr.classList.toggle('selected', tr.dataset.version === String(v.version));
+  const box = $('#diff');
+  box.replaceChildren();
+  $('#activate').hidden = !canEdit() || v.active;
+  if (v.active || !active) { $('#diff-title').textContent = `Version ${v.version} is the active map.`; return; }
+  $('#diff-title').textContent = `Going from the active version ${active.version} back to version ${v.version} would:`;
+  try {
+    const { data } = await api.get(`/api/map/diff?from=${encodeURIComponent(active.version)}&to=${encodeURIComponent(v.version)}`);
+    const lines = diffLines(data);
+    const ul = document.createElement('ul');
+    ul.className = 'diff-list';
+    ul.replaceChildren(...(lines.length ? lines : ['change nothing']).map((l) => Object.assign(document.createElement('li'), { textContent: l })));
+    box.appendChild(ul);
+  } catch (err) { box.textContent = `No diff: ${err.message}`; }
+}
+
+// GET /api/map/diff answers {tables|tags: {added, removed, changed: [{number|uid, fields: {f: {from, to}}}]},
+// pantry: {from, to} | null, walls: {from, to} | null}; this turns it into sentences.
+export function diffLines(d) {
+  const out = [];
+  const show = (f, v) => (v == null ? 'none' : f === 'sign_yaw' || f === 'yaw' ? `${Math.round(Number(v) * DEG)}°` : fmt(v));
+  for (const [kind, key, id] of [['table', 'tables', 'number'], ['tag', 'tags', 'uid']]) {
+    const part = d?.[key] || {};
+    const added = part.added || [], removed = part.removed || [];
+    if (kind === 'tag' && added.length + removed.length > 6) {
+      if (added.length) out.push(`add ${added.length} tags`);
+      if (removed.length) out.push(`remove ${removed.length} tags`);
+    } else {
+      for (const x of added) out.push(`add ${kind} ${x?.[id] ?? x}${x?.x != null ? ` at (${fmt(x.x)}, ${fmt(x.y)}) m` : ''}`);
+      for (const x of removed) out.push(`remove ${kind} ${x?.[id] ?? x}`);
+    }
+    for (const x of part.changed || []) {
+      const fields = x.fields || {};
+      const what = Object.entries(fields).map(([f, c]) => `${f.replaceAll('_', ' ')} ${show(f, c?.from)} → ${show(f, c?.to)}`).join(', ');
+      out.push(`change ${kind} ${x[id]}${what ? ` (${what})` : ''}`);
+    }
+  }
+  if (d?.pantry) out.push(`move the pantry${d.pantry.to ? ` to (${fmt(d.pantry.to.x)}, ${fmt(d.pantry.to.y)}) m` : ''}`);
+  if (d?.walls) out.push(`change the walls (${d.walls.from} → ${d.walls.to} segments)`);
+  if (d?.name) out.push(`rename the map to "${d.name.to}"`);
+  if (d?.sign_diameter) out.push(`sign diameter ${fmt(d.sign_diameter.from)} → ${fmt(d.sign_diameter.to)} m`);
+  return out;
+}
+
+$('#activate').addEventListener('click', async () => {
+  const v = state.historySelected;
+  if (!v) return;
+  if (state.editing && state.draft?.dirty) { showBanner('error', 'You have unsaved map changes.', 'Save or discard them in the Live map tab first.'); return; }
+  try {
+    await api.post(`/api/map/versions/${encodeURIComponent(v.version)}/activate`, {}, { ifMatch: state.map?.version });
+    await loadMap();
+    showBanner('ok', `Version ${v.version} is active again (as new version ${state.map.version}).`, 'The robots use it from now on.');
+    await loadHistory();
+    $('#diff').replaceChildren();
+    $('#diff-title').textContent = 'Pick a version to see what changed';
+    $('#activate').hidden = true;
+  } catch (err) { showError(err, 'Roll back failed'); }
+});
+
+// ---------------------------------------------------------------------------------------------
+async function health() {
+  try {
+    const { data } = await api.get('/api/health');
+    if (state.ws?.readyState !== 1) setConnection(data.status === 'ok' ? 'polling' : 'degraded', data.status === 'ok' ? 'Connected' : 'Degraded');
+    else if (data.status !== 'ok') setConnection('degraded', 'Live · degraded');
+    else setConnection('live', 'Live');
+  } catch { setConnection('down', 'Service unreachable'); }
+}
+
+async function main() {
+  await refreshMe();
+  await loadMap();
+  await loadRobots();
+  connectWs();
+  health();
+  setInterval(loadRobots, 3000);
+  setInterval(refreshImages, 1000);
+  setInterval(refreshDiagnostics, 2000);
+  setInterval(health, 5000);
+  // Staleness is time-based: re-describe robots even when no message arrives.
+  setInterval(() => { for (const id of state.robots.keys()) refreshRobot(id); }, 1000);
+  refreshImages();
+  refreshDiagnostics();
+  document.body.dataset.ready = '1';
+}
+
+window.tableside = { state, mapView }; // for the browser tests and for debugging in the console
+main();

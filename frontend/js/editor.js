@@ -1,0 +1,154 @@
+// Map editing as a draft: changes stay in the page (with undo/redo) until "Save as new version",
+// which validates with POST /api/map/validate and then PUTs the whole map with If-Match, so the
+// service activates a version only after it has been checked and nobody else's edit is lost.
+import { api } from './api.js';
+import { wrapAngle } from './geometry.js';
+
+const clone = (o) => JSON.parse(JSON.stringify(o));
+const round = (v, d = 3) => Math.round(v * 10 ** d) / 10 ** d;
+
+export class MapDraft {
+  constructor(serverMap) {
+    this.reset(serverMap);
+  }
+
+  reset(serverMap) {
+    this.base = clone(serverMap);
+    this.version = serverMap.version;
+    this.map = clone(serverMap);
+    this.undoStack = [];
+    this.redoStack = [];
+  }
+
+  get dirty() { return this.undoStack.length > 0; }
+
+  // Every change goes through here so that it can be undone.
+  change(fn, what) {
+    const before = JSON.stringify(this.map);
+    fn(this.map);
+    if (JSON.stringify(this.map) === before) return false;
+    this.undoStack.push({ state: before, what });
+    this.redoStack = [];
+    return true;
+  }
+
+  // A drag makes many small moves; record one undo step at its start.
+  checkpoint(what) { this.undoStack.push({ state: JSON.stringify(this.map), what }); this.redoStack = []; }
+  dropCheckpointIfUnchanged() {
+    const top = this.undoStack[this.undoStack.length - 1];
+    if (top && top.state === JSON.stringify(this.map)) this.undoStack.pop();
+  }
+
+  undo() {
+    const step = this.undoStack.pop();
+    if (!step) return null;
+    this.redoStack.push({ state: JSON.stringify(this.map), what: step.what });
+    this.map = JSON.parse(step.state);
+    return step.what;
+  }
+
+  redo() {
+    const step = this.redoStack.pop();
+    if (!step) return null;
+    this.undoStack.push({ state: JSON.stringify(this.map), what: step.what });
+    this.map = JSON.parse(step.state);
+    return step.what;
+  }
+
+  table(n) { return (this.map.tables || []).find((t) => t.number === n); }
+  tag(uid) { return (this.map.tags || []).find((t) => t.uid === uid); }
+
+  nextTableNumber() {
+    const used = new Set((this.map.tables || []).map((t) => t.number));
+    let n = 1;
+    while (used.has(n)) n++;
+    return n;
+  }
+
+  nextTagUid() {
+    // Suggest a uid above the largest hex uid in use; the staff overwrite it with the real tag's uid.
+    let max = 0n;
+    let width = 8;
+    for (const t of this.map.tags || []) {
+      if (/^[0-9a-fA-F]+$/.test(t.uid)) { const v = BigInt('0x' + t.uid); if (v > max) max = v; width = Math.max(width, t.uid.length); }
+    }
+    return (max + 1n).toString(16).toUpperCase().padStart(width, '0');
+  }
+
+  addTable(x, y) {
+    const tables = this.map.tables || (this.map.tables = []);
+    const like = tables[tables.length - 1] || {};
+    const t = {
+      number: this.nextTableNumber(), x: round(x), y: round(y), radius: like.radius ?? 0.45,
+      sign_height: like.sign_height ?? 1.2, sign_yaw: 0,
+    };
+    this.change((m) => m.tables.push(t), `add table ${t.number}`);
+    return t;
+  }
+
+  moveTable(n, x, y) { const t = this.table(n); if (t) { t.x = round(x); t.y = round(y); } }
+  turnTable(n, yaw) { const t = this.table(n); if (t) t.sign_yaw = round(wrapAngle(yaw), 4); }
+
+  updateTable(n, fields) {
+    const t = this.table(n);
+    if (!t) return false;
+    return this.change(() => {
+      for (const [k, v] of Object.entries(fields)) {
+        if (v === '' || v == null) delete t[k];
+        else t[k] = v;
+      }
+    }, `change table ${n}`);
+  }
+
+  deleteTable(n) { return this.change((m) => { m.tables = m.tables.filter((t) => t.number !== n); }, `delete table ${n}`); }
+
+  addTag(x, y, uid) {
+    const tag = { uid: uid || this.nextTagUid(), x: round(x), y: round(y) };
+    this.change((m) => (m.tags || (m.tags = [])).push(tag), `add tag ${tag.uid}`);
+    return tag;
+  }
+  moveTag(uid, x, y) { const t = this.tag(uid); if (t) { t.x = round(x); t.y = round(y); } }
+  updateTag(uid, fields) { const t = this.tag(uid); return t ? this.change(() => Object.assign(t, fields), `change tag ${uid}`) : false; }
+  deleteTag(uid) { return this.change((m) => { m.tags = m.tags.filter((t) => t.uid !== uid); }, `delete tag ${uid}`); }
+
+  updatePantry(fields) {
+    return this.change((m) => { m.pantry = { ...(m.pantry || {}), ...fields }; }, 'change pantry');
+  }
+
+  // The body for validate/PUT: the map file format (+ walls); the version travels in If-Match.
+  body() {
+    const m = clone(this.map);
+    delete m.version;
+    return m;
+  }
+
+  async validate() {
+    const { data } = await api.post('/api/map/validate', this.body());
+    return { ok: !!data?.ok, problems: Array.isArray(data?.problems) ? data.problems : [] };
+  }
+
+  async save(message) {
+    const body = { ...this.body(), message: (message || 'edited in the dashboard').slice(0, 500) };
+    const { data, etag } = await api.put('/api/map', body, { ifMatch: this.version });
+    return { map: data, version: etag ?? data?.version };
+  }
+
+  // A short list of what the draft changes against the version it started from.
+  summary() {
+    const out = [];
+    const key = (t) => JSON.stringify(t);
+    const before = new Map((this.base.tables || []).map((t) => [t.number, t]));
+    const after = new Map((this.map.tables || []).map((t) => [t.number, t]));
+    for (const [n, t] of after) {
+      if (!before.has(n)) out.push(`table ${n} added`);
+      else if (key(before.get(n)) !== key(t)) out.push(`table ${n} changed`);
+    }
+    for (const n of before.keys()) if (!after.has(n)) out.push(`table ${n} removed`);
+    const tb = new Set((this.base.tags || []).map((t) => key(t)));
+    const ta = new Set((this.map.tags || []).map((t) => key(t)));
+    const added = [...ta].filter((t) => !tb.has(t)).length, removed = [...tb].filter((t) => !ta.has(t)).length;
+    if (added || removed) out.push(`tags: ${added} added/moved, ${removed} removed/moved`);
+    if (key(this.base.pantry) !== key(this.map.pantry)) out.push('pantry changed');
+    return out;
+  }
+}

@@ -1,0 +1,70 @@
+"""Small helpers for driving the dashboard's map in the browser tests."""
+from __future__ import annotations
+
+import math
+
+
+def world_to_client(page, x: float, y: float) -> tuple[float, float]:
+    """Map metres -> page pixels, through the dashboard's own view (so a y-flip bug shows)."""
+    return tuple(page.evaluate(
+        """([x, y]) => { const v = window.tableside.mapView.view; const r = document.querySelector('#map').getBoundingClientRect();
+             return [r.left + v.tx + v.scale * x, r.top + v.ty - v.scale * y]; }""", [x, y]))
+
+
+def element_centre(page, selector: str) -> tuple[float, float]:
+    box = page.locator(selector).first.bounding_box()
+    assert box is not None, f"{selector} is not on the page"
+    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+
+
+def drag(page, start: tuple[float, float], end: tuple[float, float], steps: int = 12) -> None:
+    page.mouse.move(*start)
+    page.mouse.down()
+    page.mouse.move(*end, steps=steps)
+    page.mouse.up()
+
+
+def wall_bounds(map_file: dict) -> tuple[float, float, float, float]:
+    xs, ys = [], []
+    for w in map_file.get("walls") or []:
+        xs += [w[0], w[2]]
+        ys += [w[1], w[3]]
+    if not xs:
+        xs = [t["x"] for t in map_file["tables"]]
+        ys = [t["y"] for t in map_file["tables"]]
+    return min(xs), min(ys), max(xs), max(ys)
+
+
+def free_spot(map_file: dict, clearance: float = 0.9, avoid: list[tuple[float, float]] = ()) -> tuple[float, float]:
+    """A point inside the walls at least `clearance` from every table edge, tag, the pantry and `avoid`."""
+    x0, y0, x1, y1 = wall_bounds(map_file)
+    pantry = map_file.get("pantry")
+    best, best_d = None, -1.0
+    steps = 40
+    for i in range(1, steps):
+        for j in range(1, steps):
+            x = x0 + (x1 - x0) * i / steps
+            y = y0 + (y1 - y0) * j / steps
+            d = min([math.hypot(x - t["x"], y - t["y"]) - t["radius"] for t in map_file["tables"]]
+                    + [math.hypot(x - g["x"], y - g["y"]) for g in map_file["tags"]]
+                    + [math.hypot(x - a, y - b) for a, b in avoid]
+                    + ([math.hypot(x - pantry["x"], y - pantry["y"]) - max(pantry["width"], pantry["depth"])]
+                       if pantry else [])
+                    + [x - x0, x1 - x, y - y0, y1 - y])
+            if d > best_d:
+                best, best_d = (round(x, 3), round(y, 3)), d
+    assert best_d >= clearance * 0.5, f"no free spot on this map (best clearance {best_d:.2f} m)"
+    return best
+
+
+def open_dashboard(page, service) -> None:
+    page.goto(service.base + "/")
+    page.wait_for_selector("body[data-ready='1']", timeout=20000)
+
+
+def login(page, name: str, token: str) -> None:
+    page.click("#login-button")
+    page.fill("#login-dialog input[name=name]", name)
+    page.fill("#login-dialog input[name=token]", token)
+    page.click("#login-dialog button[value=login]")
+    page.wait_for_selector("#logout-button:not([hidden])", timeout=10000)

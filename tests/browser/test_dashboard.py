@@ -1,0 +1,419 @@
+"""The staff dashboard in a real headless Chromium against the real service (subprocess, temp SQLite).
+
+Each test reads the current map over REST first, so the order of the tests does not matter.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, world_to_client
+
+pytestmark = pytest.mark.browser
+
+
+def active_map(service) -> dict:
+    return service.get("/api/map")
+
+
+# -- the map ---------------------------------------------------------------------------------------
+def test_seeded_tables_walls_and_tags_are_drawn_with_y_up(page, service, artifacts_dir):
+    m = active_map(service)
+    assert len(m["tables"]) >= 12, "the demo restaurant should be seeded"
+    open_dashboard(page, service)
+    page.wait_for_function("n => document.querySelectorAll('#map .table').length === n", arg=len(m["tables"]))
+    drawn = sorted(int(n) for n in page.eval_on_selector_all("#map .table", "els => els.map(e => e.dataset.number)"))
+    assert drawn == sorted(t["number"] for t in m["tables"])
+    labels = sorted(int(t) for t in page.eval_on_selector_all("#map .table-label", "els => els.map(e => e.textContent)"))
+    assert labels == drawn
+    assert page.locator("#map .tag").count() == len(m["tags"])
+    assert page.locator("#map .wall").count() == len(m["walls"])
+    assert page.locator("#map .pantry").count() == (1 if m["pantry"] else 0)
+
+    # REP 103: north (larger y) is up on the screen, east (larger x) is right.
+    lo = min(m["tables"], key=lambda t: (t["y"], t["x"]))
+    hi = max(m["tables"], key=lambda t: (t["y"], -t["x"]))
+    _, y_lo = element_centre(page, f"#map .table[data-number='{lo['number']}'] .table-top")
+    _, y_hi = element_centre(page, f"#map .table[data-number='{hi['number']}'] .table-top")
+    assert y_hi < y_lo, "a table further north must be drawn higher up"
+    west = min(m["tables"], key=lambda t: t["x"])
+    east = max(m["tables"], key=lambda t: t["x"])
+    assert element_centre(page, f"#map .table[data-number='{west['number']}'] .table-top")[0] < \
+        element_centre(page, f"#map .table[data-number='{east['number']}'] .table-top")[0]
+    # Each table is drawn where the view says it is (within a pixel).
+    for t in m["tables"][:4]:
+        cx, cy = element_centre(page, f"#map .table[data-number='{t['number']}'] .table-top")
+        ex, ey = world_to_client(page, t["x"], t["y"])
+        assert abs(cx - ex) < 1.5 and abs(cy - ey) < 1.5
+    # Readable at arm's length: the table numbers are at least 16 px tall on a tablet-sized screen.
+    h = page.eval_on_selector("#map .table-label", "e => e.getBoundingClientRect().height")
+    assert h >= 16
+    page.screenshot(path=str(artifacts_dir / "dashboard-map.png"))
+    assert page.js_errors == []
+
+
+def test_wheel_zoom_keeps_the_point_under_the_cursor_and_drag_pans(page, service):
+    m = active_map(service)
+    open_dashboard(page, service)
+    t = m["tables"][0]
+    sel = f"#map .table[data-number='{t['number']}'] .table-top"
+    page.wait_for_selector(sel)
+    cx, cy = element_centre(page, sel)
+    scale0 = float(page.get_attribute("#map", "data-scale"))
+    page.mouse.move(cx, cy)
+    page.mouse.wheel(0, -400)
+    page.wait_for_function("s => Number(document.querySelector('#map').dataset.scale) > s * 1.3", arg=scale0)
+    cx2, cy2 = element_centre(page, sel)
+    assert abs(cx2 - cx) < 2 and abs(cy2 - cy) < 2, "the table under the cursor must stay under it"
+    # Dragging empty floor pans by exactly the drag.
+    spot = free_spot(m)
+    sx, sy = world_to_client(page, *spot)
+    drag(page, (sx, sy), (sx + 120, sy + 60))
+    cx3, cy3 = element_centre(page, sel)
+    assert abs(cx3 - (cx2 + 120)) < 3 and abs(cy3 - (cy2 + 60)) < 3
+    page.click("#fit")
+    assert abs(float(page.get_attribute("#map", "data-scale")) - scale0) < 1e-3 * scale0
+
+
+def test_pinch_zooms_the_map(browser, service):
+    """Two fingers moving apart zoom in about their midpoint (touch events through CDP)."""
+    ctx = browser.new_context(viewport={"width": 1024, "height": 768}, has_touch=True, is_mobile=False)
+    page = ctx.new_page()
+    try:
+        open_dashboard(page, service)
+        box = page.locator("#map").bounding_box()
+        mx, my = box["x"] + box["width"] * 0.4, box["y"] + box["height"] * 0.5
+        before = page.evaluate("() => ({...window.tableside.mapView.view})")
+        cdp = ctx.new_cdp_session(page)
+
+        def touch(kind, pts):
+            cdp.send("Input.dispatchTouchEvent", {"type": kind, "touchPoints": [
+                {"x": x, "y": y, "id": i} for i, (x, y) in enumerate(pts)]})
+
+        touch("touchStart", [(mx - 40, my), (mx + 40, my)])
+        for k in range(1, 9):
+            touch("touchMove", [(mx - 40 - 10 * k, my), (mx + 40 + 10 * k, my)])
+        touch("touchEnd", [])
+        after = page.evaluate("() => ({...window.tableside.mapView.view})")
+        assert after["scale"] / before["scale"] == pytest.approx(240 / 80, rel=0.05)  # fingers 80 px apart, then 240 px
+        # The world point at the pinch midpoint stays put.
+        wx_before = (mx - box["x"] - before["tx"]) / before["scale"]
+        wx_after = (mx - box["x"] - after["tx"]) / after["scale"]
+        assert wx_after == pytest.approx(wx_before, abs=0.05)
+    finally:
+        ctx.close()
+
+
+def test_covariance_ellipse_and_waiter_words_in_the_browser(page, service):
+    """The pure functions the map and the panels use, run in the browser itself, against numpy."""
+    import numpy as np
+
+    open_dashboard(page, service)
+    rng = np.random.default_rng(7)
+    covs = []
+    for _ in range(60):
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.001, 0.5)
+        covs.append((a @ a.T + np.eye(3) * 1e-8).reshape(-1).tolist())
+    got = page.evaluate("""async (covs) => { const g = await import('/js/geometry.js');
+        return covs.map(c => g.covEllipse(c)); }""", covs)
+    for cov, e in zip(covs, got):
+        c2 = np.array(cov).reshape(3, 3)[:2, :2]
+        w, v = np.linalg.eigh(c2)
+        k = -2 * math.log(0.05)
+        assert e["rx"] == pytest.approx(math.sqrt(k * w[1]), rel=1e-6, abs=1e-9)
+        assert e["ry"] == pytest.approx(math.sqrt(max(k * w[0], 0)), rel=1e-5, abs=1e-7)
+        major = v[:, 1]
+        # The ellipse's major axis is the eigenvector (up to sign) whenever the axes differ.
+        if w[1] - w[0] > 1e-9 * max(w[1], 1e-12):
+            assert abs(math.sin(e["angle"] - math.atan2(major[1], major[0]))) < 1e-5
+
+    words = page.evaluate("""async () => { const w = await import('/js/words.js');
+        const pose = (sx, mode) => ({x: 1, y: 2, yaw: 0, cov: [sx*sx, 0, 0, 0, sx*sx, 0, 0, 0, 0.01], mode});
+        return {
+          tight: w.describeState(pose(0.008, 'tracking')),
+          loose: w.describeState(pose(0.3, 'tracking')),
+          lost: w.describeState(pose(0.05, 'lost')),
+          wheels: w.describeState(pose(0.05, 'odometry')),
+          stale: w.describeState(pose(0.01, 'tracking'), {ageSec: 30}),
+          none: w.describeState(null),
+          mm: w.formatPlusMinus(0.004), cm: w.formatPlusMinus(0.0196),
+        }; }""")
+    # 95 % bound of sigma 8 mm is 2.45 * 8 = 19.6 mm -> "±2 cm".
+    assert words["tight"]["headline"] == "Knows where it is (±2 cm)" and words["tight"]["level"] == "good"
+    assert words["loose"]["level"] in ("warn", "lost") and "±73 cm" in words["loose"]["headline"]
+    assert words["lost"]["headline"] == "Searching for table signs"
+    assert words["wheels"]["headline"].startswith("Going by its wheels")
+    assert words["stale"]["level"] == "stale" and "30 s" in words["stale"]["headline"]
+    assert words["none"]["headline"] == "Not located yet"
+    assert words["mm"] == "±4 mm" and words["cm"] == "±2 cm"
+
+
+# -- editing -----------------------------------------------------------------------------------
+def start_editing(page, service, who="ed"):
+    open_dashboard(page, service)
+    login(page, who, service.tokens[who])
+    page.click("#edit-toggle")
+    page.wait_for_selector("#edit-tools:not([hidden])")
+
+
+def save_and_wait(page) -> str:
+    page.click("#save")
+    page.wait_for_function("() => /Saved as version|Not saved/.test(document.querySelector('#banner-title').textContent)",
+                           timeout=15000)
+    return page.text_content("#banner-title")
+
+
+def test_drag_a_table_is_stored_and_survives_a_reload(page, service, artifacts_dir):
+    m = active_map(service)
+    t = m["tables"][0]
+    target = free_spot(m)
+    start_editing(page, service)
+    start = element_centre(page, f"#map .table[data-number='{t['number']}'] .table-top")
+    drag(page, start, world_to_client(page, *target), steps=20)
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    page.screenshot(path=str(artifacts_dir / "dashboard-editing.png"))
+    title = save_and_wait(page)
+    assert title.startswith("Saved as version"), f"{title}: {page.text_content('#banner')}"
+
+    status, headers, stored = service.request("GET", f"/api/tables/{t['number']}")
+    assert status == 200
+    tol = 3 / float(page.get_attribute("#map", "data-scale")) + 0.01  # a few pixels of drag rounding
+    assert stored["x"] == pytest.approx(target[0], abs=tol) and stored["y"] == pytest.approx(target[1], abs=tol)
+    new = active_map(service)
+    assert new["version"] > m["version"]
+    # Nothing else was touched by the drag.
+    others = {x["number"]: x for x in new["tables"] if x["number"] != t["number"]}
+    assert others == {x["number"]: x for x in m["tables"] if x["number"] != t["number"]}
+
+    page.reload()
+    page.wait_for_selector("body[data-ready='1']")
+    cx, cy = element_centre(page, f"#map .table[data-number='{t['number']}'] .table-top")
+    ex, ey = world_to_client(page, stored["x"], stored["y"])
+    assert abs(cx - ex) < 1.5 and abs(cy - ey) < 1.5
+
+
+def test_add_renumber_turn_then_delete_with_undo(page, service):
+    m = active_map(service)
+    spot = free_spot(m)
+    start_editing(page, service)
+    page.click("button[data-tool='add-table']")
+    page.mouse.click(*world_to_client(page, *spot))
+    form = page.locator("#selection-form form")
+    form.wait_for()
+    used = {t["number"] for t in m["tables"]}
+    number = max(used) + 30
+    form.locator("input[name=number]").fill(str(number))
+    form.locator("input[name=sign_yaw]").fill("90")
+    form.locator("input[name=sign_height]").fill("1.3")
+    form.locator("button[type=submit]").click()
+    page.wait_for_selector(f"#map .table[data-number='{number}']")
+    title = save_and_wait(page)
+    assert title.startswith("Saved"), page.text_content("#banner")
+    status, _, t = service.request("GET", f"/api/tables/{number}")
+    assert status == 200, t
+    assert t["sign_yaw"] == pytest.approx(math.pi / 2, abs=1e-3) and t["sign_height"] == pytest.approx(1.3)
+    assert t["x"] == pytest.approx(spot[0], abs=0.05) and t["y"] == pytest.approx(spot[1], abs=0.05)
+
+    # Select it, delete it, undo: it is back; delete again and save: gone from the server.
+    page.click(f"#map .table[data-number='{number}'] .table-top")
+    page.click("#selection-form button.danger")
+    assert page.locator(f"#map .table[data-number='{number}']").count() == 0
+    page.click("#undo")
+    page.wait_for_selector(f"#map .table[data-number='{number}']")
+    page.click(f"#map .table[data-number='{number}'] .table-top")
+    page.keyboard.press("Delete")
+    assert page.locator(f"#map .table[data-number='{number}']").count() == 0
+    assert save_and_wait(page).startswith("Saved")
+    assert service.request("GET", f"/api/tables/{number}")[0] == 404
+
+
+def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page, service, artifacts_dir):
+    m = active_map(service)
+    a, b = m["tables"][0], m["tables"][1]
+    start_editing(page, service)
+    drag(page, element_centre(page, f"#map .table[data-number='{a['number']}'] .table-top"),
+         world_to_client(page, b["x"] + 0.05, b["y"]), steps=15)
+    page.wait_for_selector("#draft-problems li", timeout=10000)
+    assert page.locator("#map .problem-ring").count() >= 1
+    problems = page.text_content("#draft-problems")
+    assert str(a["number"]) in problems or str(b["number"]) in problems
+    title = save_and_wait(page)
+    assert title.startswith("Not saved")
+    page.screenshot(path=str(artifacts_dir / "dashboard-validation.png"))
+    assert active_map(service)["version"] == m["version"], "a refused edit must not make a version"
+    # Undo brings the table back and the problem goes away.
+    page.click("#undo")
+    page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=10000)
+
+
+def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, artifacts_dir):
+    m = active_map(service)
+    t, other = m["tables"][2], m["tables"][3]
+    start_editing(page, service)
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    page.locator("#selection-form input[name=radius]").fill(str(round(t["radius"] + 0.05, 2)))
+    page.locator("#selection-form button[type=submit]").click()
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    # Someone else changes another table over REST while this editor has unsaved changes.
+    status, _, _ = service.request("PATCH", f"/api/tables/{other['number']}", {"sign_height": 1.11},
+                                   token=service.tokens["ed"], headers={"If-Match": f'"{m["version"]}"'})
+    assert status == 200
+    # The page hears of it over the WebSocket and warns before the editor even presses save.
+    page.wait_for_function("() => /while you edit/.test(document.querySelector('#banner-title').textContent)",
+                           timeout=10000)
+    title = save_and_wait(page)
+    text = page.text_content("#banner")
+    assert title.startswith("Not saved")
+    assert "Someone else changed the map" in text and "Reload" in text
+    page.screenshot(path=str(artifacts_dir / "dashboard-conflict.png"))
+    now = active_map(service)
+    mine = next(x for x in now["tables"] if x["number"] == t["number"])
+    theirs = next(x for x in now["tables"] if x["number"] == other["number"])
+    assert mine["radius"] == t["radius"], "the stale edit must not be applied"
+    assert theirs["sign_height"] == pytest.approx(1.11), "the other edit must not be lost"
+
+
+def test_tags_one_by_one_and_the_pantry_grid(page, service):
+    m = active_map(service)
+    spot = free_spot(m)
+    start_editing(page, service)
+    page.click("button[data-tool='add-tag']")
+    page.mouse.click(*world_to_client(page, *spot))
+    form = page.locator("#selection-form form")
+    form.wait_for()
+    form.locator("input[name=uid]").fill("not-hex")
+    form.locator("button[type=submit]").click()
+    assert "hexadecimal" in page.text_content("#banner-title")
+    form.locator("input[name=uid]").fill("0aBC1234")
+    form.locator("button[type=submit]").click()
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    status, _, tag = service.request("GET", "/api/tags/0ABC1234")
+    assert status == 200 and tag["x"] == pytest.approx(spot[0], abs=0.05)
+
+    # The grid: a 3 x 2 patch at 5 cm in a free corner of the floor, as one new version.
+    before = active_map(service)
+    gx, gy = free_spot(before, avoid=[spot])
+    page.click("#pantry-details summary")
+    grid = page.locator("#grid-form")
+    for name, value in (("x0", gx), ("y0", gy), ("x1", gx + 0.10), ("y1", gy + 0.05), ("spacing", 5)):
+        grid.locator(f"input[name={name}]").fill(f"{value:.3f}")
+    page.click("#grid-preview")
+    assert page.locator("#map .preview-tag").count() == 6
+    grid.locator("button.primary").click()
+    page.wait_for_function("() => /Tag grid/.test(document.querySelector('#banner-title').textContent)", timeout=15000)
+    assert "added" in page.text_content("#banner-title"), page.text_content("#banner")
+    after = active_map(service)
+    assert after["version"] == before["version"] + 1
+    assert len(after["tags"]) == len(before["tags"]) + 6
+
+
+def test_history_shows_the_diff_and_rolls_back(page, service, artifacts_dir):
+    before = active_map(service)
+    t = before["tables"][-1]
+    status, _, _ = service.request("PATCH", f"/api/tables/{t['number']}", {"sign_yaw": round(t["sign_yaw"] + 0.5, 4)},
+                                   token=service.tokens["ed"], headers={"If-Match": f'"{before["version"]}"'})
+    assert status == 200
+    open_dashboard(page, service)
+    login(page, "ed", service.tokens["ed"])
+    page.click(".tabs [data-tab=history]")
+    row = page.locator(f"#versions tbody tr[data-version='{before['version']}']")
+    row.click()
+    page.wait_for_selector("#diff li")
+    diff = page.text_content("#diff")
+    assert f"change table {t['number']}" in diff and "sign yaw" in diff
+    page.screenshot(path=str(artifacts_dir / "dashboard-history.png"))
+    page.click("#activate")
+    page.wait_for_function("() => /is active again/.test(document.querySelector('#banner-title').textContent)")
+    now = active_map(service)
+    assert now["version"] > before["version"] + 1
+    back = next(x for x in now["tables"] if x["number"] == t["number"])
+    assert back["sign_yaw"] == pytest.approx(t["sign_yaw"])
+
+
+# -- roles ---------------------------------------------------------------------------------------
+def test_a_viewer_sees_no_editing_controls_and_the_server_refuses_anyway(page, service, artifacts_dir):
+    m = active_map(service)
+    open_dashboard(page, service)
+    assert not page.is_visible("#edit-toggle"), "not logged in: no editing"
+    login(page, "vera", service.tokens["vera"])
+    assert page.text_content("#who").startswith("vera (viewer)")
+    for sel in ("#edit-toggle", "#edit-tools", "#editor-panel", ".set-pose"):
+        assert not page.is_visible(sel), f"{sel} must be hidden from a viewer"
+    page.click(".tabs [data-tab=history]")
+    page.locator("#versions tbody tr").first.click()
+    assert not page.is_visible("#activate")
+    page.screenshot(path=str(artifacts_dir / "dashboard-viewer.png"))
+    # Forcing the request from the viewer's logged-in page: refused, nothing stored.
+    spot = free_spot(m)
+    status = page.evaluate("""async ([x, y, v]) => (await fetch('/api/tables', {method: 'POST',
+        headers: {'Content-Type': 'application/json', 'If-Match': `"${v}"`},
+        body: JSON.stringify({number: 777, x, y, radius: 0.4, sign_height: 1.2, sign_yaw: 0})})).status""",
+                           [spot[0], spot[1], m["version"]])
+    assert status == 403
+    status = page.evaluate("""async (v) => (await fetch('/api/map', {method: 'PUT',
+        headers: {'Content-Type': 'application/json', 'If-Match': `"${v}"`}, body: JSON.stringify({tables: []})})).status""",
+                           m["version"])
+    assert status == 403
+    assert active_map(service) == m
+
+
+def test_a_wrong_token_says_so_and_logs_nobody_in(page, service):
+    open_dashboard(page, service)
+    page.click("#login-button")
+    page.fill("#login-dialog input[name=name]", "ed")
+    page.fill("#login-dialog input[name=token]", "not-the-token")
+    page.click("#login-dialog button[value=login]")
+    page.wait_for_function("() => document.querySelector('#login-error').textContent.length > 0")
+    assert "do not match" in page.text_content("#login-error")
+    assert page.get_attribute("body", "data-role") == "none"
+
+
+# -- robots and the 3D view (need the ENGINE's simulated fleet and the SERVICE's viser scene) ------
+def running_robots(service) -> list[dict]:
+    return [r for r in service.get("/api/robots") if r.get("mode") != "offline"]
+
+
+def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
+    if not running_robots(service):
+        pytest.skip(f"no simulated robots are running in this build: {service.get('/api/health').get('problems')}")
+    open_dashboard(page, service)
+    page.wait_for_selector("#map .robot[data-x]", timeout=30000)
+    rid = page.get_attribute("#map .robot[data-x]", "data-robot")
+    sel = f"#map .robot[data-robot='{rid}']"
+
+    def pos():
+        return float(page.get_attribute(sel, "data-x")), float(page.get_attribute(sel, "data-y"))
+
+    p0 = pos()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) < 0.05:
+        page.wait_for_timeout(250)
+    p1 = pos()
+    assert math.hypot(p1[0] - p0[0], p1[1] - p0[1]) >= 0.05, "the robot marker should move"
+    # The marker is drawn at the pose over REST (same robot, fresh pose within a few cm of motion).
+    card = page.locator(f".robot-card[data-robot='{rid}']")
+    headline = card.locator(".headline").text_content()
+    assert any(w in headline for w in ("Knows", "Searching", "Going by", "Not sure", "Lost", "Not located", "At the pantry",
+                                       "Working", "No news"))
+    assert page.locator(f"{sel} .cov").get_attribute("visibility") == "visible"
+    assert len(page.get_attribute(f"#map .trail[data-robot='{rid}']", "points").split()) >= 2
+    page.wait_for_function(f"() => Number(document.querySelector(\".robot-card[data-robot='{rid}'] img.camera\").dataset.loaded || 0) > 0",
+                           timeout=20000)
+    page.screenshot(path=str(artifacts_dir / "dashboard-robots.png"))
+
+
+def test_the_3d_view_loads_in_its_tab(page, service, artifacts_dir):
+    status, _, viz = service.request("GET", "/api/viz")
+    if status != 200:
+        pytest.skip(f"the viser scene is not running in this build: {viz}")
+    open_dashboard(page, service)
+    page.click(".tabs [data-tab=viz]")
+    frame_el = page.wait_for_selector("#viz-frame[src]")
+    assert str(service.viz_port) in frame_el.get_attribute("src")
+    frame = frame_el.content_frame()
+    frame.wait_for_load_state("load", timeout=20000)
+    frame.wait_for_selector("canvas", timeout=30000)
+    page.wait_for_timeout(1500)
+    page.screenshot(path=str(artifacts_dir / "dashboard-3d.png"))
