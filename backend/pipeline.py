@@ -40,7 +40,7 @@ from backend.localization.measurements import (
 
 log = logging.getLogger(__name__)
 
-PUBLISH_PERIOD_S = 0.02            # ≥ 50 Hz
+PUBLISH_PERIOD_S = 0.016           # 62.5 Hz on a fixed schedule: ≥ 50 Hz even with jitter
 TAG_PASS_GAP_S = 0.35              # reads of one tag closer than this are one pass over it
 SIGN_HEIGHT_TOLERANCE = 0.35       # m: a "sign" far off its table's sign height is not that sign
 HEAD_SEARCH_STEP = math.radians(50.0)
@@ -366,9 +366,10 @@ class RobotPipeline:
                 "yaw": p["yaw"], "cov": p["cov"], "mode": p["mode"], "sources": p["sources"]}
 
     def _event_loop(self) -> None:
+        next_due = time.monotonic()
         while not self._stop.is_set():
             try:
-                ev = self.devices.get(timeout=PUBLISH_PERIOD_S / 2)
+                ev = self.devices.get(timeout=max(0.0, min(PUBLISH_PERIOD_S, next_due - time.monotonic())))
             except Exception as exc:  # noqa: BLE001
                 log.warning("robot %s: reading devices: %s", self.name, exc)
                 time.sleep(PUBLISH_PERIOD_S)
@@ -391,8 +392,10 @@ class RobotPipeline:
                         self.on_event("device_fault", {"robot": self.name, "device": ev.device,
                                                        "message": ev.message})
             now = time.monotonic()
-            if now - self._last_publish >= PUBLISH_PERIOD_S:
-                self._last_publish = now
+            if now >= next_due:
+                next_due += PUBLISH_PERIOD_S
+                if next_due < now:          # fell behind (a slow publish): restart the schedule
+                    next_due = now + PUBLISH_PERIOD_S
                 with self._lock:
                     p = self.localizer.pose()
                 if p is not None:

@@ -1,0 +1,173 @@
+"""RobotPipeline over a device set: live threads, ≥ 50 Hz poses, set pose, failed devices."""
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from backend.pipeline import Localizer, RobotPipeline
+from drivers.devices import DeviceSet, LogDeviceSet
+from drivers.events import DeviceFault, GyroYaw, TagRead, WheelTicks
+from engine_synthetic import WHEEL_BASE, SyntheticRun
+
+ROBOT = {"wheel_radius": 0.05, "wheel_base": WHEEL_BASE, "ticks_per_rev": 4096,
+         "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+         "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
+MAP = {"name": "m", "tables": [{"number": 1, "x": 1.0, "y": 1.0, "sign_height": 1.2}], "tags": []}
+TICKS_PER_M = 4096 / (2 * math.pi * 0.05)
+
+
+def synthetic_log(logdir: Path, seconds: float, seed: int = 0) -> SyntheticRun:
+    """Wheels and gyro at 50 Hz from the synthetic robot, with truth, as a sensor log."""
+    run = SyntheticRun(seed, slip=0.0)
+    logdir.mkdir(parents=True)
+    (logdir / "robot.json").write_text(json.dumps(ROBOT))
+    left = right = 0.0
+    with (logdir / "log.jsonl").open("w") as fh:
+        for _ in range(int(seconds / 0.02)):
+            inc = run.step()
+            left += inc.d_left
+            right += inc.d_right
+            g = run.gyro()
+            fh.write(json.dumps({"t": run.t, "type": "wheels", "left_ticks": int(left * TICKS_PER_M),
+                                 "right_ticks": int(right * TICKS_PER_M)}) + "\n")
+            fh.write(json.dumps({"t": run.t, "type": "gyro", "yaw": g.yaw}) + "\n")
+            fh.write(json.dumps({"t": run.t, "type": "truth", "x": float(run.pose[0]), "y": float(run.pose[1]),
+                                 "yaw": float(run.pose[2])}) + "\n")
+    return run
+
+
+def test_pipeline_publishes_at_50hz_after_set_pose(tmp_path):
+    run = synthetic_log(tmp_path / "log", seconds=3.0)
+    devices = LogDeviceSet(tmp_path / "log", realtime=True, speed=1.0, load_images=False)
+    published: list[dict] = []
+    events: list[tuple[str, dict]] = []
+    lock = threading.Lock()
+
+    def publish(p):
+        with lock:
+            published.append(p)
+
+    pipe = RobotPipeline("r1", ROBOT, MAP, None, devices, publish, on_event=lambda k, d: events.append((k, d)))
+    truth = dict((round(t, 2), p) for t, p in run.truth)
+    pipe.start()
+    try:
+        time.sleep(0.2)
+        assert pipe.pose() is None           # LOST: nothing to publish
+        start = truth[round(pipe.diagnostics()["t"], 2)]
+        pipe.set_pose(float(start[0]), float(start[1]), float(start[2]), np.diag([1e-4, 1e-4, 1e-4]))
+        t0 = time.monotonic()
+        time.sleep(1.5)
+        with lock:
+            n = len(published)
+            last = published[-1]
+        rate = n / (time.monotonic() - t0)
+    finally:
+        pipe.close()
+    assert rate >= 50.0, rate
+    assert set(last) == {"robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources"}
+    assert last["robot"] == "r1" and last["frame"] == "map" and len(last["cov"]) == 9
+    assert last["mode"] == "TRACKING" and "set_pose" in last["sources"]
+    # Odometry from the staff pose follows the truth (no slip in this log).
+    tp = truth[round(last["stamp"], 2)]
+    assert math.hypot(last["x"] - tp[0], last["y"] - tp[1]) < 0.05
+    assert any(k == "localization" and d["event"] == "set_pose" for k, d in events)
+    d = pipe.diagnostics()
+    assert d["robot"] == "r1" and d["published"] >= n
+
+
+class BrokenCamera:
+    """A camera that cannot be opened (unplugged)."""
+
+    emit = None
+
+    def start(self):
+        raise OSError("camera /dev/video0 not found")
+
+    def close(self):
+        pass
+
+    def health(self):
+        return {"device": "camera", "connected": False, "frames": 0, "errors": 1, "last_seen": None}
+
+
+class ListDriver:
+    """Emits pre-made events from a thread, like a driver would."""
+
+    def __init__(self, events):
+        self.events = events
+        self.emit = None
+        self._th = None
+
+    def start(self):
+        def run():
+            for e in self.events:
+                self.emit(e)
+                time.sleep(0.001)
+        self._th = threading.Thread(target=run, daemon=True)
+        self._th.start()
+
+    def close(self):
+        if self._th:
+            self._th.join(timeout=2)
+
+    def health(self):
+        return {"device": "list", "connected": True, "frames": len(self.events), "errors": 0, "last_seen": None}
+
+
+def test_failed_camera_is_a_warning_not_a_crash():
+    now = time.time()
+    evs = [WheelTicks(now + 0.02 * k, 10 * k, 10 * k) for k in range(50)]
+    evs.append(DeviceFault(now + 1.0, "camera", "frame timeout"))
+    devices = DeviceSet({"wheels": ListDriver(evs)}, camera=BrokenCamera())
+    faults = []
+    pipe = RobotPipeline("r2", ROBOT, MAP, None, devices, lambda p: None,
+                         on_event=lambda k, d: faults.append(d) if k == "device_fault" else None)
+    pipe.start()
+    try:
+        time.sleep(0.4)
+        health = pipe.device_health()
+        diag = pipe.diagnostics()
+    finally:
+        pipe.close()
+    assert any("did not start cleanly" in w for w in diag["warnings"])
+    assert health["camera"]["connected"] is False and "warning" in health["camera"]
+    assert diag["counters"]["faults"] >= 1 and faults and faults[0]["device"] == "camera"
+
+
+def test_tag_pass_becomes_one_fix_at_its_middle():
+    loc = Localizer(ROBOT, MAP)
+    loc.set_pose(0.0, 1.0, 2.0, 0.0, np.diag([0.02 ** 2, 0.02 ** 2, 1e-4]))
+    k = TICKS_PER_M * 0.1 * 0.04    # 0.1 m/s, 40 ms per wheels line
+    reader_x = 1.0 + 0.14951
+    reads = 0
+    for i in range(1, 30):
+        t = 0.04 * i
+        loc.handle(WheelTicks(t, int(k * i), int(k * i)))
+        # The middle reader passes over a tag at x = reader_x + 0.5 (reached at t = 0.5 s), read for ±0.1 s.
+        if abs(t - 0.5) <= 0.1:
+            loc.handle(TagRead(t, "middle", "04AABBCCDDEEFF", reader_x + 0.05, 2.0))
+            reads += 1
+    fixes = [f for f in loc.estimator.fixes if f["source"] == "rfid"]
+    assert len(fixes) == 1
+    assert abs(fixes[0]["t"] - 0.5) < 0.03
+    assert reads >= 5 and loc.counters["tag_reads"] == reads
+    assert loc.pose()["mode"] == "PRECISE"
+    # An unknown reader name is counted, not used.
+    loc.handle(TagRead(1.3, "rear", "04AABBCCDDEEFF", 0.0, 0.0))
+    assert loc.counters["tag_unknown_reader"] == 1
+
+
+def test_encoder_jump_is_ignored_with_a_fault():
+    loc = Localizer(ROBOT, MAP)
+    loc.set_pose(0.0, 1.0, 2.0, 0.0)
+    loc.handle(WheelTicks(0.0, 0, 0))
+    loc.handle(WheelTicks(0.02, 10_000_000, 10_000_000))    # 766 m in 20 ms: a reset, not motion
+    assert loc.counters["faults"] == 1
+    assert abs(loc.pose()["x"] - 1.0) < 1e-9
+    loc.handle(GyroYaw(0.04, 0.3))
+    assert loc.pose() is not None
