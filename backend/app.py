@@ -1,28 +1,296 @@
-"""create_app(settings): the FastAPI service."""
+"""create_app(settings): the FastAPI service — routers, and a lifespan that opens the store,
+seeds an empty one with the demo restaurant, starts the pipelines (the simulator by default),
+the pose recorder and the viser scene, and stops them all on shutdown."""
 from __future__ import annotations
 
+import importlib
+import json
+import logging
+import threading
+from contextlib import asynccontextmanager
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
-from fastapi import FastAPI
-from fastapi.responses import HTMLResponse
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 
+from backend.api import api_router
+from backend.api.deps import ApiError, api_error_response, jsonable
+from backend.bus import Bus
 from backend.settings import Settings
+from backend.store import maps as map_repo
+from backend.store import robots as robot_repo
+from backend.store.db import Database
 
+log = logging.getLogger(__name__)
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
+VERSION = "0.1.0"
+
+
+class PoseRecorder:
+    """Writes the pose log: at most `rate_hz` poses per robot, pruned to `retention_s` behind the
+    newest pose (by stamp, so simulated and wall-clock time both work). Its own thread, so a slow
+    disk never slows a pipeline."""
+
+    def __init__(self, db: Database, bus: Bus, rate_hz: float, retention_s: float):
+        self.db, self.bus = db, bus
+        self.period = 1.0 / rate_hz if rate_hz > 0 else 0.0
+        self.retention_s = retention_s
+        self._last: dict[str, float] = {}
+        self._newest = float("-inf")
+        self._stop = threading.Event()
+        self._sub = bus.subscribe()
+        self._thread = threading.Thread(target=self._run, name="pose-recorder", daemon=True)
+        self.written = 0
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def record(self, batch: list[dict]) -> None:
+        rows = []
+        for message in batch:
+            if message.get("type") != "pose":
+                continue
+            pose = message["data"]
+            stamp = float(pose["stamp"])
+            last = self._last.get(pose["robot"])
+            if last is not None and stamp - last < self.period and stamp >= last:
+                continue
+            self._last[pose["robot"]] = stamp
+            self._newest = max(self._newest, stamp)
+            rows.append(pose)
+        if not rows:
+            return
+        with self.db.write() as conn:
+            for pose in rows:
+                self.written += robot_repo.log_pose(conn, pose)
+            robot_repo.prune_poses(conn, self._newest - self.retention_s)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            batch = self._sub.wait(timeout=0.5)
+            try:
+                self.record(batch)
+            except Exception:
+                log.exception("pose recorder: could not write the pose log")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._sub.close()
+        self._thread.join(timeout=5)
+
+
+class Runtime:
+    """Everything the service runs; `app.state.runtime`."""
+
+    def __init__(self, settings: Settings):
+        self.settings = settings
+        self.bus = Bus()
+        self.db: Database | None = None
+        self.fleet: Any = None
+        self.fleet_error: str | None = None
+        self.viz: Any = None
+        self.recorder: PoseRecorder | None = None
+        self.problems: list[str] = []
+        self.schema_version = 0
+
+    # -- start ----------------------------------------------------------------------------
+    def start(self) -> None:
+        s = self.settings
+        self.db = Database(s.db_path)
+        self.db.migrate()
+        self.schema_version = self.db.schema_version()
+        self.seed()
+        self.recorder = PoseRecorder(self.db, self.bus, s.pose_log_rate_hz, s.pose_log_retention_s)
+        self.recorder.start()
+        self.start_fleet()
+        if s.viz_enabled:
+            self.start_viz()
+
+    def active_map(self) -> dict | None:
+        with self.db.read() as conn:
+            try:
+                return map_repo.load(conn)
+            except map_repo.MapNotFound:
+                return None
+
+    def seed(self) -> None:
+        """An empty database gets the configured map file, or else the demo restaurant."""
+        if self.active_map() is not None:
+            return
+        s = self.settings
+        if s.map_file is not None:
+            try:
+                doc = json.loads(Path(s.map_file).read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise RuntimeError(f"cannot import the map file {s.map_file}: {exc}") from None
+            with self.db.write() as conn:
+                map_repo.save_version(conn, doc, author="import", message=f"imported {Path(s.map_file).name}")
+            log.info("imported the map %s", s.map_file)
+            return
+        if not s.seed_demo:
+            return
+        demo = _optional("drivers.sim.demo")
+        if demo is None:
+            self.problems.append("the demo restaurant (drivers.sim.demo) is not available; the map is empty")
+            log.warning("drivers.sim.demo is missing: the database starts without a map")
+            return
+        with self.db.write() as conn:
+            map_repo.save_version(conn, demo.demo_map(), author="seed", message="the demo restaurant")
+        log.info("seeded the database with the demo restaurant")
+
+    def _on_event(self, kind: str, data: Any = None) -> None:
+        """Pipeline events onto the bus: `on_event(kind, data)` with data naming its robot.
+        Device faults become the WebSocket's `device` messages; others keep their kind."""
+        data = dict(data) if isinstance(data, dict) else {"message": str(data)}
+        if kind in ("device_fault", "device"):
+            self.bus.publish_event("device", {"robot": data.get("robot"), "device": data.get("device"),
+                                              "status": data.get("status", "fault"),
+                                              "message": data.get("message", "")})
+        else:
+            self.bus.publish_event(kind, jsonable(data))
+
+    def start_fleet(self) -> None:
+        s = self.settings
+        map_file = self.active_map()
+        pipeline_mod = _optional("backend.pipeline")
+        if pipeline_mod is None:
+            self.fleet_error = "backend.pipeline is not installed in this build"
+            log.warning("no robots: %s", self.fleet_error)
+            return
+        if map_file is None:
+            self.fleet_error = "there is no map; import one (PUT /api/map) and restart"
+            log.warning("no robots: %s", self.fleet_error)
+            return
+        try:
+            if s.sim:
+                self.fleet = pipeline_mod.start_sim_fleet(map_file, self.bus.publish_pose, on_event=self._on_event,
+                                                          robots=s.sim_robots, seed=s.sim_seed)
+            elif s.robots:
+                self.fleet = self._start_hardware(pipeline_mod, map_file)
+            else:
+                self.fleet_error = "no robots configured (serve --sim, or --config FILE with a robots list)"
+                return
+        except Exception as exc:
+            self.fleet_error = f"the pipelines failed to start: {exc}"
+            log.exception("no robots: the pipelines failed to start")
+            return
+        self._register_robots()
+
+    def _start_hardware(self, pipeline_mod: Any, map_file: dict) -> Any:
+        devices_mod = importlib.import_module("drivers.devices")
+        calib_mod = importlib.import_module("backend.vision.calibration")
+        pipelines = {}
+        for cfg in self.settings.robots:
+            base = Path(cfg.get("_base", "."))
+            name = cfg["name"]
+            try:
+                robot_file = cfg.get("geometry") or json.loads((base / cfg["robot_file"]).read_text())
+                calib = calib_mod.StereoCalibration.load(base / (cfg.get("calibration") or robot_file["calibration"]))
+                devices = devices_mod.DeviceSet.from_config(cfg.get("devices") or {})
+                p = pipeline_mod.RobotPipeline(name, robot_file, map_file, calib, devices, self.bus.publish_pose,
+                                               on_event=self._on_event)
+                p.start()
+                pipelines[name] = p
+                with self.db.write() as conn:
+                    robot_repo.upsert_robot(conn, name, robot_file, devices=cfg.get("devices") or {})
+            except Exception as exc:  # one broken robot is a warning, never the whole service
+                self.problems.append(f"robot {name} did not start: {exc}")
+                log.exception("robot %s did not start", name)
+        return SimpleNamespace(pipelines=pipelines, close=lambda: [p.close() for p in pipelines.values()])
+
+    def _register_robots(self) -> None:
+        demo = _optional("drivers.sim.demo")
+        for name in (getattr(self.fleet, "pipelines", None) or {}):
+            with self.db.write() as conn:
+                if robot_repo.get_robot(conn, name) is None:
+                    geometry = demo.demo_robot(name) if (demo and self.settings.sim) else {}
+                    robot_repo.upsert_robot(conn, name, geometry, devices={"sim": True} if self.settings.sim else {})
+
+    def start_viz(self) -> None:
+        try:
+            from backend.viz import VizScene
+
+            self.viz = VizScene(self.settings.host, self.settings.viz_port, self.bus, map_provider=self.active_map,
+                                fleet=lambda: self.fleet, rate_hz=self.settings.viz_rate_hz,
+                                robots_provider=self._robot_geometries)
+            self.viz.start()
+        except Exception as exc:  # the 3D view is optional; the service runs without it
+            self.viz = None
+            self.problems.append(f"the 3D scene did not start: {exc}")
+            log.exception("the viser scene did not start")
+
+    def _robot_geometries(self) -> dict[str, dict]:
+        with self.db.read() as conn:
+            return {r["name"]: r["geometry"] for r in robot_repo.list_robots(conn)}
+
+    # -- stop -----------------------------------------------------------------------------
+    def close(self) -> None:
+        for what, stop in (("viz", lambda: self.viz and self.viz.close()),
+                           ("fleet", lambda: self.fleet and self.fleet.close()),
+                           ("recorder", lambda: self.recorder and self.recorder.close()),
+                           ("db", lambda: self.db and self.db.close())):
+            try:
+                stop()
+            except Exception:
+                log.exception("stopping the %s failed", what)
+
+
+def _optional(module: str) -> Any:
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        if exc.name and module.startswith(exc.name):
+            return None
+        raise
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
-    app = FastAPI(title="Tableside", version="0.1.0")
+    runtime = Runtime(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        runtime.start()
+        try:
+            yield
+        finally:
+            runtime.close()
+
+    app = FastAPI(title="Tableside", version=VERSION, lifespan=lifespan,
+                  description="Localization and operations for restaurant service robots. Metres, radians, `map` frame.")
     app.state.settings = settings
+    app.state.runtime = runtime
 
-    @app.get("/api/health")
-    def health() -> dict:
-        return {"status": "ok"}
+    if settings.cors_origins:  # closed unless origins are configured
+        app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_credentials=True,
+                           allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+                           allow_headers=["Authorization", "Content-Type", "If-Match"], expose_headers=["ETag"])
 
-    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def index() -> str:
-        page = FRONTEND_DIR / "index.html"
-        return page.read_text() if page.exists() else "<h1>Tableside</h1>"
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        return api_error_response(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        parts = [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'body') or 'body'}: {e.get('msg')}"
+                 for e in errors[:5]]
+        return JSONResponse({"detail": "; ".join(parts) or "invalid request",
+                             "errors": jsonable([{"loc": e.get("loc"), "msg": e.get("msg"), "type": e.get("type")}
+                                                 for e in errors])}, status_code=422)
+
+    app.include_router(api_router)
+
+    if (FRONTEND_DIR / "index.html").exists():
+        app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")
+    else:
+        @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+        def index() -> str:
+            return "<h1>Tableside</h1><p>The dashboard is not built; the API is at <a href='/docs'>/docs</a>.</p>"
 
     return app

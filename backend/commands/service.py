@@ -1,23 +1,43 @@
-"""serve, migrate: running the service and its database."""
+"""serve, migrate, user add/list/remove, backup, restore: running the service and its database."""
 from __future__ import annotations
 
+import logging
 import sqlite3
 from pathlib import Path
 
 from backend.commands import CliError, emit
 
+DEFAULT_DB = "var/tableside.db"
+log = logging.getLogger(__name__)
+
+
+def _open(db_path: str):
+    from backend.store.db import Database
+    from backend.store.migrate import MigrationError
+
+    try:
+        db = Database(db_path)
+        db.migrate()
+    except (sqlite3.DatabaseError, MigrationError) as exc:
+        raise CliError(f"{db_path}: {exc}") from None
+    return db
+
 
 def _migrate(args) -> int:
-    from backend.store.migrate import migrate
+    from backend.store.db import Database
+    from backend.store.migrate import MigrationError
 
-    db = Path(args.db)
-    db.parent.mkdir(parents=True, exist_ok=True)
-    conn = sqlite3.connect(db)
     try:
-        newly = migrate(conn)
-    finally:
-        conn.close()
-    emit({"db": str(db), "applied": newly}, args.json, f"{db}: applied {newly or 'nothing, up to date'}")
+        db = Database(args.db)
+        try:
+            newly = db.migrate()
+            version = db.schema_version()
+        finally:
+            db.close()
+    except (sqlite3.DatabaseError, MigrationError) as exc:
+        raise CliError(f"{args.db}: {exc}") from None
+    emit({"db": str(args.db), "applied": newly, "version": version}, args.json,
+         f"{args.db}: applied {newly or 'nothing, up to date'} (schema version {version})")
     return 0
 
 
@@ -25,27 +45,149 @@ def _serve(args) -> int:
     import uvicorn
 
     from backend.app import create_app
-    from backend.settings import Settings
+    from backend.settings import Settings, SettingsError
 
     if args.config and args.sim:
         raise CliError("choose --sim or --config FILE, not both")
-    settings = Settings(db_path=Path(args.db), host=args.host, port=args.port, viz_port=args.viz_port,
-                        sim=not args.config, config_file=Path(args.config) if args.config else None)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    try:
+        settings = Settings.load(args.config, host=args.host, port=args.port, viz_port=args.viz_port,
+                                 db_path=args.db, sim=True if args.sim else (False if args.config else None))
+    except SettingsError as exc:
+        raise CliError(str(exc)) from None
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def _user_add(args) -> int:
+    from backend.store import users
+
+    db = _open(args.db)
+    try:
+        with db.write() as conn:
+            token = users.add_user(conn, args.name, args.role)
+    except users.UserError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        db.close()
+    emit({"name": args.name, "role": args.role, "token": token}, args.json,
+         f"created {args.role} {args.name}; token (shown once, keep it safe): {token}")
+    return 0
+
+
+def _user_list(args) -> int:
+    from backend.store import users
+
+    db = _open(args.db)
+    try:
+        with db.read() as conn:
+            rows = users.list_users(conn)
+    finally:
+        db.close()
+    emit(rows, args.json, "\n".join(f"{r['name']}\t{r['role']}\t{r['created_at']}" for r in rows) or "no users")
+    return 0
+
+
+def _user_remove(args) -> int:
+    from backend.store import users
+
+    db = _open(args.db)
+    try:
+        with db.write() as conn:
+            if not users.delete_user(conn, args.name):
+                raise CliError(f"there is no user {args.name!r}")
+    finally:
+        db.close()
+    emit({"removed": args.name}, args.json, f"removed {args.name}")
+    return 0
+
+
+def _backup(args) -> int:
+    if not Path(args.db).exists():
+        raise CliError(f"{args.db} does not exist")
+    db = _open(args.db)
+    try:
+        db.backup(args.out)
+    finally:
+        db.close()
+    emit({"db": args.db, "backup": args.out}, args.json, f"backed up {args.db} to {args.out}")
+    return 0
+
+
+def _restore(args) -> int:
+    from backend.store.migrate import MigrationError, migrate
+
+    src = Path(args.backup)
+    if not src.exists():
+        raise CliError(f"{src} does not exist")
+    try:  # check the backup before it replaces anything
+        conn = sqlite3.connect(f"file:{src}?mode=ro", uri=True)
+        try:
+            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        raise CliError(f"{src} is not a Tableside database: {exc}") from None
+    if ok != "ok" or "schema_migrations" not in tables:
+        raise CliError(f"{src} is not a sound Tableside database (integrity: {ok})")
+    target = sqlite3.connect(args.db)
+    try:
+        source = sqlite3.connect(src)
+        try:
+            source.backup(target)
+        finally:
+            source.close()
+        migrate(target)
+    except MigrationError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        target.close()
+    emit({"db": args.db, "restored_from": str(src)}, args.json, f"restored {args.db} from {src}")
     return 0
 
 
 def register(sub) -> None:
     p = sub.add_parser("migrate", help="apply pending database migrations")
-    p.add_argument("--db", default="var/tableside.db")
+    p.add_argument("--db", default=DEFAULT_DB)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_migrate)
 
-    p = sub.add_parser("serve", help="run the service")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--viz-port", type=int, default=8080)
-    p.add_argument("--db", default="var/tableside.db")
+    p = sub.add_parser("serve", help="run the service (the simulated restaurant unless --config)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
+    p.add_argument("--viz-port", type=int, default=None, help="the 3D scene's port (default 8080)")
+    p.add_argument("--db", default=None, help=f"SQLite file (default {DEFAULT_DB})")
     p.add_argument("--sim", action="store_true", help="run the simulated restaurant (the default)")
-    p.add_argument("--config", help="a configuration file for real hardware")
+    p.add_argument("--config", help="a configuration file for real hardware (see examples/hardware.yaml)")
     p.set_defaults(func=_serve)
+
+    p = sub.add_parser("user", help="manage users")
+    usub = p.add_subparsers(dest="user_command", metavar="ACTION")
+    usub.required = True
+    a = usub.add_parser("add", help="create a user and print its token once")
+    a.add_argument("name")
+    a.add_argument("--role", required=True, choices=["viewer", "editor", "admin"])
+    a.add_argument("--db", default=DEFAULT_DB)
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_user_add)
+    a = usub.add_parser("list", help="list users")
+    a.add_argument("--db", default=DEFAULT_DB)
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_user_list)
+    a = usub.add_parser("remove", help="remove a user")
+    a.add_argument("name")
+    a.add_argument("--db", default=DEFAULT_DB)
+    a.add_argument("--json", action="store_true")
+    a.set_defaults(func=_user_remove)
+
+    p = sub.add_parser("backup", help="an online, consistent copy of the database")
+    p.add_argument("--db", default=DEFAULT_DB)
+    p.add_argument("--out", required=True)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_backup)
+
+    p = sub.add_parser("restore", help="replace the database with a checked backup")
+    p.add_argument("backup")
+    p.add_argument("--db", default=DEFAULT_DB)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_restore)

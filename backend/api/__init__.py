@@ -1,0 +1,8 @@
+"""The REST and WebSocket API under /api: one router per resource."""
+from fastapi import APIRouter
+
+from backend.api import auth, maps, misc, pantry, robots, signs, tables, tags, ws
+
+api_router = APIRouter(prefix="/api")
+for module in (misc, auth, maps, tables, tags, pantry, robots, signs, ws):
+    api_router.include_router(module.router)

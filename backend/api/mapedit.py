@@ -1,0 +1,93 @@
+"""One way to change the map: read the active version, check If-Match, apply the edit, validate,
+write a new version in the same transaction, then tell the pipelines and the bus.
+
+A write without If-Match is applied to the current version (last writer wins for that client,
+but still atomically; the dashboard always sends If-Match). `PUT /api/map` requires it.
+"""
+from __future__ import annotations
+
+import logging
+import re
+from typing import Any, Callable
+
+from fastapi import Response
+
+from backend.api.deps import ApiError
+from backend.bus import Bus
+from backend.store import maps as map_repo
+from backend.store.db import Database
+from backend.store.validation import validate_map
+
+log = logging.getLogger(__name__)
+_ETAG = re.compile(r'^\s*(?:W/)?"?(\d+)"?\s*$')
+
+
+def parse_if_match(header: str | None, *, required: bool = False) -> int | None:
+    if header is None or header.strip() == "*":
+        if required and header is None:
+            raise ApiError(428, 'this write replaces the whole map: send If-Match: "<version>" of the map you edited '
+                                '(GET /api/map answers it in ETag)')
+        return None
+    m = _ETAG.match(header)
+    if not m:
+        raise ApiError(400, f'If-Match must be the map version in quotes, e.g. "12"; got {header!r}')
+    return int(m.group(1))
+
+
+def etag(version: int) -> str:
+    return f'"{version}"'
+
+
+def _problem_key(p: dict) -> tuple:
+    return (p["kind"], p.get("table"), p.get("tag"), p.get("other"))
+
+
+def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str, if_match: int | None,
+               edit: Callable[[dict], Any], only_new_problems: bool = True) -> tuple[dict, Any]:
+    """Run `edit(map_dict)` (mutates it in place; returns what the route answers) and commit a new
+    version. Refuses, changing nothing: 409 on a stale If-Match (with both versions), 422 with
+    `problems` when the edit makes the map invalid. With `only_new_problems`, problems the map
+    already had do not block an unrelated edit."""
+    with db.write() as conn:
+        current_v = map_repo.active_version(conn)
+        if current_v is None:
+            current = {"name": "restaurant", "sign_diameter": map_repo.DEFAULT_SIGN_DIAMETER, "tables": [],
+                       "tags": [], "pantry": None, "walls": []}
+        else:
+            current = map_repo.load(conn, current_v)
+        if if_match is not None and if_match != current_v:
+            try:
+                yours = map_repo.load(conn, if_match)
+            except map_repo.MapNotFound:
+                yours = None
+            raise ApiError(409, f"the map changed since you loaded it: you edited version {if_match}, the active "
+                                f"version is {current_v}; reload, redo your change and send If-Match: \"{current_v}\"",
+                           your_version=if_match, current_version=current_v, yours=yours, current=current)
+        draft = map_repo.edited(current)
+        result = edit(draft)
+        problems = validate_map(draft)
+        if only_new_problems and problems:
+            before = {_problem_key(p) for p in validate_map(current)}
+            problems = [p for p in problems if _problem_key(p) not in before]
+        if problems:
+            raise ApiError(422, "; ".join(p["message"] for p in problems[:5]), problems=problems)
+        version = map_repo.save_version(conn, draft, author=author, message=message, expected_version=current_v)
+        saved = map_repo.load(conn, version)
+    # Committed and durable: now the running pipelines and the clients hear of it.
+    notify_map_change(fleet, bus, saved)
+    return saved, result
+
+
+def notify_map_change(fleet: Any, bus: Bus, map_file: dict) -> None:
+    for name, pipeline in (getattr(fleet, "pipelines", None) or {}).items():
+        try:
+            pipeline.update_map(map_file)
+        except Exception:  # a pipeline that chokes on a map must not undo a committed edit
+            log.exception("robot %s refused map version %s", name, map_file.get("version"))
+            bus.publish_event("device", {"robot": name, "device": "pipeline", "status": "error",
+                                         "message": f"could not load map version {map_file.get('version')}"})
+    bus.publish_event("map", {"version": map_file["version"]})
+
+
+def set_etag(response: Response, version: int) -> None:
+    response.headers["ETag"] = etag(version)

@@ -1,0 +1,89 @@
+"""The map: the active version (export/import), its versions, diffs, activation and validation."""
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Header, Query, Response
+
+from backend.api.deps import ApiError, BusDep, DbDep, Editor, FleetDep, Reader
+from backend.api.mapedit import apply_edit, parse_if_match, set_etag
+from backend.api.schemas import MapImport, MapPublic, MapVersion, ValidationResult
+from backend.store import maps as map_repo
+from backend.store.validation import validate_map
+
+router = APIRouter(prefix="/map", tags=["map"])
+
+
+def _load(db, version: int | None = None) -> dict:
+    try:
+        with db.read() as conn:
+            return map_repo.load(conn, version)
+    except map_repo.MapNotFound as exc:
+        raise ApiError(404, str(exc)) from None
+
+
+@router.get("", response_model=MapPublic, summary="The active map (map-file format); ETag is its version")
+def get_map(db: DbDep, response: Response, _: Reader) -> dict:
+    m = _load(db)
+    set_etag(response, m["version"])
+    return m
+
+
+@router.put("", response_model=MapPublic, summary="Replace the whole map as a new version (If-Match required)")
+def put_map(body: MapImport, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
+            if_match: Annotated[str | None, Header()] = None) -> dict:
+    expected = parse_if_match(if_match, required=True)
+    new = body.model_dump(exclude={"version", "message"})
+    try:
+        new["walls"] = map_repo.normalize_walls(new["walls"])
+    except ValueError as exc:
+        raise ApiError(422, str(exc), problems=[{"kind": "invalid", "message": str(exc)}]) from None
+
+    def replace(draft: dict) -> None:
+        draft.clear()
+        draft.update(new)
+
+    saved, _ = apply_edit(db, fleet, bus, author=who["name"], message=body.message or "import", if_match=expected,
+                          edit=replace, only_new_problems=False)
+    set_etag(response, saved["version"])
+    return saved
+
+
+@router.get("/versions", response_model=list[MapVersion])
+def list_versions(db: DbDep, _: Reader) -> list[dict]:
+    with db.read() as conn:
+        return map_repo.list_versions(conn)
+
+
+@router.get("/versions/{version}", response_model=MapPublic)
+def get_version(version: int, db: DbDep, response: Response, _: Reader) -> dict:
+    m = _load(db, version)
+    set_etag(response, m["version"])
+    return m
+
+
+@router.post("/versions/{version}/activate", response_model=MapPublic,
+             summary="Roll back or forward: a new version copying `version` becomes active")
+def activate(version: int, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
+             if_match: Annotated[str | None, Header()] = None) -> dict:
+    old = _load(db, version)
+
+    def copy_old(draft: dict) -> None:
+        draft.clear()
+        draft.update(map_repo.edited(old))
+
+    saved, _ = apply_edit(db, fleet, bus, author=who["name"], message=f"activate version {version}",
+                          if_match=parse_if_match(if_match), edit=copy_old, only_new_problems=False)
+    set_etag(response, saved["version"])
+    return saved
+
+
+@router.get("/diff", summary="What changed between two versions")
+def diff(db: DbDep, _: Reader, from_: Annotated[int, Query(alias="from")], to: int) -> dict:
+    return map_repo.diff(_load(db, from_), _load(db, to))
+
+
+@router.post("/validate", response_model=ValidationResult, summary="Check a map without storing anything")
+def validate(_: Reader, body: Annotated[Any, Body()]) -> dict:
+    problems = validate_map(body)
+    return {"ok": not problems, "problems": problems}

@@ -1,0 +1,190 @@
+"""Robots: list, detail, live pose (from the bus), pose history (the store), diagnostics and device
+health (the pipeline), set-pose (relocalize), the camera image and the disparity image."""
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Response
+from fastapi.concurrency import run_in_threadpool
+
+from backend.api.deps import ApiError, BusDep, DbDep, Editor, FleetDep, Reader, jsonable
+from backend.api.schemas import Pose, RobotDetail, RobotSummary, SetPose
+from backend.store import maps as map_repo
+from backend.store import robots as robot_repo
+
+log = logging.getLogger(__name__)
+router = APIRouter(prefix="/robots", tags=["robots"])
+
+
+def _pipelines(fleet: Any) -> dict:
+    return dict(getattr(fleet, "pipelines", None) or {})
+
+
+def _known(db, fleet, bus) -> list[str]:
+    with db.read() as conn:
+        names = {r["name"] for r in robot_repo.list_robots(conn)}
+    return sorted(names | set(_pipelines(fleet)) | set(bus.latest_poses()))
+
+
+def _require(robot_id: str, db, fleet, bus) -> None:
+    if robot_id not in _known(db, fleet, bus):
+        raise ApiError(404, f"there is no robot {robot_id!r}; GET /api/robots lists them")
+
+
+def _pipeline(robot_id: str, fleet) -> Any:
+    p = _pipelines(fleet).get(robot_id)
+    if p is None:
+        raise ApiError(503, f"robot {robot_id!r} has no running pipeline (is the service running with --sim or a "
+                            f"hardware configuration that lists it?)")
+    return p
+
+
+def _summary(name: str, bus, fleet) -> dict:
+    pose = bus.latest_pose(name)
+    mode = (pose or {}).get("mode") or ("starting" if name in _pipelines(fleet) else "offline")
+    return {"id": name, "name": name, "mode": mode, "pose": pose}
+
+
+@router.get("", response_model=list[RobotSummary])
+def list_robots(db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> list[dict]:
+    return [_summary(n, bus, fleet) for n in _known(db, fleet, bus)]
+
+
+@router.get("/{robot_id}", response_model=RobotDetail)
+def get_robot(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
+    _require(robot_id, db, fleet, bus)
+    with db.read() as conn:
+        row = robot_repo.get_robot(conn, robot_id)
+    pipeline = _pipelines(fleet).get(robot_id)
+    devices = {}
+    if pipeline is not None:
+        try:
+            devices = jsonable(pipeline.device_health())
+        except Exception as exc:
+            devices = {"error": f"device health unavailable: {exc}"}
+    return {**_summary(robot_id, bus, fleet), "geometry": row["geometry"] if row else None,
+            "devices": devices, "running": pipeline is not None}
+
+
+@router.get("/{robot_id}/pose", response_model=Pose)
+def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
+    pose = bus.latest_pose(robot_id)
+    if pose is None:
+        _require(robot_id, db, fleet, bus)
+        raise ApiError(503, f"robot {robot_id} is not localized yet: it needs a sign in view, the pantry tags, or "
+                            f"POST /api/robots/{robot_id}/set-pose")
+    return pose
+
+
+@router.get("/{robot_id}/poses", response_model=list[Pose], summary="Pose history (downsampled) over [since, until]")
+def get_poses(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader, since: float | None = None,
+              until: float | None = None, limit: int = 10000) -> list[dict]:
+    _require(robot_id, db, fleet, bus)
+    if since is not None and until is not None and until < since:
+        raise ApiError(422, f"until ({until}) is before since ({since})")
+    with db.read() as conn:
+        return robot_repo.poses(conn, robot_id, since, until, max(1, min(limit, 100000)))
+
+
+@router.get("/{robot_id}/diagnostics")
+def get_diagnostics(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
+    _require(robot_id, db, fleet, bus)
+    return jsonable(_pipeline(robot_id, fleet).diagnostics())
+
+
+@router.get("/{robot_id}/devices")
+def get_devices(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
+    _require(robot_id, db, fleet, bus)
+    return jsonable(_pipeline(robot_id, fleet).device_health())
+
+
+@router.post("/{robot_id}/set-pose", status_code=202, summary="Relocalize: tell the estimator where the robot is")
+def set_pose(robot_id: str, body: SetPose, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor) -> dict:
+    _require(robot_id, db, fleet, bus)
+    pipeline = _pipeline(robot_id, fleet)
+    with db.read() as conn:
+        try:
+            walls = map_repo.load(conn)["walls"]
+        except map_repo.MapNotFound:
+            walls = []
+    if walls:
+        xs = [c for w in walls for c in (w[0], w[2])]
+        ys = [c for w in walls for c in (w[1], w[3])]
+        if not (min(xs) <= body.x <= max(xs) and min(ys) <= body.y <= max(ys)):
+            raise ApiError(422, f"({body.x:.2f}, {body.y:.2f}) m is outside the restaurant's walls "
+                                f"(x {min(xs):.2f}..{max(xs):.2f}, y {min(ys):.2f}..{max(ys):.2f})")
+    yaw = math.atan2(math.sin(body.yaw), math.cos(body.yaw))
+    cov = np.diag([body.sigma_xy ** 2, body.sigma_xy ** 2, body.sigma_yaw ** 2])
+    pipeline.set_pose(body.x, body.y, yaw, cov)
+    log.info("%s set the pose of %s to (%.3f, %.3f, %.3f)", who["name"], robot_id, body.x, body.y, yaw)
+    return {"robot": robot_id, "x": body.x, "y": body.y, "yaw": yaw, "cov": cov.reshape(-1).tolist()}
+
+
+def _latest_frame(robot_id: str, fleet) -> dict:
+    """The pipeline's latest stereo frame: `latest_frame() -> {"left", "right", "observations"}`."""
+    pipeline = _pipeline(robot_id, fleet)
+    getter = getattr(pipeline, "latest_frame", None)
+    if getter is None:
+        raise ApiError(503, f"robot {robot_id}'s pipeline does not expose camera frames")
+    frame = getter()
+    if not frame or frame.get("left") is None:
+        raise ApiError(503, f"robot {robot_id} has no camera frame yet")
+    return frame
+
+
+def _draw_detections(left: np.ndarray, observations: list) -> bytes:
+    import cv2
+
+    img = left.copy()
+    for o in observations or []:
+        get = (lambda k: o.get(k)) if isinstance(o, dict) else (lambda k: getattr(o, k, None))
+        c, r, n = get("center_px"), get("radius_px"), get("number")
+        if c is None or r is None:
+            continue
+        centre = (int(round(c[0])), int(round(c[1])))
+        colour = (0, 200, 0) if n is not None else (0, 0, 255)
+        cv2.circle(img, centre, int(round(r)), colour, 2)
+        cv2.putText(img, str(n) if n is not None else "?", (centre[0] + int(r) + 4, centre[1]),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.7, colour, 2)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    if not ok:
+        raise ApiError(500, "could not encode the camera frame as JPEG")
+    return buf.tobytes()
+
+
+def _disparity_png(left: np.ndarray, right: np.ndarray, max_disparity: int = 64) -> bytes:
+    import cv2
+
+    gl = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY) if left.ndim == 3 else left
+    gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=max_disparity, blockSize=5,
+                                 P1=8 * 25, P2=32 * 25, uniquenessRatio=10)
+    disp = sgbm.compute(gl, gr).astype(np.float32) / 16.0
+    valid = disp > 0
+    scaled = np.zeros(disp.shape, np.uint8)
+    scaled[valid] = np.clip(disp[valid] * (255.0 / max_disparity), 0, 255).astype(np.uint8)
+    coloured = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
+    coloured[~valid] = 0
+    ok, buf = cv2.imencode(".png", coloured)
+    if not ok:
+        raise ApiError(500, "could not encode the disparity image")
+    return buf.tobytes()
+
+
+@router.get("/{robot_id}/camera.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
+async def camera_jpg(robot_id: str, fleet: FleetDep, _: Reader) -> Response:
+    frame = _latest_frame(robot_id, fleet)
+    data = await run_in_threadpool(_draw_detections, frame["left"], frame.get("observations"))
+    return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/{robot_id}/depth.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
+async def depth_png(robot_id: str, fleet: FleetDep, _: Reader) -> Response:
+    frame = _latest_frame(robot_id, fleet)
+    if frame.get("right") is None:
+        raise ApiError(503, f"robot {robot_id} has no right image yet")
+    data = await run_in_threadpool(_disparity_png, frame["left"], frame["right"])
+    return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})

@@ -1,0 +1,201 @@
+"""Request and response schemas: separate Create / Update / Public models per resource.
+
+Metres and radians in the `map` frame. Non-finite numbers are refused everywhere
+(`allow_inf_nan=False`) and unknown fields are errors, so a typo never silently does nothing.
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+Metres = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Radians = Annotated[float, Field(ge=-100.0, le=100.0)]
+TableNumber = Annotated[int, Field(ge=1, le=999)]
+Colour = Annotated[str, StringConstraints(pattern=r"^#[0-9a-fA-F]{6}$")]
+TagUid = Annotated[str, StringConstraints(pattern=r"^[0-9a-fA-F]{2,32}$")]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# -- tables ------------------------------------------------------------------------------------
+class TableCreate(Strict):
+    number: TableNumber
+    x: Metres
+    y: Metres
+    radius: Annotated[float, Field(gt=0, le=5.0)]
+    sign_height: Annotated[float, Field(gt=0, le=4.0)]
+    sign_yaw: Radians
+    sign_diameter: Annotated[float, Field(gt=0, le=2.0)] | None = None
+    sign_colour: Colour | None = None
+
+
+class TableUpdate(Strict):
+    x: Metres | None = None
+    y: Metres | None = None
+    radius: Annotated[float, Field(gt=0, le=5.0)] | None = None
+    sign_height: Annotated[float, Field(gt=0, le=4.0)] | None = None
+    sign_yaw: Radians | None = None
+    sign_diameter: Annotated[float, Field(gt=0, le=2.0)] | None = None
+    sign_colour: Colour | None = None
+
+
+class TablePublic(BaseModel):
+    number: int
+    x: float
+    y: float
+    radius: float
+    sign_height: float
+    sign_yaw: float
+    sign_diameter: float
+    sign_colour: str | None = None
+
+
+# -- tags --------------------------------------------------------------------------------------
+class TagCreate(Strict):
+    uid: TagUid
+    x: Metres
+    y: Metres
+
+
+class TagUpdate(Strict):
+    x: Metres | None = None
+    y: Metres | None = None
+
+
+class TagPublic(BaseModel):
+    uid: str
+    x: float
+    y: float
+
+
+class TagGrid(Strict):
+    """A rectangular grid of tags, x0..x1 × y0..y1 inclusive at `spacing`; with `relative_to_pantry`
+    the corners are in the pantry's frame (x along its width, y along its depth)."""
+    x0: Metres
+    y0: Metres
+    x1: Metres
+    y1: Metres
+    spacing: Annotated[float, Field(ge=0.02, le=5.0)]
+    relative_to_pantry: bool = False
+    uid_prefix: Annotated[str, StringConstraints(pattern=r"^[0-9a-fA-F]{0,24}$")] = "7a"
+
+
+# -- pantry ------------------------------------------------------------------------------------
+class Pantry(Strict):
+    x: Metres
+    y: Metres
+    yaw: Radians
+    width: Annotated[float, Field(gt=0, le=50.0)]
+    depth: Annotated[float, Field(gt=0, le=50.0)]
+
+
+# -- the whole map -----------------------------------------------------------------------------
+class MapImport(Strict):
+    name: Annotated[str, StringConstraints(min_length=1, max_length=200)] = "restaurant"
+    sign_diameter: Annotated[float, Field(gt=0, le=2.0)] = 0.30
+    tables: list[TableCreate] = []
+    tags: list[TagCreate] = []
+    pantry: Pantry | None = None
+    walls: list = []                # segments [x0, y0, x1, y1] (other shapes are normalised)
+    version: int | None = None      # ignored on import (an export read back in carries it)
+    message: Annotated[str, StringConstraints(max_length=500)] = ""
+
+
+class MapPublic(BaseModel):
+    version: int
+    name: str
+    sign_diameter: float
+    tables: list[dict]
+    tags: list[TagPublic]
+    pantry: dict | None
+    walls: list[list[float]]
+
+
+class MapVersion(BaseModel):
+    version: int
+    created_at: str
+    author: str | None
+    message: str
+    based_on: int | None
+    active: bool
+
+
+class Problem(BaseModel):
+    kind: str
+    message: str
+    table: int | None = None
+    tag: str | None = None
+
+
+class ValidationResult(BaseModel):
+    ok: bool
+    problems: list[dict]
+
+
+# -- auth and users ----------------------------------------------------------------------------
+Role = Literal["viewer", "editor", "admin"]
+
+
+class Login(Strict):
+    name: Annotated[str, StringConstraints(min_length=1, max_length=64)]
+    token: Annotated[str, StringConstraints(min_length=1, max_length=200)]
+
+
+class Me(BaseModel):
+    name: str
+    role: Role
+
+
+class UserCreate(Strict):
+    name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9._-]{1,64}$")]
+    role: Role
+
+
+class UserPublic(BaseModel):
+    name: str
+    role: Role
+    created_at: str | None = None
+
+
+class UserCreated(BaseModel):
+    name: str
+    role: Role
+    token: str
+
+
+# -- robots ------------------------------------------------------------------------------------
+class Pose(BaseModel):
+    """DESIGN.md's pose: SE(2) in `map` with its 3×3 covariance (row-major) over (x, y, yaw)."""
+    robot: str
+    stamp: float
+    frame: Literal["map"] = "map"
+    x: float
+    y: float
+    yaw: float
+    cov: list[float]
+    mode: str | None = None
+    sources: list = []
+
+
+class RobotSummary(BaseModel):
+    id: str
+    name: str
+    mode: str
+    pose: Pose | None
+
+
+class RobotDetail(RobotSummary):
+    geometry: dict | None
+    devices: dict
+    running: bool
+
+
+class SetPose(Strict):
+    x: Metres
+    y: Metres
+    yaw: Radians
+    sigma_xy: Annotated[float, Field(gt=0, le=10.0)] = 0.10
+    sigma_yaw: Annotated[float, Field(gt=0, le=3.2)] = 0.10

@@ -1,0 +1,47 @@
+"""WebSocket /api/ws: poses (latest per robot, coalesced for a slow client), map and device events."""
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from backend.api.deps import jsonable, websocket_allowed
+
+log = logging.getLogger(__name__)
+router = APIRouter(tags=["stream"])
+
+
+@router.websocket("/ws")
+async def stream(ws: WebSocket) -> None:
+    if not websocket_allowed(ws):
+        await ws.close(code=1008, reason="log in first")
+        return
+    await ws.accept()
+    bus = ws.app.state.runtime.bus
+    sub = bus.subscribe()
+    # Anything the client sends is ignored; reading it is how a disconnect is noticed promptly.
+    reader = asyncio.ensure_future(_drain_incoming(ws))
+    try:
+        while True:
+            batch = asyncio.ensure_future(sub.next_batch())
+            done, _ = await asyncio.wait({batch, reader}, return_when=asyncio.FIRST_COMPLETED)
+            if reader in done:
+                batch.cancel()
+                break
+            for message in batch.result():
+                # Sending awaits the client: while it is slow, newer poses replace older ones in `sub`.
+                await ws.send_json(jsonable(message))
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        reader.cancel()
+        sub.close()
+
+
+async def _drain_incoming(ws: WebSocket) -> None:
+    try:
+        while True:
+            await ws.receive_text()
+    except (WebSocketDisconnect, RuntimeError):
+        return

@@ -1,0 +1,296 @@
+"""The map over HTTP: export/import, versions, diff, activate, tables, tags, pantry, validation,
+conflicts (If-Match) and roles — every refused write leaves the stored data byte-for-byte alone."""
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from conftest import room_map
+
+
+def test_get_map_is_the_map_file_with_version_and_etag(svc):
+    r = svc.client.get("/api/map")
+    assert r.status_code == 200
+    m = r.json()
+    assert r.headers["etag"] == f'"{m["version"]}"'
+    assert {"name", "sign_diameter", "tables", "tags", "pantry", "walls", "version"} <= set(m)
+    assert len(m["tables"]) == 12 and m["tables"][0] == {**room_map()["tables"][0]}
+
+
+def test_put_map_needs_if_match_and_makes_a_new_version(svc):
+    body = room_map()
+    body["name"] = "renamed"
+    before = svc.snapshot()
+    r = svc.client.put("/api/map", json=body, headers=svc.auth("editor"))
+    assert r.status_code == 428 and "If-Match" in r.json()["detail"]
+    assert svc.snapshot() == before
+    v = svc.version()
+    r = svc.client.put("/api/map", json=body, headers={**svc.auth("editor"), "If-Match": f'"{v}"'})
+    assert r.status_code == 200, r.text
+    assert r.json()["version"] == v + 1 and r.headers["etag"] == f'"{v + 1}"'
+    assert svc.client.get("/api/map").json()["name"] == "renamed"
+    # the pipelines heard of it, and the exported map reads straight back in
+    assert all(p.maps[-1]["version"] == v + 1 for p in svc.fleet.pipelines.values())
+    exported = svc.client.get("/api/map").json()
+    r = svc.client.put("/api/map", json=exported, headers={**svc.auth("editor"), "If-Match": f'"{v + 1}"'})
+    assert r.status_code == 200
+
+
+def test_two_editors_second_gets_409_with_both_versions(svc):
+    v = svc.version()
+    a = svc.client.patch("/api/tables/3", json={"x": 6.0}, headers={**svc.auth("editor"), "If-Match": f'"{v}"'})
+    assert a.status_code == 200
+    before = svc.snapshot()
+    b = svc.client.patch("/api/tables/3", json={"x": 6.4},
+                         headers={"Authorization": f"Bearer {svc.tokens['editor2']}", "If-Match": f'"{v}"'})
+    assert b.status_code == 409
+    body = b.json()
+    assert body["your_version"] == v and body["current_version"] == v + 1
+    assert body["yours"]["tables"][2]["x"] == 6.2 and body["current"]["tables"][2]["x"] == 6.0
+    assert "reload" in body["detail"]
+    assert svc.snapshot() == before
+
+
+def test_bad_if_match_is_a_clear_400(svc):
+    r = svc.client.patch("/api/tables/3", json={"x": 6.0}, headers={**svc.auth("editor"), "If-Match": "yesterday"})
+    assert r.status_code == 400 and "If-Match" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("who", [None, "viewer"])
+@pytest.mark.parametrize("method,path,body", [
+    ("post", "/api/tables", {"number": 40, "x": 5.0, "y": 2.8, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0.0}),
+    ("patch", "/api/tables/1", {"x": 1.7}),
+    ("delete", "/api/tables/1", None),
+    ("post", "/api/tags", {"uid": "beef", "x": 1.0, "y": 1.0}),
+    ("patch", "/api/tags/04a10000", {"x": 10.25}),
+    ("delete", "/api/tags/04a10000", None),
+    ("post", "/api/tags/grid", {"x0": 0.5, "y0": 0.5, "x1": 0.7, "y1": 0.7, "spacing": 0.1}),
+    ("put", "/api/pantry", {"x": 11.0, "y": 4.0, "yaw": 0.0, "width": 1.0, "depth": 0.6}),
+    ("put", "/api/map", room_map()),
+    ("post", "/api/map/versions/1/activate", None),
+    ("post", "/api/robots/r1/set-pose", {"x": 1.0, "y": 1.0, "yaw": 0.0}),
+    ("post", "/api/users", {"name": "eve", "role": "admin"}),
+    ("delete", "/api/users/admin1", None),
+])
+def test_refused_writes_change_nothing(svc, who, method, path, body):
+    headers = svc.auth(who) if who else {}
+    if path == "/api/map":
+        headers["If-Match"] = f'"{svc.version()}"'
+    before = svc.snapshot()
+    r = getattr(svc.client, method)(path, headers=headers, **({"json": body} if body is not None else {}))
+    assert r.status_code == (401 if who is None else 403), r.text
+    assert r.json()["detail"]
+    assert svc.snapshot() == before
+    assert not any(p.set_poses for p in svc.fleet.pipelines.values())
+
+
+def test_editor_cannot_manage_users(svc):
+    r = svc.client.post("/api/users", json={"name": "eve", "role": "admin"}, headers=svc.auth("editor"))
+    assert r.status_code == 403 and "admin" in r.json()["detail"]
+
+
+def test_tables_crud_each_write_a_version(svc):
+    c = svc.client
+    h = svc.auth("editor")
+    v0 = svc.version()
+    new = {"number": 13, "x": 5.05, "y": 2.8, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0.0,
+           "sign_colour": "#00aa00"}
+    r = c.post("/api/tables", json=new, headers=h)
+    assert r.status_code == 201, r.text
+    assert r.json()["sign_diameter"] == 0.30 and r.json()["sign_colour"] == "#00aa00"
+    assert r.headers["etag"] == f'"{v0 + 1}"'
+    assert c.get("/api/tables/13").json()["x"] == 5.05
+    r = c.patch("/api/tables/13", json={"sign_yaw": 1.0, "sign_diameter": 0.25}, headers=h)
+    assert r.status_code == 200 and r.json()["sign_yaw"] == 1.0 and r.json()["sign_diameter"] == 0.25
+    r = c.patch("/api/tables/13", json={"sign_diameter": None}, headers=h)
+    assert r.json()["sign_diameter"] == 0.30     # null clears back to the map's default
+    r = c.delete("/api/tables/13", headers=h)
+    assert r.status_code == 204 and r.headers["etag"] == f'"{v0 + 4}"'
+    assert c.get("/api/tables/13").status_code == 404
+    assert len(c.get("/api/tables").json()) == 12
+    versions = c.get("/api/map/versions").json()
+    assert [v["version"] for v in versions][-5:] == list(range(v0, v0 + 5))
+    assert versions[-1]["active"] and versions[-1]["author"] == "editor1"
+    assert versions[-1]["message"] == "delete table 13"
+
+
+@pytest.mark.parametrize("body,kind,fragment", [
+    ({"number": 1, "x": 5.05, "y": 2.8, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0.0},
+     "duplicate_table", "already exists"),
+    ({"number": 30, "x": 14.0, "y": 2.8, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0.0},
+     "table_outside", "not inside the walls"),
+    ({"number": 30, "x": 1.9, "y": 1.6, "radius": 0.4, "sign_height": 1.2, "sign_yaw": 0.0},
+     "table_overlap", "overlap"),
+])
+def test_invalid_tables_are_422_naming_the_problem(svc, body, kind, fragment):
+    before = svc.snapshot()
+    r = svc.client.post("/api/tables", json=body, headers=svc.auth("editor"))
+    assert r.status_code == 422, r.text
+    problems = r.json()["problems"]
+    assert any(p["kind"] == kind and fragment in p["message"] for p in problems), problems
+    assert fragment in r.json()["detail"]
+    assert svc.snapshot() == before
+
+
+def test_a_sign_no_aisle_can_see_is_refused(svc):
+    """A table filling a walled 2 × 2 m closet: no free floor inside, and walls block every view from outside."""
+    m = room_map()
+    m["walls"] += [[0, 6, 2, 6], [2, 6, 2, 8]]
+    m["tables"] = [t for t in m["tables"] if t["x"] > 2.5 or t["y"] < 5.0]
+    m["tables"].append({"number": 30, "x": 1.0, "y": 7.0, "radius": 0.85, "sign_height": 1.2, "sign_yaw": 0.0})
+    before = svc.snapshot()
+    r = svc.client.put("/api/map", json=m, headers={**svc.auth("editor"), "If-Match": f'"{svc.version()}"'})
+    assert r.status_code == 422, r.text
+    assert [(p["kind"], p["table"]) for p in r.json()["problems"]] == [("sign_hidden", 30)]
+    assert svc.snapshot() == before
+    # the same table with a door in the closet (no inner wall on the east side) is fine
+    m["walls"] = m["walls"][:-1]
+    assert svc.client.post("/api/map/validate", json=m).json()["ok"] is True
+
+
+@pytest.mark.parametrize("body", [
+    {"number": 30, "x": float("nan"), "y": 1, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0},
+    {"number": 30, "x": 1, "y": 1, "radius": -0.3, "sign_height": 1.2, "sign_yaw": 0},
+    {"number": 0, "x": 1, "y": 1, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0},
+    {"number": 30, "x": 1, "y": 1, "radius": 0.3, "sign_height": 1.2},
+    {"number": 30, "x": 1, "y": 1, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0, "colour": "red"},
+    {"number": "thirty", "x": 1, "y": 1, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0},
+])
+def test_wrong_json_is_422_with_a_message(svc, body):
+    before = svc.snapshot()
+    import json
+    r = svc.client.post("/api/tables", content=json.dumps(body, allow_nan=True),
+                        headers={**svc.auth("editor"), "Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert isinstance(r.json()["detail"], str) and r.json()["detail"]
+    assert svc.snapshot() == before
+
+
+def test_not_json_at_all(svc):
+    before = svc.snapshot()
+    r = svc.client.post("/api/tables", content=b"{not json", headers={**svc.auth("editor"),
+                                                                        "Content-Type": "application/json"})
+    assert r.status_code == 422 and svc.snapshot() == before
+
+
+def test_tags_crud_grid_and_validation(svc):
+    c, h = svc.client, svc.auth("editor")
+    r = c.post("/api/tags", json={"uid": "DEADBEEF", "x": 10.0, "y": 5.0}, headers=h)
+    assert r.status_code == 201
+    assert c.get("/api/tags/deadbeef").json() == {"uid": "DEADBEEF", "x": 10.0, "y": 5.0}
+    r = c.post("/api/tags", json={"uid": "deadbeef", "x": 10.0, "y": 5.5}, headers=h)
+    assert r.status_code == 422 and r.json()["problems"][0]["kind"] == "duplicate_tag"
+    r = c.post("/api/tags", json={"uid": "cafe", "x": 13.0, "y": 5.0}, headers=h)
+    assert r.status_code == 422 and r.json()["problems"][0]["kind"] == "tag_outside"
+    r = c.post("/api/tags", json={"uid": "not-hex!", "x": 1.0, "y": 1.0}, headers=h)
+    assert r.status_code == 422
+    assert c.patch("/api/tags/DEADBEEF", json={"x": 10.1}, headers=h).json()["x"] == 10.1
+    assert c.delete("/api/tags/DEADBEEF", headers=h).status_code == 204
+    assert c.get("/api/tags/DEADBEEF").status_code == 404
+    n_before = len(c.get("/api/tags").json())
+    v = svc.version()
+    r = c.post("/api/tags/grid", json={"x0": -0.3, "y0": 0.6, "x1": 0.3, "y1": 1.2, "spacing": 0.3,
+                                       "relative_to_pantry": True}, headers=h)
+    assert r.status_code == 201, r.text
+    grid = r.json()
+    assert len(grid) == 3 * 3 and svc.version() == v + 1          # one version for the whole grid
+    # pantry at (11.4, 4.0) turned 90°: local (-0.3, 0.6) → map (11.4 - 0.6, 4.0 - 0.3)
+    assert grid[0]["x"] == pytest.approx(10.8) and grid[0]["y"] == pytest.approx(3.7)
+    assert grid[-1]["x"] == pytest.approx(10.2) and grid[-1]["y"] == pytest.approx(4.3)
+    assert len({g["uid"] for g in grid}) == 9 and len(c.get("/api/tags").json()) == n_before + 9
+    before = svc.snapshot()   # the same grid turned the wrong way lands behind the wall: refused whole
+    r = c.post("/api/tags/grid", json={"x0": -0.3, "y0": -0.6, "x1": 0.3, "y1": -1.2, "spacing": 0.3,
+                                       "relative_to_pantry": True}, headers=h)
+    assert r.status_code == 422 and r.json()["problems"][0]["kind"] == "tag_outside"
+    assert svc.snapshot() == before
+    r = c.post("/api/tags/grid", json={"x0": 0, "y0": 0, "x1": 11, "y1": 7, "spacing": 0.02}, headers=h)
+    assert r.status_code == 422 and "spacing" in r.json()["detail"]
+
+
+def test_pantry_get_put(svc):
+    c, h = svc.client, svc.auth("editor")
+    assert c.get("/api/pantry").json()["width"] == 1.6
+    r = c.put("/api/pantry", json={"x": 11.3, "y": 4.0, "yaw": math.pi / 2, "width": 1.4, "depth": 0.8}, headers=h)
+    assert r.status_code == 200 and c.get("/api/pantry").json()["width"] == 1.4
+    before = svc.snapshot()
+    r = c.put("/api/pantry", json={"x": 11.9, "y": 4.0, "yaw": 0.0, "width": 1.4, "depth": 0.8}, headers=h)
+    assert r.status_code == 422 and r.json()["problems"][0]["kind"] == "pantry_outside"
+    assert svc.snapshot() == before
+
+
+def test_versions_diff_and_activate_roll_back(svc):
+    c, h = svc.client, svc.auth("editor")
+    v1 = svc.version()
+    c.patch("/api/tables/5", json={"x": 1.8}, headers=h)
+    c.delete("/api/tables/12", headers=h)
+    v3 = svc.version()
+    d = c.get(f"/api/map/diff?from={v1}&to={v3}").json()
+    assert d["tables"]["changed"] == [{"number": 5, "fields": {"x": {"from": 1.6, "to": 1.8}}}]
+    assert [t["number"] for t in d["tables"]["removed"]] == [12] and d["tables"]["added"] == []
+    assert c.get(f"/api/map/versions/{v1}").json()["tables"][4]["x"] == 1.6
+    r = c.post(f"/api/map/versions/{v1}/activate", headers=h)
+    assert r.status_code == 200 and r.json()["version"] == v3 + 1
+    assert len(c.get("/api/tables").json()) == 12
+    assert c.get("/api/map/versions/999").status_code == 404
+    assert c.get("/api/map/diff?from=1&to=999").status_code == 404
+
+
+def test_validate_endpoint_reports_without_storing(svc):
+    bad = room_map()
+    bad["tables"].append(dict(bad["tables"][0]))
+    bad["tags"].append({"uid": "ff", "x": -5.0, "y": 1.0})
+    before = svc.snapshot()
+    r = svc.client.post("/api/map/validate", json=bad)
+    body = r.json()
+    assert r.status_code == 200 and body["ok"] is False
+    kinds = {p["kind"] for p in body["problems"]}
+    assert {"duplicate_table", "tag_outside"} <= kinds
+    assert svc.client.post("/api/map/validate", json=room_map()).json() == {"ok": True, "problems": []}
+    assert svc.client.post("/api/map/validate", json=[1, 2]).json()["ok"] is False
+    assert svc.snapshot() == before
+
+
+def test_import_of_an_invalid_map_is_refused_whole(svc):
+    bad = room_map()
+    bad["tables"][1]["x"] = bad["tables"][0]["x"] + 0.2  # overlap
+    before = svc.snapshot()
+    r = svc.client.put("/api/map", json=bad, headers={**svc.auth("editor"), "If-Match": f'"{svc.version()}"'})
+    assert r.status_code == 422 and any(p["kind"] == "table_overlap" for p in r.json()["problems"])
+    assert svc.snapshot() == before
+
+
+def test_map_change_reaches_pipelines_and_websocket(svc):
+    with svc.client.websocket_connect("/api/ws") as ws:
+        r = svc.client.patch("/api/tables/2", json={"sign_yaw": 0.2}, headers=svc.auth("editor"))
+        assert r.status_code == 200
+        msg = ws.receive_json()
+        assert msg == {"type": "map", "version": r.json() and svc.version()}
+    for p in svc.fleet.pipelines.values():
+        assert p.maps[-1]["tables"][1]["sign_yaw"] == 0.2
+
+
+def test_signs_render_or_say_why(svc):
+    r = svc.client.get("/api/signs/7.png?size=128")
+    try:
+        import backend.vision.signs  # noqa: F401
+    except ImportError:
+        assert r.status_code == 503 and "renderer" in r.json()["detail"]
+        return
+    import cv2
+    import numpy as np
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert img.shape == (128, 128, 4) and img[0, 0, 3] == 0 and img[64, 64, 3] == 255
+    r = svc.client.get("/api/signs/sheet.png?tables=1,2,3&dpi=50")
+    assert r.status_code == 200
+    sheet = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    side = round(0.30 / 0.0254 * 50)                            # 30 cm at 50 dpi = 591 px per sign
+    assert sheet.shape[0] > side and sheet.shape[1] >= 2 * side
+    # the printed disk is the physical diameter: count the sign's pixels across its middle row
+    row = sheet[30 + side // 2, :, :]
+    inked = np.flatnonzero(np.any(row < 250, axis=1))
+    assert abs((inked[inked < sheet.shape[1] // 2].max() - inked.min()) - side) <= 0.03 * side
+    assert svc.client.get("/api/signs/sheet.png?tables=1,77").status_code == 404
+    assert svc.client.get("/api/signs/sheet.png?tables=a,b").status_code == 422
+    assert svc.client.get("/api/signs/0.png").status_code == 422

@@ -1,0 +1,138 @@
+"""Robots over HTTP and the WebSocket, fed by a real Bus the test publishes on."""
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import make_pose
+
+
+def test_pose_404_unknown_503_not_localized_then_the_pose(svc):
+    c = svc.client
+    assert c.get("/api/robots/nobody/pose").status_code == 404
+    r = c.get("/api/robots/r1/pose")
+    assert r.status_code == 503 and "not localized" in r.json()["detail"]
+    svc.bus.publish_pose(make_pose("r1", stamp=10.0, x=1.5))
+    r = c.get("/api/robots/r1/pose")
+    assert r.status_code == 200
+    p = r.json()
+    assert p["x"] == 1.5 and p["frame"] == "map" and len(p["cov"]) == 9 and p["robot"] == "r1"
+
+
+def test_robot_list_and_detail(svc):
+    svc.bus.publish_pose(make_pose("r2", mode="lost"))
+    robots = {r["id"]: r for r in svc.client.get("/api/robots").json()}
+    assert set(robots) == {"r1", "r2"}
+    assert robots["r2"]["mode"] == "lost" and robots["r1"]["pose"] is None and robots["r1"]["mode"] == "starting"
+    d = svc.client.get("/api/robots/r2").json()
+    assert d["running"] and d["devices"]["wheels"]["connected"] is True
+    assert svc.client.get("/api/robots/zz").status_code == 404
+
+
+def test_diagnostics_and_devices_are_json(svc):
+    d = svc.client.get("/api/robots/r1/diagnostics").json()
+    assert d["residuals"] == [0.01, -0.02] and d["rejected"][0]["reason"].startswith("number")
+    assert svc.client.get("/api/robots/r1/devices").json()["gyro"]["frames"] == 5
+    assert svc.client.get("/api/robots/nobody/diagnostics").status_code == 404
+
+
+def test_set_pose_reaches_the_pipeline_and_refuses_impossible_places(svc):
+    c, h = svc.client, svc.auth("editor")
+    r = c.post("/api/robots/r1/set-pose", json={"x": 2.0, "y": 3.0, "yaw": 7.0}, headers=h)
+    assert r.status_code == 202
+    x, y, yaw, cov = svc.fleet.pipelines["r1"].set_poses[-1]
+    assert (x, y) == (2.0, 3.0) and yaw == pytest.approx(7.0 - 2 * np.pi) and cov.shape == (3, 3)
+    r = c.post("/api/robots/r1/set-pose", json={"x": 20.0, "y": 3.0, "yaw": 0.0}, headers=h)
+    assert r.status_code == 422 and "outside" in r.json()["detail"]
+    r = c.post("/api/robots/r1/set-pose", json={"x": 2.0, "y": 3.0}, headers=h)
+    assert r.status_code == 422 and "yaw" in r.json()["detail"]
+    assert len(svc.fleet.pipelines["r1"].set_poses) == 1
+    assert c.post("/api/robots/zz/set-pose", json={"x": 1, "y": 1, "yaw": 0}, headers=h).status_code == 404
+
+
+def test_pose_history_is_downsampled_and_ranged(svc):
+    for i in range(50):          # 10 Hz for 5 s; the recorder keeps ~1 Hz
+        svc.bus.publish_pose(make_pose("r1", stamp=1000.0 + 0.1 * i, x=1.0 + 0.01 * i))
+        time.sleep(0.002)
+    deadline = time.time() + 5
+    while time.time() < deadline:
+        hist = svc.client.get("/api/robots/r1/poses").json()
+        if hist and hist[-1]["stamp"] >= 1004.0:
+            break
+        time.sleep(0.05)
+    stamps = [p["stamp"] for p in hist]
+    assert stamps == sorted(stamps) and 4 <= len(stamps) <= 7
+    assert all(b - a >= 0.99 for a, b in zip(stamps, stamps[1:]))
+    ranged = svc.client.get("/api/robots/r1/poses?since=1001.5&until=1003.5").json()
+    assert all(1001.5 <= p["stamp"] <= 1003.5 for p in ranged) and len(ranged) == 2
+    assert svc.client.get("/api/robots/r1/poses?since=5&until=1").status_code == 422
+
+
+def test_websocket_receives_poses_and_device_events(svc):
+    with svc.client.websocket_connect("/api/ws") as ws:
+        svc.bus.publish_pose(make_pose("r1", stamp=1.0))
+        msg = ws.receive_json()
+        assert msg["type"] == "pose" and msg["data"]["robot"] == "r1" and msg["data"]["stamp"] == 1.0
+        svc.runtime._on_event("device_fault", {"robot": "r1", "device": "gyro", "message": "no answer"})
+        msg = ws.receive_json()
+        assert msg == {"type": "device", "robot": "r1", "device": "gyro", "status": "fault", "message": "no answer"}
+    deadline = time.time() + 2
+    while svc.bus.subscriber_count > 1 and time.time() < deadline:   # the recorder keeps one
+        time.sleep(0.01)
+    assert svc.bus.subscriber_count == 1
+
+
+def test_websocket_client_that_does_not_read_costs_bounded_memory(svc):
+    with svc.client.websocket_connect("/api/ws"):
+        subs = [s for s in svc.bus._subs if s is not svc.runtime.recorder._sub]
+        for i in range(3000):
+            svc.bus.publish_pose(make_pose("r1", stamp=float(i)))
+            svc.bus.publish_pose(make_pose("r2", stamp=float(i)))
+        # whatever the client has not taken yet is at most one pose per robot
+        assert all(s.pending() <= 2 for s in subs)
+
+
+def test_camera_and_depth_images(svc):
+    c = svc.client
+    assert c.get("/api/robots/r1/camera.jpg").status_code == 503
+    rng = np.random.default_rng(1)
+    right = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
+    left = np.roll(right, 8, axis=1)        # a constant 8 px disparity
+    svc.fleet.pipelines["r1"].frame = {"left": left, "right": right,
+                                       "observations": [{"number": 4, "center_px": [80, 60], "radius_px": 20}]}
+    r = c.get("/api/robots/r1/camera.jpg")
+    assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+    img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == left.shape
+    ring = img[60, 99]                       # on the drawn circle (green: a number was read)
+    assert ring[1] > 150 and ring[0] < 100 and ring[2] < 100
+    r = c.get("/api/robots/r1/depth.png")
+    assert r.status_code == 200
+    depth = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert depth.shape == left.shape and depth[40:80, 60:120].any()
+
+
+def test_health_reports_robots_and_degrades_on_a_dead_device(svc):
+    h = svc.client.get("/api/health").json()
+    assert h["status"] == "ok" and set(h["robots"]) == {"r1", "r2"} and h["version"]
+    svc.fleet.pipelines["r2"].device_health = lambda: {"gyro": {"connected": False, "errors": 3}}
+    h = svc.client.get("/api/health").json()
+    assert h["status"] == "degraded" and h["robots"]["r2"]["devices"]["gyro"]["connected"] is False
+
+
+def test_viz_url_503_when_disabled(svc):
+    r = svc.client.get("/api/viz")
+    assert r.status_code == 503 and "3D" in r.json()["detail"]
+
+
+def test_openapi_lists_every_route(svc):
+    paths = svc.client.get("/openapi.json").json()["paths"]
+    for p in ("/api/map", "/api/map/versions", "/api/map/diff", "/api/map/validate", "/api/tables/{number}",
+              "/api/tags/{uid}", "/api/tags/grid", "/api/pantry", "/api/robots/{robot_id}/pose",
+              "/api/robots/{robot_id}/poses", "/api/robots/{robot_id}/set-pose", "/api/auth/login",
+              "/api/users/{name}", "/api/signs/sheet.png", "/api/viz", "/api/health"):
+        assert p in paths, p
+    assert svc.client.get("/docs").status_code == 200
