@@ -11,6 +11,7 @@ that comes back (udev recreates the same symlink) is picked up without anyone's 
 from __future__ import annotations
 
 import logging
+import termios
 import threading
 import time
 from typing import Callable
@@ -20,6 +21,10 @@ import serial
 from drivers.events import DeviceFault
 
 log = logging.getLogger(__name__)
+
+# What a vanished device raises from pyserial calls: termios.error is no OSError subclass,
+# and read() raises TypeError when its fd is pulled away mid-call.
+LINK_ERRORS = (serial.SerialException, OSError, termios.error, TypeError)
 
 
 class ProtocolError(Exception):
@@ -165,13 +170,10 @@ class PolledSerialDevice:
         next_poll = time.monotonic()
         while not self._stop.is_set():
             if not self._initialized:
-                was_connected = self.port is not None
                 try:
                     self.connect()
                     backoff = 0.02
-                    if self.counters["reconnects"] or was_connected:
-                        pass
-                except (serial.SerialException, OSError) as exc:
+                except LINK_ERRORS as exc:
                     self.disconnect()
                     self.fault(f"cannot open {self.url}: {exc}")
                     self._stop.wait(backoff)
@@ -205,8 +207,7 @@ class PolledSerialDevice:
                 elif self._consecutive % self.reinit_after == 0:
                     self.count("reinits")
                     self._initialized = False
-            except (serial.SerialException, OSError, TypeError) as exc:
-                # TypeError: pyserial raises it from read() when the fd vanished under it.
+            except LINK_ERRORS as exc:
                 self.count("errors")
                 self.count("disconnects")
                 self.fault(f"link lost: {exc}", force=True)

@@ -1,0 +1,213 @@
+"""Every driver against its emulator over a real pty, and every fault of issue 4 item 4 against
+every driver: the driver reports it and recovers by itself, with correct values afterwards."""
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from drivers import tag_format
+from drivers.bno055 import BNO055Gyro
+from drivers.dynamixel import DynamixelHead
+from drivers.events import DeviceFault, GyroYaw, HeadAngles, TagRead, TagRejected, WheelTicks
+from drivers.pn532 import PN532Reader
+from drivers.roboclaw import RoboClawWheels
+from drivers.sim.emulators.bno055 import BNO055Emulator
+from drivers.sim.emulators.head import HeadEmulator
+from drivers.sim.emulators.pn532 import PN532Emulator, ntag213_memory
+from drivers.sim.emulators.roboclaw import RoboClawEmulator
+
+UID = bytes.fromhex("04A1B2C3D4E5F6")
+MAP_ID = 903
+BOUNDS = (0.0, 0.0, 12.0, 9.0)
+
+
+class World:
+    """What the emulators sense; tests move it and check what the drivers report."""
+
+    def __init__(self):
+        self.ticks = [1000, 2000]
+        self.heading_cw = 30.0
+        self.tag = ntag213_memory(UID, tag_format.encode_record(MAP_ID, 4.25, 3.5))
+
+
+def rig_pn532(world, emit):
+    emu = PN532Emulator(lambda: world.tag).start()
+    drv = PN532Reader(emu.port, emit, reader="left", map_id=MAP_ID, map_bounds=BOUNDS, rate_hz=40)
+    good = lambda e: isinstance(e, TagRead) and (e.uid, e.x, e.y) == (UID.hex().upper(), 4.25, 3.5)
+    return emu, drv, good
+
+
+def rig_roboclaw(world, emit):
+    emu = RoboClawEmulator(lambda: tuple(world.ticks)).start()
+    drv = RoboClawWheels(emu.port, emit, rate_hz=50)
+    return emu, drv, lambda e: isinstance(e, WheelTicks) and (e.left_ticks, e.right_ticks) == tuple(world.ticks)
+
+
+def rig_bno055(world, emit):
+    emu = BNO055Emulator(lambda: world.heading_cw).start()
+    drv = BNO055Gyro(emu.port, emit, rate_hz=50)
+    def good(e):
+        if not isinstance(e, GyroYaw):
+            return False
+        error = e.yaw + math.radians(world.heading_cw)  # yaw is CCW: -heading, wrapped
+        return abs(math.atan2(math.sin(error), math.cos(error))) < 1e-9 and -math.pi < e.yaw <= math.pi
+    return emu, drv, good
+
+
+def rig_head(world, emit):
+    emu = HeadEmulator(speed=50.0).start()
+    drv = DynamixelHead(emu.port, emit, rate_hz=40)
+    drv.command(0.4, 0.25)
+    return emu, drv, lambda e: (isinstance(e, HeadAngles) and e.pan == pytest.approx(0.4, abs=2e-3)
+                                and e.tilt == pytest.approx(0.25, abs=2e-3))
+
+
+RIGS = {"pn532": rig_pn532, "roboclaw": rig_roboclaw, "bno055": rig_bno055, "head": rig_head}
+
+
+@pytest.fixture(params=sorted(RIGS))
+def rig(request, collector):
+    world = World()
+    emu, drv, good = RIGS[request.param](world, collector)
+    drv.start()
+    yield request.param, world, emu, drv, good, collector
+    drv.close()
+    emu.close()
+
+
+def test_driver_reads_its_emulator(rig):
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    # Change the world: the next events follow it.
+    world.ticks = [world.ticks[0] + 321, world.ticks[1] - 50]
+    world.heading_cw = 300.0
+    events.wait_for(good)
+    h = drv.health()
+    assert h["connected"] and h["frames"] > 0 and h["last_seen"] is not None
+
+
+@pytest.mark.parametrize("fault", ["garbage", "truncate", "bad_checksum", "silence"])
+def test_fault_is_survived(rig, fault, wait_until):
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    errors_before = drv.health()["errors"]
+    if fault == "silence":
+        emu.inject("silence", duration=0.3)
+    else:
+        emu.inject(fault, count=3)
+    if fault != "garbage":  # garbage before a frame is skipped by design; the rest must be noticed
+        assert wait_until(lambda: drv.health()["errors"] > errors_before)
+        events.wait_for(lambda e: isinstance(e, DeviceFault) and e.device == drv.name)
+    events.drain()
+    events.wait_for(good, timeout=4.0)  # recovered by itself, values right again
+    assert drv.health()["connected"]
+
+
+def test_unplug_and_replug(rig, wait_until):
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    emu.inject("unplug")
+    assert wait_until(lambda: not drv.health()["connected"], timeout=3.0)
+    events.wait_for(lambda e: isinstance(e, DeviceFault) and e.device == drv.name)
+    time.sleep(0.2)
+    emu.inject("replug")
+    events.drain()
+    events.wait_for(good, timeout=5.0)
+    h = drv.health()
+    assert h["connected"] and h["counters"].get("reconnects", 0) >= 1
+
+
+def test_pn532_reports_a_foreign_tag_without_using_it(collector):
+    world = World()
+    world.tag = ntag213_memory(UID, tag_format.encode_record(MAP_ID + 1, 4.25, 3.5))
+    emu, drv, _ = rig_pn532(world, collector)
+    with emu, drv:
+        rejected = collector.wait_for(lambda e: isinstance(e, TagRejected))
+        assert rejected.reason == "wrong_map" and rejected.reader == "left"
+        world.tag = ntag213_memory(UID, tag_format.encode_record(MAP_ID, 20.0, 3.5))
+        collector.wait_for(lambda e: isinstance(e, TagRejected) and e.reason == "out_of_bounds")
+        world.tag = None  # tag leaves the field: polls continue, nothing is read
+        time.sleep(0.2)
+        collector.drain()
+        time.sleep(0.2)
+        assert not [e for e in collector.drain() if isinstance(e, (TagRead, TagRejected))]
+        assert drv.health()["counters"]["polls"] > 10
+    assert not any(isinstance(e, TagRead) for e in collector.seen)
+
+
+def test_pn532_without_max_retries_never_answers_a_poll(tag_memory):
+    """Why the driver sets RFConfiguration MaxRetries: the power-on chip waits for a tag forever."""
+    import serial
+
+    from drivers import pn532 as p
+    from drivers.transport import DeviceTimeout
+
+    present = {"tag": None}
+    with PN532Emulator(lambda: present["tag"]) as emu:
+        port = serial.serial_for_url(emu.port, baudrate=115200, timeout=0.05)
+        client = p.PN532Client(port, reply_timeout=0.2)
+        client.wake()
+        client.call(p.sam_configuration(), p.CMD_SAM_CONFIGURATION)
+        with pytest.raises(DeviceTimeout):
+            client.list_target()
+        client.setup()  # bounded retries: "no tag" is an answer now
+        assert client.list_target() is None
+        present["tag"] = tag_memory
+        assert client.list_target().uid == UID
+        port.close()
+
+
+def test_roboclaw_controller_reset_keeps_cumulative_counts(collector):
+    world = World()
+    emu, drv, good = rig_roboclaw(world, collector)
+    with emu, drv:
+        collector.wait_for(good)
+        for _ in range(10):
+            world.ticks = [world.ticks[0] + 40, world.ticks[1] + 40]
+            time.sleep(0.02)
+        collector.wait_for(good)
+        before = list(world.ticks)
+        emu.inject("reset")  # power cycle: counters restart at zero
+        world.ticks = [world.ticks[0] + 25, world.ticks[1] + 25]
+        fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "reset" in e.message)
+        assert "cumulative" in fault.message
+        collector.wait_for(good)  # cumulative counts continue as if nothing happened
+        assert drv.health()["counters"]["resets"] >= 2 and world.ticks[0] == before[0] + 25
+
+
+def test_roboclaw_wraparound_is_seamless(collector):
+    world = World()
+    world.ticks = [2**32 - 100, 50]
+    emu = RoboClawEmulator(lambda: (world.ticks[0] & 0xFFFFFFFF, world.ticks[1])).start()
+    drv = RoboClawWheels(emu.port, collector, rate_hz=50)
+    with emu, drv:
+        collector.wait_for(lambda e: isinstance(e, WheelTicks) and e.left_ticks == -100)
+        for _ in range(5):
+            world.ticks[0] += 60
+            time.sleep(0.03)
+        collector.wait_for(lambda e: isinstance(e, WheelTicks) and e.left_ticks == 200)
+        assert drv.health()["counters"].get("wraps", 0) == 1
+
+
+def test_bno055_bus_over_runs_are_retried(collector):
+    emu = BNO055Emulator(lambda: 90.0, overrun_rate=0.4, seed=3).start()
+    drv = BNO055Gyro(emu.port, collector, rate_hz=50, retries=8)
+    with emu, drv:
+        for _ in range(10):
+            collector.wait_for(lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.pi / 2))
+        assert drv.health()["counters"]["over_runs"] > 0
+
+
+def test_head_follows_commands(collector):
+    emu = HeadEmulator(speed=20.0).start()
+    drv = DynamixelHead(emu.port, collector, rate_hz=40)
+    with emu, drv:
+        for pan, tilt in [(0.5, 0.1), (-1.0, 0.3)]:
+            drv.command(pan, tilt)
+            collector.wait_for(lambda e: isinstance(e, HeadAngles) and abs(e.pan - pan) < 2e-3
+                               and abs(e.tilt - tilt) < 2e-3)
+            assert emu.angles() == pytest.approx((pan, tilt), abs=2e-3)
+        with pytest.raises(ValueError):
+            drv.command(math.nan, 0.0)
