@@ -22,9 +22,9 @@ def health(request: Request, fleet: FleetDep) -> dict:
             degraded = True
         robots[name] = {"mode": (pose or {}).get("mode") or "starting", "devices": devices}
     problems = list(runtime.problems)
-    if not robots:
+    if not robots and runtime.fleet_error:   # robots were expected and none run
         degraded = True
-        problems.append("no robots are running" + (f": {runtime.fleet_error}" if runtime.fleet_error else ""))
+        problems.append(f"no robots are running: {runtime.fleet_error}")
     return {"status": "degraded" if degraded else "ok", "version": request.app.version, "robots": robots,
             "problems": problems, "schema_version": runtime.schema_version}
 
