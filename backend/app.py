@@ -175,6 +175,10 @@ class Runtime:
             else:
                 self.fleet_error = "no robots configured (serve --sim, or --config FILE with a robots list)"
                 return
+        except ImportError as exc:   # a subsystem not built yet: one clear line, not a traceback
+            self.fleet_error = f"the pipelines cannot start: {exc}"
+            log.warning("no robots: %s", self.fleet_error)
+            return
         except Exception as exc:
             self.fleet_error = f"the pipelines failed to start: {exc}"
             log.exception("no robots: the pipelines failed to start")
