@@ -37,7 +37,7 @@ def heading_from_bearings(robot_xy, landmarks, bearings, sigma_bearing=DEFAULT_S
     p = np.asarray(robot_xy, dtype=float).reshape(-1)
     L = np.asarray(landmarks, dtype=float)
     b = np.asarray(bearings, dtype=float).reshape(-1)
-    if p.shape != (2,) or not np.all(np.isfinite(p)):
+    if p.shape != (2,) or not np.isfinite(p).all():
         raise InvalidMeasurement(f"robot_xy must be a finite (x, y), got {robot_xy!r}")
     if L.ndim != 2 or L.shape[1] != 2:
         raise InvalidMeasurement(f"landmarks must have shape (N, 2), got {L.shape}")
@@ -45,10 +45,10 @@ def heading_from_bearings(robot_xy, landmarks, bearings, sigma_bearing=DEFAULT_S
         raise InvalidMeasurement(f"need one bearing per landmark, got {b.shape} for {L.shape[0]}")
     if L.shape[0] < max(1, min_landmarks):
         raise TooFewLandmarks(f"heading needs at least {max(1, min_landmarks)} landmarks, got {L.shape[0]}")
-    if not (np.all(np.isfinite(L)) and np.all(np.isfinite(b))):
+    if not (np.isfinite(L).all() and np.isfinite(b).all()):
         raise InvalidMeasurement("landmarks and bearings must be finite")
     sb = np.broadcast_to(np.asarray(sigma_bearing, dtype=float), b.shape)
-    if not np.all(np.isfinite(sb)) or np.any(sb <= 0.0):
+    if not np.isfinite(sb).all() or (sb <= 0.0).any():
         raise InvalidMeasurement("sigma_bearing must be positive")
     if not (math.isfinite(sigma_position) and sigma_position >= 0.0):
         raise InvalidMeasurement("sigma_position must be non-negative")

@@ -35,14 +35,14 @@ _EY = np.array([0.0, 1.0, 0.0])
 
 def _point(name: str, p) -> np.ndarray:
     a = np.asarray(p, dtype=float).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
+    if a.shape != (3,) or not np.isfinite(a).all():
         raise InvalidMeasurement(f"{name} must be three finite numbers, got {p!r}")
     return a
 
 
 def _covariance(name: str, c, n: int) -> np.ndarray:
     C = np.asarray(c, dtype=float)
-    if C.shape != (n, n) or not np.all(np.isfinite(C)):
+    if C.shape != (n, n) or not np.isfinite(C).all():
         raise InvalidMeasurement(f"{name} must be a finite {n}×{n} matrix, got shape {C.shape}")
     C = 0.5 * (C + C.T)
     if np.min(np.linalg.eigvalsh(C)) < -1e-12 * max(1.0, float(np.max(np.abs(C)))):
@@ -90,7 +90,7 @@ def pose_from_landmark(p_camera, cov_camera, landmark_xy, pan: float, tilt: floa
     """
     C = _covariance("cov_camera", cov_camera, 3)
     L = np.asarray(landmark_xy, dtype=float).reshape(-1)
-    if L.shape != (2,) or not np.all(np.isfinite(L)):
+    if L.shape != (2,) or not np.isfinite(L).all():
         raise InvalidMeasurement(f"landmark_xy must be a finite (x, y), got {landmark_xy!r}")
     yaw = _angle("yaw", yaw)
     for name, s in (("sigma_yaw", sigma_yaw), ("sigma_head", sigma_head), ("sigma_landmark", sigma_landmark)):

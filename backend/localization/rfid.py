@@ -63,7 +63,7 @@ def _xy(name: str, v) -> np.ndarray:
         a = np.asarray(v, dtype=float).reshape(-1)
     except (TypeError, ValueError):
         raise InvalidMeasurement(f"{name} must be (x, y) numbers, got {v!r}") from None
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
+    if a.shape != (2,) or not np.isfinite(a).all():
         raise InvalidMeasurement(f"{name} must be a finite (x, y), got {v!r}")
     return a
 
@@ -203,7 +203,7 @@ def fix_from_tag_reads(reads: Iterable, sigma_tag: float = TAG_POSITION_SIGMA, *
         Q[i] = r.T_ref_base.apply(reader)
         if r.cov_ref_base is not None:
             C = np.asarray(r.cov_ref_base, dtype=float)
-            if C.shape != (3, 3) or not np.all(np.isfinite(C)):
+            if C.shape != (3, 3) or not np.isfinite(C).all():
                 raise InvalidMeasurement("cov_ref_base must be a finite 3×3 matrix")
             G = np.column_stack([np.eye(2), rot2(r.T_ref_base.yaw + 0.5 * math.pi) @ reader])
             Sq[i] = G @ C @ G.T

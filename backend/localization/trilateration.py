@@ -88,11 +88,11 @@ def _as_landmarks(landmarks, ranges, min_count: int) -> tuple[np.ndarray, np.nda
         raise InvalidMeasurement(f"need one range per landmark: {L.shape[0]} landmarks, ranges shape {D.shape}")
     if L.shape[0] < min_count:
         raise TooFewLandmarks(f"need at least {min_count} landmarks, got {L.shape[0]}")
-    if not np.all(np.isfinite(L)):
+    if not np.isfinite(L).all():
         raise InvalidMeasurement("landmark coordinates must be finite")
-    if not np.all(np.isfinite(D)):
+    if not np.isfinite(D).all():
         raise InvalidMeasurement(f"ranges must be finite, got {D.tolist()}")
-    if np.any(D < 0.0):
+    if (D < 0.0).any():
         raise InvalidMeasurement(f"ranges must be non-negative, got {D.tolist()}")
     return L, D
 
@@ -100,17 +100,31 @@ def _as_landmarks(landmarks, ranges, min_count: int) -> tuple[np.ndarray, np.nda
 def _as_sigmas(sigmas, n: int) -> np.ndarray:
     if sigmas is None:
         return np.full(n, DEFAULT_RANGE_SIGMA)
-    s = np.broadcast_to(np.asarray(sigmas, dtype=float), (n,)).copy()
-    if not np.all(np.isfinite(s)) or np.any(s <= 0.0):
+    s = np.asarray(sigmas, dtype=float)
+    s = np.full(n, float(s)) if s.ndim == 0 else s.copy()
+    if s.shape != (n,):
+        raise InvalidMeasurement(f"need one range sigma per landmark ({n}), got shape {s.shape}")
+    if not np.isfinite(s).all() or (s <= 0.0).any():
         raise InvalidMeasurement(f"range sigmas must be positive and finite, got {s.tolist()}")
     return s
 
 
+def _spread_ratio(L: np.ndarray) -> float:
+    """Smallest over largest singular value of the centred landmark layout (0 = on one line).
+
+    The 2×2 scatter matrix's eigenvalues in closed form: cheaper than an SVD for N points.
+    """
+    c = L - L.mean(axis=0)
+    sxx, syy, sxy = float(c[:, 0] @ c[:, 0]), float(c[:, 1] @ c[:, 1]), float(c[:, 0] @ c[:, 1])
+    half_tr = 0.5 * (sxx + syy)
+    root = math.hypot(0.5 * (sxx - syy), sxy)
+    lam_max, lam_min = half_tr + root, max(half_tr - root, 0.0)
+    return 0.0 if lam_max <= 0.0 else math.sqrt(lam_min / lam_max)
+
+
 def _check_not_collinear(L: np.ndarray, tol: float) -> None:
-    centred = L - L.mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[0] == 0.0 or sv[-1] / sv[0] < tol:
-        ratio = 0.0 if sv[0] == 0.0 else sv[-1] / sv[0]
+    ratio = _spread_ratio(L)
+    if ratio < tol:
         raise CollinearLandmarks(
             f"landmarks are collinear (spread ratio {ratio:.2e} < {tol:.0e}); "
             "a position needs three landmarks off one line")
@@ -118,18 +132,21 @@ def _check_not_collinear(L: np.ndarray, tol: float) -> None:
 
 def _check_pairwise_meet(L: np.ndarray, D: np.ndarray, sig: np.ndarray, gate: float) -> None:
     """Two circles meet iff |D_i − D_j| ≤ ‖L_i − L_j‖ ≤ D_i + D_j (within ``gate`` sigmas)."""
-    n = len(D)
-    for i in range(n):
-        for j in range(i + 1, n):
-            sep = math.hypot(*(L[i] - L[j]))
-            tol = gate * math.hypot(sig[i], sig[j])
-            if sep > D[i] + D[j] + tol:
-                raise NoIntersection(
-                    f"ranges {D[i]:.3f} m and {D[j]:.3f} m cannot reach landmarks {sep:.3f} m apart")
-            if sep < abs(D[i] - D[j]) - tol:
-                raise NoIntersection(
-                    f"ranges {D[i]:.3f} m and {D[j]:.3f} m differ by more than the "
-                    f"{sep:.3f} m between their landmarks (one circle inside the other)")
+    i, j = np.triu_indices(len(D), 1)
+    dx, dy = L[i, 0] - L[j, 0], L[i, 1] - L[j, 1]
+    sep = np.sqrt(dx * dx + dy * dy)
+    tol = gate * np.sqrt(sig[i] ** 2 + sig[j] ** 2)
+    apart = sep > D[i] + D[j] + tol
+    inside = sep < np.abs(D[i] - D[j]) - tol
+    if apart.any():
+        k = int(np.argmax(apart))
+        raise NoIntersection(
+            f"ranges {D[i[k]]:.3f} m and {D[j[k]]:.3f} m cannot reach landmarks {sep[k]:.3f} m apart")
+    if inside.any():
+        k = int(np.argmax(inside))
+        raise NoIntersection(
+            f"ranges {D[i[k]]:.3f} m and {D[j[k]]:.3f} m differ by more than the "
+            f"{sep[k]:.3f} m between their landmarks (one circle inside the other)")
 
 
 def trilaterate_linear(landmarks, ranges, collinear_tol: float = COLLINEAR_TOL) -> np.ndarray:
@@ -147,7 +164,11 @@ def trilaterate_linear(landmarks, ranges, collinear_tol: float = COLLINEAR_TOL) 
     delta = Lc[1:] - Lc[0]
     A = 2.0 * delta
     rhs = D[1:] ** 2 - D[0] ** 2 - np.sum(delta ** 2, axis=1)
-    sol, *_ = np.linalg.lstsq(A, rhs, rcond=None)
+    # Normal equations of the differenced rows (exactly eq. 7's Cramer solution when N = 3).
+    axx, axy, ayy = float(A[:, 0] @ A[:, 0]), float(A[:, 0] @ A[:, 1]), float(A[:, 1] @ A[:, 1])
+    bx, by = float(A[:, 0] @ rhs), float(A[:, 1] @ rhs)
+    det = axx * ayy - axy * axy
+    sol = np.array([(ayy * bx - axy * by) / det, (axx * by - axy * bx) / det])
     return Lc[0] - sol + origin
 
 
@@ -171,55 +192,64 @@ def trilaterate(landmarks, ranges, sigmas=None, initial=None, *, gate: float = R
         p = trilaterate_linear(L, D, collinear_tol) - origin
     else:
         p0 = np.asarray(initial, dtype=float).reshape(-1)
-        if p0.shape != (2,) or not np.all(np.isfinite(p0)):
+        if p0.shape != (2,) or not np.isfinite(p0).all():
             raise InvalidMeasurement(f"initial must be a finite (x, y), got {initial!r}")
         p = p0 - origin
-    w = 1.0 / sig
+    w2 = 1.0 / (sig * sig)
+    lx, ly = Lc[:, 0], Lc[:, 1]
+    scale = max(float(D.max()), float(np.abs(Lc).max()), 1e-9)
+    tiny = 1e-12 * scale
 
-    def residuals_at(q):
-        diff = q - Lc
-        dist = np.hypot(diff[:, 0], diff[:, 1])
-        return diff, dist, dist - D
+    def evaluate(q):
+        dx, dy = q[0] - lx, q[1] - ly
+        dist = np.sqrt(dx * dx + dy * dy)
+        r = dist - D
+        return dx, dy, np.maximum(dist, tiny), r, float(w2 @ (r * r))
 
-    scale = max(float(np.max(D)), float(np.max(np.abs(Lc))), 1e-9)
-    diff, dist, r = residuals_at(p)
-    cost = float(np.sum((w * r) ** 2))
+    def normal_equations(dx, dy, dist):
+        # J rows are unit vectors from each landmark to p; H = JᵀWJ as three sums.
+        ux, uy = dx / dist, dy / dist
+        return ux, uy, float(w2 @ (ux * ux)), float(w2 @ (ux * uy)), float(w2 @ (uy * uy))
+
+    dx, dy, dist, r, cost = evaluate(p)
     iterations = 0
     for iterations in range(1, max_iterations + 1):
-        # Unit vectors from each landmark to p; a tiny floor keeps p = L_i differentiable.
-        J = diff / np.maximum(dist, 1e-12 * scale)[:, None]
-        Jw, rw = J * w[:, None], r * w
-        step, *_ = np.linalg.lstsq(Jw, -rw, rcond=None)
+        ux, uy, hxx, hxy, hyy = normal_equations(dx, dy, dist)
+        wr = w2 * r
+        gx, gy = float(ux @ wr), float(uy @ wr)
+        det = hxx * hyy - hxy * hxy
+        if det <= 1e-18 * (hxx + hyy) ** 2:
+            break
+        step = np.array([-(hyy * gx - hxy * gy) / det, -(hxx * gy - hxy * gx) / det])
         # Backtrack so each accepted step lowers the cost (GN can overshoot far from the optimum).
         t = 1.0
         while True:
-            q = p + t * step
-            diff_q, dist_q, r_q = residuals_at(q)
-            cost_q = float(np.sum((w * r_q) ** 2))
-            if cost_q <= cost or t < 1e-6:
+            cand = evaluate(p + t * step)
+            if cand[4] <= cost or t < 1e-6:
                 break
             t *= 0.5
-        moved = t * float(np.hypot(*step))
-        if cost_q <= cost:
-            p, diff, dist, r, cost = q, diff_q, dist_q, r_q, cost_q
-        if moved < 1e-12 * scale or t < 1e-6:
+        moved = t * math.hypot(step[0], step[1])
+        decrease = cost - cand[4]
+        if cand[4] <= cost:
+            p = p + t * step
+            dx, dy, dist, r, cost = cand
+        if moved < 1e-10 * scale or t < 1e-6 or decrease <= 1e-15 * max(cost, 1e-300):
             break
 
-    J = diff / np.maximum(dist, 1e-12 * scale)[:, None]
-    info = (J * (w ** 2)[:, None]).T @ J
+    ux, uy, hxx, hxy, hyy = normal_equations(dx, dy, dist)
+    det = hxx * hyy - hxy * hxy
+    if det <= 1e-12 * (hxx + hyy) ** 2:
+        raise CollinearLandmarks("the robot and landmarks are aligned: the fix is undetermined")
     n = len(D)
     reduced_chi2 = cost / (n - 2) if n > 2 else 0.0
-    try:
-        cov = np.linalg.inv(info) * max(1.0, reduced_chi2)
-    except np.linalg.LinAlgError:
-        raise CollinearLandmarks("the robot and landmarks are aligned: the fix is undetermined") from None
-    worst = float(np.max(np.abs(r) / sig))
+    cov = np.array([[hyy, -hxy], [-hxy, hxx]]) / det * max(1.0, reduced_chi2)
+    worst = float((np.abs(r) / sig).max())
     if worst > gate:
         i = int(np.argmax(np.abs(r) / sig))
         raise NoIntersection(
             f"ranges are inconsistent: landmark {i} misses the best fit by {r[i]:+.3f} m "
             f"({worst:.1f} σ > {gate:g} σ)")
-    return TrilaterationFix(xy=p + origin, cov=0.5 * (cov + cov.T), residuals=r, iterations=iterations,
+    return TrilaterationFix(xy=p + origin, cov=cov, residuals=r, iterations=iterations,
                             chi2=cost)
 
 
@@ -271,7 +301,7 @@ def two_landmark_update(landmarks, ranges, prior_xy, sigmas=None, *, prior_sigma
         raise InvalidMeasurement(f"two_landmark_update takes exactly 2 landmarks, got {L.shape[0]}")
     sig = _as_sigmas(sigmas, 2)
     prior = np.asarray(prior_xy, dtype=float).reshape(-1)
-    if prior.shape != (2,) or not np.all(np.isfinite(prior)):
+    if prior.shape != (2,) or not np.isfinite(prior).all():
         raise InvalidMeasurement(f"prior_xy must be a finite (x, y), got {prior_xy!r}")
     if prior_sigma is not None and not (math.isfinite(prior_sigma) and prior_sigma > 0):
         raise InvalidMeasurement(f"prior_sigma must be positive, got {prior_sigma!r}")
