@@ -102,7 +102,7 @@ class VizScene:
 
         self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
         self.port = self.server.get_port()
-        self.server.gui.configure_theme(show_share_button=False, control_layout="collapsible")
+        self.server.gui.configure_theme(show_share_button=False)
         self.server.scene.set_up_direction("+z")
         self.draw_map(self.map_provider())
         self._sub = self.bus.subscribe()

@@ -1,0 +1,108 @@
+"""Settings from file and environment; the lifespan: seeding, the hardware path with a dead device,
+and a service that keeps running when its robots cannot start."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from backend.app import create_app
+from backend.settings import Settings, SettingsError
+from conftest import room_map
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "hardware.yaml"
+
+
+def test_env_overrides_file_and_flags_override_env(tmp_path):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("service:\n  port: 9100\n  db: data/t.db\n  require_login_for_reads: true\n")
+    s = Settings.load(cfg, env={"TABLESIDE_PORT": "9200", "TABLESIDE_CORS_ORIGINS": "https://a.example, https://b.example"})
+    assert s.port == 9200 and s.require_login_for_reads is True and s.sim is False
+    assert s.db_path == tmp_path / "data" / "t.db"
+    assert s.cors_origins == ["https://a.example", "https://b.example"]
+    assert Settings.load(cfg, env={"TABLESIDE_PORT": "9200"}, port=9300).port == 9300
+
+
+@pytest.mark.parametrize("env,match", [
+    ({"TABLESIDE_PORT": "eighty"}, "port"),
+    ({"TABLESIDE_VIZ_ENABLED": "maybe"}, "viz_enabled"),
+])
+def test_bad_settings_name_the_setting(env, match):
+    with pytest.raises(SettingsError, match=match):
+        Settings.load(env=env)
+
+
+def test_bad_config_files_are_clear(tmp_path):
+    (tmp_path / "a.yaml").write_text("service: [unclosed")
+    with pytest.raises(SettingsError, match="not valid YAML"):
+        Settings.load(tmp_path / "a.yaml", env={})
+    (tmp_path / "b.yaml").write_text("service:\n  prot: 1\n")
+    with pytest.raises(SettingsError, match="unknown setting.*prot"):
+        Settings.load(tmp_path / "b.yaml", env={})
+    (tmp_path / "c.yaml").write_text("robots:\n  - devices: {}\n")
+    with pytest.raises(SettingsError, match="name"):
+        Settings.load(tmp_path / "c.yaml", env={})
+    with pytest.raises(SettingsError, match="cannot read"):
+        Settings.load(tmp_path / "missing.yaml", env={})
+
+
+def test_the_hardware_example_is_a_valid_configuration():
+    from drivers.devices import DeviceSet
+
+    s = Settings.load(EXAMPLE, env={})
+    assert not s.sim and [r["name"] for r in s.robots] == ["waiter-1", "waiter-2"]
+    for robot in s.robots:   # builds every driver (no port is opened until start)
+        devices = DeviceSet.from_config(robot["devices"])
+        assert {"wheels", "gyro", "head", "camera", "rfid_left", "rfid_middle", "rfid_right"} <= set(devices.drivers)
+    assert s.robots[0]["geometry"]["rfid_readers"]["middle"] == [0.14951, 0.0]
+
+
+def test_empty_database_is_seeded_with_the_demo_restaurant(tmp_path):
+    demo = pytest.importorskip("drivers.sim.demo")
+    app = create_app(Settings(db_path=tmp_path / "s.db", sim=False, viz_enabled=False))
+    with TestClient(app) as c:
+        m = c.get("/api/map").json()
+        assert m["tables"] == sorted(demo.demo_map()["tables"], key=lambda t: t["number"])
+        assert len(m["tables"]) >= 12 and m["pantry"] and len(m["tags"]) > 0
+        h = c.get("/api/health").json()
+        assert h["status"] == "degraded" and "no robots" in h["problems"][-1]
+    with TestClient(create_app(Settings(db_path=tmp_path / "s.db", sim=False, viz_enabled=False))) as c:
+        assert len(c.get("/api/map/versions").json()) == 1      # seeded once, not on every start
+
+
+def test_a_configured_map_file_is_imported_into_an_empty_database(tmp_path):
+    (tmp_path / "map.json").write_text(json.dumps(room_map()))
+    app = create_app(Settings(db_path=tmp_path / "m.db", sim=False, viz_enabled=False, map_file=tmp_path / "map.json"))
+    with TestClient(app) as c:
+        assert c.get("/api/map").json()["name"] == "test room"
+        assert c.get("/api/map/versions").json()[0]["author"] == "import"
+
+
+def test_hardware_robot_with_a_dead_device_is_a_warning_not_a_crash(tmp_path):
+    pytest.importorskip("backend.pipeline")
+    calibration = pytest.importorskip("backend.vision.calibration")
+    calibration.StereoCalibration.ideal().save(tmp_path / "calib.yaml")
+    geometry = {"wheel_radius": 0.05, "wheel_base": 0.3, "ticks_per_rev": 4096,
+                "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+                "head": {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}, "calibration": "calib.yaml"}
+    robots = [{"name": "w1", "geometry": geometry, "calibration": "calib.yaml", "_base": str(tmp_path),
+               "devices": {"gyro": {"url": str(tmp_path / "no-such-tty")}}},
+              {"name": "w2", "geometry": geometry, "calibration": "missing.yaml", "_base": str(tmp_path),
+               "devices": {}}]
+    (tmp_path / "map.json").write_text(json.dumps(room_map()))
+    app = create_app(Settings(db_path=tmp_path / "h.db", sim=False, viz_enabled=False, robots=robots,
+                              map_file=tmp_path / "map.json"))
+    with TestClient(app) as c:
+        deadline = time.time() + 5
+        while time.time() < deadline:
+            h = c.get("/api/health").json()
+            gyro = h["robots"].get("w1", {}).get("devices", {}).get("gyro", {})
+            if gyro.get("connected") is False:
+                break
+            time.sleep(0.1)
+        assert h["status"] == "degraded" and gyro.get("connected") is False
+        assert any("w2" in p for p in h["problems"])               # the robot that could not start is named
+        assert c.get("/api/robots/w1").json()["geometry"]["wheel_base"] == 0.3
