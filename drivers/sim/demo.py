@@ -197,3 +197,9 @@ def write_demo_files(directory, name: str = "robot-1", map_file: dict | None = N
     (directory / "robot.json").write_text(json.dumps(robot, indent=2))
     write_calibration(directory / robot["calibration"])
     return directory / "robot.json"
+
+
+def generate_log(outdir, seed: int, duration: float | None = None, **kw) -> dict:
+    """A simulated sensor log of the demo restaurant; see `drivers.sim.generate.generate_log`."""
+    from drivers.sim.generate import generate_log as _generate
+    return _generate(outdir, seed, duration, **kw)

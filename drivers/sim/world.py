@@ -94,19 +94,23 @@ class SignView:
 def _box_hit(o: np.ndarray, d: np.ndarray, lo, hi) -> np.ndarray:
     """Distance along rays d (N x 3) from o to the nearest face of an axis-aligned box that
     the rays enter (inf where they miss) - slab method."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1 = (np.asarray(lo) - o) / d
-        t2 = (np.asarray(hi) - o) / d
-    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
-    hit = (tmax >= np.maximum(tmin, 0.0)) & (tmin > 0.0)
-    return np.where(hit, tmin, np.inf)
+    tmin = np.zeros(d.shape[0])
+    tmax = np.full(d.shape[0], np.inf)
+    for axis in range(3):
+        da = d[:, axis]
+        da = np.where(np.abs(da) < 1e-12, 1e-12, da)
+        inv = 1.0 / da
+        t1 = (lo[axis] - o[axis]) * inv
+        t2 = (hi[axis] - o[axis]) * inv
+        np.maximum(tmin, np.minimum(t1, t2), out=tmin)
+        np.minimum(tmax, np.maximum(t1, t2), out=tmax)
+    return np.where((tmax >= tmin) & (tmin > 0.0), tmin, np.inf)
 
 
 class RoomRenderer:
     """Draws the room for one map and camera calibration (see module doc)."""
 
-    def __init__(self, map_file: dict, calib, seed: int = 0, background_scale: float = 0.5):
+    def __init__(self, map_file: dict, calib, seed: int = 0, background_scale: float = 0.4):
         self.map = map_file
         self.calib = calib
         self.diameter = float(map_file.get("sign_diameter", 0.30))
@@ -119,6 +123,12 @@ class RoomRenderer:
             self.room = (min(xs), min(ys), max(xs), max(ys))
         else:
             self.room = (0.0, 0.0, ROOM_WIDTH, ROOM_DEPTH)
+        self._pantry_box = None
+        if map_file.get("pantry"):
+            c = pantry_corners(map_file["pantry"])
+            self._pantry_box = (np.array([c[:, 0].min(), c[:, 1].min(), 0.0]),
+                                np.array([c[:, 0].max(), c[:, 1].max(), PANTRY_HEIGHT]), c)
+        self._sign_textures: dict[tuple[int, int], np.ndarray] = {}
         self._floor_img = self._bake_floor(rng)
         self._wall_imgs = self._bake_walls(rng)
         self._sign_tables = [t for t in map_file["tables"] if t.get("sign_height") is not None]
@@ -274,14 +284,22 @@ class RoomRenderer:
             closer = th < t_best[idx]
             t_best[idx] = np.where(closer, th, t_best[idx])
             obj[idx] = np.where(closer, k, obj[idx])
-        if self.map.get("pantry"):
-            c = pantry_corners(self.map["pantry"])
-            lo = [c[:, 0].min(), c[:, 1].min(), 0.0]
-            hi = [c[:, 0].max(), c[:, 1].max(), PANTRY_HEIGHT]
-            th = _box_hit(o, d, lo, hi)
-            closer = th < t_best
-            t_best = np.where(closer, th, t_best)
-            obj = np.where(closer, 10_000, obj)
+        if self._pantry_box is not None:
+            lo, hi, corners = self._pantry_box
+            rel = corners - o[:2]
+            centre = math.atan2(float(rel[:, 1].mean()), float(rel[:, 0].mean()))
+            ang = np.arctan2(rel[:, 1], rel[:, 0])
+            spread = float(np.max(np.abs((ang - centre + math.pi) % (2 * math.pi) - math.pi)))
+            if bool(np.all(lo[:2] <= o[:2]) and np.all(o[:2] <= hi[:2])):
+                idx = np.arange(n)
+            else:
+                idx = np.nonzero(np.abs((bearing - centre + math.pi) % (2 * math.pi) - math.pi)
+                                 <= spread + 1e-3)[0]
+            if len(idx):
+                th = _box_hit(o, d[idx], lo, hi)
+                closer = th < t_best[idx]
+                t_best[idx] = np.where(closer, th, t_best[idx])
+                obj[idx] = np.where(closer, 10_000, obj[idx])
         p = o + d * t_best[:, None]
         m = (kind == 0) & (obj < 0)
         if m.any():
@@ -351,13 +369,25 @@ class RoomRenderer:
     def render(self, T_map_cam: np.ndarray, rng: np.random.Generator | None = None,
                conditions=None) -> tuple[np.ndarray, np.ndarray, list[SignView]]:
         """(left_bgr, right_bgr, signs in view) for the left camera at `T_map_cam`."""
-        from backend.vision.synth import render_stereo_pair
+        from backend.vision.synth import Patch, render_stereo_pair
         views = self.sign_views(T_map_cam)
         bgs = {eye: self.background(T_map_cam, eye) for eye in ("left", "right")}
-        signs = [(v.number, v.T_camera_sign, self.diameter) for v in views]
-        left, right = render_stereo_pair(self.calib, signs, background=lambda eye, shape: bgs[eye],
-                                         rng=rng, conditions=conditions)
+        # The signs as synth patches with cached textures (rendering a sign costs more than
+        # warping it); the texture size follows synth's rule, about twice the projected size.
+        patches = [Patch(self._sign_texture(v.number, v.radius_px), v.T_camera_sign,
+                         self.diameter, self.diameter, double_sided=True) for v in views]
+        left, right = render_stereo_pair(self.calib, [], background=lambda eye, shape: bgs[eye],
+                                         rng=rng, conditions=conditions, extra_patches=patches)
         return left, right, views
+
+
+    def _sign_texture(self, number: int, radius_px: float) -> np.ndarray:
+        from backend.vision.signs import render_sign
+        px = int(np.clip(2 ** math.ceil(math.log2(max(4.0 * radius_px, 32))), 32, 1024))
+        key = (number, px)
+        if key not in self._sign_textures:
+            self._sign_textures[key] = cv2.cvtColor(render_sign(number, px), cv2.COLOR_RGBA2BGRA)
+        return self._sign_textures[key]
 
 
 # ---------------------------------------------------------------------- RFID coverage
