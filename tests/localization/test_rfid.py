@@ -100,7 +100,9 @@ def test_multi_read_fix_recovers_pose_within_covariance(window, noise_scale, see
     spread = np.ptp(np.array([m.apply(np.array(DEMO_READERS[r])) for m, r in zip(moves, readers)]), axis=0)
     assume(np.hypot(*spread) > 4 * TAG_POSITION_SIGMA)
     try:
-        pose, cov = fix_from_tag_reads(reads, sigma_tag=sigma)
+        # gate=8 so honest 5 σ tails over 1,000 examples × 6 reads cannot fail the run; the
+        # default gate is tested with a real misread below.
+        pose, cov = fix_from_tag_reads(reads, sigma_tag=sigma, gate=8.0)
     except TooFewLandmarks:
         return  # reads too close together to fix the heading: refusing is correct
     err = np.array([pose.x - truth.x, pose.y - truth.y, math.remainder(pose.yaw - truth.yaw, 2 * math.pi)])

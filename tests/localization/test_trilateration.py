@@ -48,7 +48,9 @@ def test_noisy_ranges_recover_within_the_reported_covariance(scene, sigma, seed)
     robot, L = scene
     rng = np.random.default_rng(seed)
     D = np.hypot(*(L - robot).T) + rng.normal(0.0, sigma, len(L))
-    fix = trilaterate(L, np.abs(D), sigmas=sigma)
+    # gate=8: at the default 5 σ, 1,000 examples × 6 ranges would trip the outlier test by
+    # honest chance about once in 300 runs; the gate itself is tested on real outliers below.
+    fix = trilaterate(L, np.abs(D), sigmas=sigma, gate=8.0)
     err = fix.xy - robot
     # Mahalanobis² of a 2-D Gaussian exceeds 40 with probability 2e-9: a real failure, not noise.
     assert float(err @ np.linalg.solve(fix.cov, err)) < 40.0
@@ -62,7 +64,7 @@ def test_gauss_newton_beats_linear_on_range_residuals(scene, sigma, seed):
     D = np.hypot(*(L - robot).T) + np.random.default_rng(seed).normal(0.0, sigma, len(L))
     D = np.abs(D)
     lin = trilaterate_linear(L, D)
-    fix = trilaterate(L, D, sigmas=sigma)
+    fix = trilaterate(L, D, sigmas=sigma, gate=8.0)
     lin_cost = np.sum((np.hypot(*(L - lin).T) - D) ** 2)
     assert np.sum(fix.residuals ** 2) <= lin_cost + 1e-12
 
