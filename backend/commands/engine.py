@@ -109,7 +109,7 @@ def cmd_simulate(args) -> int:
         from drivers.sim import generate_log
     except ImportError:
         try:
-            from drivers.sim.logs import generate_log  # type: ignore[no-redef]
+            from drivers.sim.generate import generate_log  # type: ignore[no-redef]
         except ImportError:
             raise CliError("the simulator is not installed (drivers.sim.generate_log is missing)") from None
     if args.out.exists() and any(args.out.iterdir()):

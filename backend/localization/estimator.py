@@ -27,7 +27,11 @@ with each other (a kidnapped robot, or an estimate gone wrong) the filter re-ini
 from them; a staff "set pose" is tentative until the next fixes confirm it, and is rolled
 back if they reject it.
 
-State: X = [x, y, yaw, b, w] in `map`; the gyro reads yaw + b, and b drifts at rate w.
+State: X = [x, y, yaw, b, w, s_l, s_r] in `map`; the gyro reads yaw + b, b drifts at rate
+w, and each wheel really rolls (1 + s) times what its encoder says: worn or mis-measured
+wheels are a systematic error that grows with distance, which white odometry noise cannot
+describe honestly, so the filter estimates them (the gyro sees s_r − s_l at once, the signs
+the mean).
 """
 from __future__ import annotations
 
@@ -50,6 +54,8 @@ from backend.localization.measurements import (
 )
 
 LOST, TRACKING, PRECISE = "LOST", "TRACKING", "PRECISE"
+
+N = 7   # x, y, yaw, gyro offset b, gyro drift w, left and right wheel scale errors
 
 # χ² quantiles at 99 % for 1..12 degrees of freedom (Wilson–Hilferty beyond).
 _CHI2_99 = [6.635, 9.210, 11.345, 13.277, 15.086, 16.812, 18.475, 20.090, 21.666, 23.209, 24.725, 26.217]
@@ -88,6 +94,8 @@ class EstimatorConfig:
 
     wheel_base: float = 0.40
     wheel_sigma_per_sqrt_m: float = 0.02      # per-wheel travel noise: σ² = k²·|d| (slip, carpet)
+    wheel_scale_sigma0: float = 0.02          # prior on each wheel's scale error (2 %)
+    wheel_scale_rw: float = 1e-3              # per √m: load, tyre pressure, floor change
     wheel_sigma_floor: float = 1e-4           # m per increment, quantisation of the encoders
     gyro_offset_rw: float = 5e-4              # rad/√s random walk of the gyro zero
     gyro_interval_s: float = 0.1              # fuse the gyro at ≤ 10 Hz
@@ -119,8 +127,8 @@ class _Candidate:
 class _Core:
     """Everything a re-prediction must restore."""
 
-    X: np.ndarray = field(default_factory=lambda: np.zeros(5))
-    P: np.ndarray = field(default_factory=lambda: np.eye(5))
+    X: np.ndarray = field(default_factory=lambda: np.zeros(N))
+    P: np.ndarray = field(default_factory=lambda: np.eye(N))
     t: float | None = None
     localized: bool = False
     gyro_ready: bool = False
@@ -133,11 +141,12 @@ class _Core:
     predicted: bool = False
     odom_t: float | None = None                               # end of the last odometry increment
     gyro_disagree: int = 0
+    scales_known: bool = False
 
     def copy(self) -> "_Core":
         c = _Core(self.X.copy(), self.P.copy(), self.t, self.localized, self.gyro_ready,
                   self.last_gyro, self.odom.copy(), self.path, dict(self.last_accept),
-                  list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree)
+                  list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree, self.scales_known)
         if self.tentative is not None:
             c.tentative = dict(self.tentative)
             if self.tentative.get("fallback") is not None:
@@ -225,6 +234,7 @@ class Estimator:
             "gyro_offset": self.gyro_offset[0] if self.core.gyro_ready else None,
             "gyro_drift": float(self.core.X[4]) if self.core.gyro_ready else None,
             "set_pose_pending": self.core.tentative is not None,
+            "wheel_scale_errors": [float(v) for v in self.core.X[5:7]] if self.core.localized else None,
         }
 
     # ------------------------------------------------------------------ time
@@ -318,8 +328,12 @@ class Estimator:
     def _predict(self, m: OdometryIncrement) -> None:
         c, cfg = self.core, self.config
         dt = 0.0 if c.t is None else max(0.0, m.t - c.t)
-        d = 0.5 * (m.d_left + m.d_right)
-        dth = (m.d_right - m.d_left) / cfg.wheel_base
+        X = c.X
+        dl_raw, dr_raw = m.d_left, m.d_right
+        dl = dl_raw * (1.0 + X[5]) if c.localized else dl_raw
+        dr = dr_raw * (1.0 + X[6]) if c.localized else dr_raw
+        d = 0.5 * (dl + dr)
+        dth = (dr - dl) / cfg.wheel_base
         # Dead reckoning in `odom` (for kidnap candidates), exact arc (eq. 18).
         c.odom = self._arc(c.odom, d, dth)
         c.path += abs(d)
@@ -327,28 +341,32 @@ class Estimator:
         c.odom_t = m.t
         if not c.localized:
             return
-        X, P = c.X, c.P
+        P = c.P
         mid = X[2] + 0.5 * dth
         X[0] += d * math.cos(mid)
         X[1] += d * math.sin(mid)
         X[2] = wrap_angle(X[2] + dth)
         X[3] += X[4] * dt
-        F = np.eye(5)
+        F = np.eye(N)
         F[0, 2] = -d * math.sin(mid)
         F[1, 2] = d * math.cos(mid)
         F[3, 4] = dt
-        G = np.zeros((5, 2))
+        G = np.zeros((N, 2))
         for j, (dd, ddth) in enumerate(((0.5, -1.0 / cfg.wheel_base), (0.5, 1.0 / cfg.wheel_base))):
             G[0, j] = math.cos(mid) * dd - 0.5 * d * math.sin(mid) * ddth
             G[1, j] = math.sin(mid) * dd + 0.5 * d * math.cos(mid) * ddth
             G[2, j] = ddth
+        F[:3, 5] = G[:3, 0] * dl_raw
+        F[:3, 6] = G[:3, 1] * dr_raw
         k2 = cfg.wheel_sigma_per_sqrt_m ** 2
         f2 = cfg.wheel_sigma_floor ** 2
-        Q = np.diag([k2 * abs(m.d_left) + f2, k2 * abs(m.d_right) + f2])
+        Q = np.diag([k2 * abs(dl) + f2, k2 * abs(dr) + f2])
         P[:] = F @ P @ F.T + G @ Q @ G.T
         # The gyro's zero wanders with time and, through its scale error, with each turn.
         P[3, 3] += cfg.gyro_offset_rw ** 2 * dt + (cfg.gyro_scale_sigma * dth) ** 2
         P[4, 4] += cfg.gyro_drift_rw ** 2 * dt
+        P[5, 5] += cfg.wheel_scale_rw ** 2 * abs(dl)
+        P[6, 6] += cfg.wheel_scale_rw ** 2 * abs(dr)
         c.predicted = True
         if c.tentative is not None and c.tentative.get("fallback") is not None:
             # The pose before a staff set-pose keeps moving with the robot, for a roll-back.
@@ -379,7 +397,7 @@ class Estimator:
         K = P @ H.T @ Si
         self.core.X = self.core.X + K @ z_res
         self.core.X[2] = wrap_angle(self.core.X[2])
-        I_KH = np.eye(5) - K @ H
+        I_KH = np.eye(N) - K @ H
         self.core.P = I_KH @ P @ I_KH.T + K @ R @ K.T
         self.core.P = 0.5 * (self.core.P + self.core.P.T)
         return True, d2, dof
@@ -399,7 +417,7 @@ class Estimator:
             if self._live:
                 self.accepted["gyro_decimated"] += 1
             return True
-        H = np.zeros((1, 5))
+        H = np.zeros((1, N))
         H[0, 2] = 1.0
         H[0, 3] = 1.0
         res = np.array([wrap_angle(m.yaw - (c.X[2] + c.X[3]))])
@@ -408,12 +426,17 @@ class Estimator:
             self._accept(m, "gyro")
         else:
             self._reject(m, "gate", f"d2={d2:.1f}")
-            # A gyro that keeps disagreeing has jumped (re-zeroed, reset): re-learn its zero.
+            # A gyro that keeps disagreeing: its zero moved more than the model allows (a
+            # knock, a re-zero of the chip). Admit the doubt on b rather than fight it; a
+            # jump of many degrees re-learns the zero outright.
             c.gyro_disagree += 1
-            if c.gyro_disagree >= 25:
+            if c.gyro_disagree >= 5:
                 c.gyro_disagree = 0
-                self._init_gyro_offset()
-                self._event(m.t, "gyro_rezeroed")
+                if abs(res[0]) > 0.2:
+                    self._init_gyro_offset()
+                    self._event(m.t, "gyro_rezeroed", jump=float(res[0]))
+                else:
+                    c.P[3, 3] += float(res[0]) ** 2
             return False
         c.gyro_disagree = 0
         return True
@@ -424,20 +447,14 @@ class Estimator:
         if c.last_gyro is None:
             return
         _, g, var = c.last_gyro
-        J = np.zeros((5, 5))
-        J[:3, :3] = np.eye(3)
-        J[3, 2] = -1.0
-        J[4, 4] = 1.0
-        X = c.X.copy()
+        X, P = c.X.copy(), c.P.copy()
         X[3] = wrap_angle(g - X[2])
         X[4] = 0.0
-        P = c.P.copy()
-        P[3, :] = 0.0
-        P[:, 3] = 0.0
+        P[3, :] = -P[2, :]
+        P[:, 3] = -P[:, 2]
+        P[3, 3] = P[2, 2] + var
         P[4, :] = 0.0
         P[:, 4] = 0.0
-        P = J @ P @ J.T
-        P[3, 3] += var
         P[4, 4] = self.config.gyro_drift_sigma0 ** 2
         c.X, c.P = X, P
         c.gyro_ready = True
@@ -447,7 +464,7 @@ class Estimator:
         if not c.localized:
             self._reject(m, "lost", "a heading alone cannot start localization")
             return False
-        H = np.zeros((1, 5))
+        H = np.zeros((1, N))
         H[0, 2] = 1.0
         res = np.array([wrap_angle(m.yaw - c.X[2])])
         ok, d2, _ = self._update(res, H, np.array([[m.variance]]))
@@ -464,7 +481,7 @@ class Estimator:
             return False
         yaw = c.X[2]
         pred = c.X[:2] + _rot(yaw) @ m.reader_xy_base
-        H = np.zeros((2, 5))
+        H = np.zeros((2, N))
         H[:, :2] = np.eye(2)
         H[:, 2] = _drot(yaw) @ m.reader_xy_base
         ok, d2, _ = self._update(m.tag_xy - pred, H, m.cov)
@@ -486,7 +503,7 @@ class Estimator:
         dRt = _drot(yaw).T
         z = np.zeros(2 * n)
         zhat = np.zeros(2 * n)
-        H = np.zeros((2 * n, 5))
+        H = np.zeros((2 * n, N))
         R = np.zeros((2 * n, 2 * n))
         ms2 = self.config.map_sigma ** 2
         for i, o in enumerate(obs):
@@ -553,7 +570,7 @@ class Estimator:
         x0 = self._initial_guess(obs, yaw_prior)
         if x0 is None:
             return None
-        X = np.zeros(5)
+        X = np.zeros(N)
         X[:3] = x0
         for _ in range(10):
             z, zhat, H, R = self._obs_model(obs, X)
@@ -619,14 +636,22 @@ class Estimator:
         return np.array([p[0], p[1], yaw])
 
     def _initialise(self, t: float, pose, cov3) -> None:
+        """A new pose; the wheel scales learned so far are the robot's, so they are kept."""
         c = self.core
-        c.X = np.zeros(5)
+        scales, scales_P = c.X[5:7].copy(), c.P[5:7, 5:7].copy()
+        if not c.localized and not c.scales_known:
+            scales = np.zeros(2)
+            scales_P = np.eye(2) * self.config.wheel_scale_sigma0 ** 2
+        c.X = np.zeros(N)
         c.X[:3] = pose
-        c.P = np.zeros((5, 5))
+        c.X[5:7] = scales
+        c.P = np.zeros((N, N))
         c.P[:3, :3] = cov3
         c.P[3, 3] = 1.0
         c.P[4, 4] = self.config.gyro_drift_sigma0 ** 2
+        c.P[5:7, 5:7] = scales_P
         c.localized = True
+        c.scales_known = True
         c.gyro_ready = False
         c.candidates = []
         c.t = t if c.t is None else max(c.t, t)

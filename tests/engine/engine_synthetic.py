@@ -28,13 +28,14 @@ class SyntheticRun:
     """
 
     def __init__(self, seed: int, start=(4.0, 2.0, 0.3), gyro_offset=1.1, gyro_drift=2e-4,
-                 slip=0.02, view_range=4.0, fov=math.radians(60)):
+                 slip=0.02, view_range=4.0, fov=math.radians(60), wheel_scale=(0.0, 0.0)):
         self.rng = np.random.default_rng(seed)
         self.pose = np.array(start, dtype=float)
         self.t = 0.0
         self.gyro_offset = gyro_offset
         self.gyro_drift = gyro_drift
         self.slip = slip
+        self.wheel_scale = wheel_scale     # true travel = (1 + s) × what the encoder reports
         self.view_range = view_range
         self.fov = fov
         self.truth: list[tuple[float, np.ndarray]] = [(0.0, self.pose.copy())]
@@ -50,8 +51,8 @@ class SyntheticRun:
         dl_true = (v - 0.5 * WHEEL_BASE * w) * dt
         dr_true = (v + 0.5 * WHEEL_BASE * w) * dt
         # Reported travel differs from true travel by slip ~ N(0, k²|d|).
-        dl = dl_true + self.rng.normal(0, self.slip * math.sqrt(abs(dl_true)))
-        dr = dr_true + self.rng.normal(0, self.slip * math.sqrt(abs(dr_true)))
+        dl = dl_true / (1 + self.wheel_scale[0]) + self.rng.normal(0, self.slip * math.sqrt(abs(dl_true)))
+        dr = dr_true / (1 + self.wheel_scale[1]) + self.rng.normal(0, self.slip * math.sqrt(abs(dr_true)))
         d = 0.5 * (dl_true + dr_true)
         dth = (dr_true - dl_true) / WHEEL_BASE
         mid = self.pose[2] + 0.5 * dth

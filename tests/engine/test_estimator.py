@@ -239,3 +239,20 @@ def test_misread_sign_is_dropped_at_global_start():
     assert position_error(run, est.pose()) < 0.05
     start = [e for e in est.events if e["event"] == "global_start"][0]
     assert obs[0].number not in start["signs"]
+
+
+def test_wheel_scale_errors_are_learned_and_odometry_stays_honest():
+    """Wheels 1.5 % and −2 % off their nominal size: learned while signs are in view, then
+    10 s of odometry alone stays inside its covariance."""
+    est = make()
+    run = SyntheticRun(13, wheel_scale=(0.015, -0.02), slip=0.005)
+    run_stream(est, run, 40.0, fix_every=0.2)
+    sl, sr = est.diagnostics()["wheel_scale_errors"]
+    assert sr - sl == pytest.approx(-0.035, abs=0.006)
+    assert 0.5 * (sl + sr) == pytest.approx(-0.0025, abs=0.01)
+    nees = []
+    for _ in range(500):
+        est.process(run.step())
+        est.process(run.gyro())
+        nees.append(nees_xy(run.pose, est.pose()))
+    assert np.mean(np.array(nees) < 5.991) > 0.9

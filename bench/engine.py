@@ -1,0 +1,198 @@
+"""The paper's experiment in the simulator (§4, Table 3; issue 5's targets).
+
+Generates N simulated sensor logs — seeds SEED0 … SEED0+N−1, each a random, unknown start
+in the demo restaurant, a service route past `--tables` tables and a final straight over
+the pantry's tag grid — replays each through the engine (vision on every stereo pair),
+scores it against the truth, checks the targets and writes `bench/reports/engine.md`.
+
+Replay speed is measured against the peer that matters, real time: the log's duration over
+the replay's wall time (stereo frames included), and, in the same run, against replaying the
+same log without vision, so the cost of vision is visible.
+
+    .venv/bin/python bench/engine.py                   # 60 runs, seeds 1000…1059
+    .venv/bin/python bench/engine.py --runs 5 --jobs 2 # a quick look
+
+Logs are kept under `var/bench-engine/` (not committed) so a rerun only replays.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TARGETS = {
+    "global_start_runs": "60 of 60 runs localize, each in under 15 s of robot time",
+    "pantry_p95_m": 0.010,
+    "near_sign_p95_m": 0.03,
+    "route_p95_m": 0.10,
+    "inside_95": (0.90, 0.98),
+    "replay_speed_x": 10.0,
+}
+
+
+def generate(args_tuple) -> dict:
+    seed, outdir, frame_rate, tables, image_ext = args_tuple
+    from drivers.sim.generate import generate_log
+    outdir = Path(outdir)
+    if (outdir / "sim.json").is_file():
+        return json.loads((outdir / "sim.json").read_text())
+    t0 = time.perf_counter()
+    info = generate_log(outdir, seed=seed, n_tables=tables, frame_rate=frame_rate, image_ext=image_ext,
+                        overwrite=True)
+    info["generate_wall_s"] = time.perf_counter() - t0
+    (outdir / "sim.json").write_text(json.dumps(info, indent=2))
+    return info
+
+
+def evaluate_one(logdir: str) -> dict:
+    from backend.evaluation import public, replay, score
+    res = replay(logdir)
+    run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)
+    run["replay_wall_s"] = res.wall_time
+    run["log_duration_s"] = res.log_duration
+    run["frames"] = res.frames
+    run["rejected"] = res.diagnostics["rejected"]
+    run["events"] = [e["event"] for e in res.diagnostics["events"]]
+    t0 = time.perf_counter()
+    replay(logdir, use_vision=False)
+    run["replay_no_vision_wall_s"] = time.perf_counter() - t0
+    samples = run.pop("_samples")
+    out = public(run)
+    out["_samples"] = {k: v.tolist() for k, v in samples.items()}
+    out["log"] = logdir
+    return out
+
+
+def fmt_cm(v) -> str:
+    return "n/a" if v is None else f"{100 * v:.2f} cm"
+
+
+def fmt_mm(v) -> str:
+    return "n/a" if v is None else f"{1000 * v:.1f} mm"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=60)
+    ap.add_argument("--seed0", type=int, default=1000)
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--frame-rate", type=float, default=5.0)
+    ap.add_argument("--tables", type=int, default=2)
+    ap.add_argument("--image-ext", default=".png")
+    ap.add_argument("--logs", type=Path, default=ROOT / "var" / "bench-engine")
+    ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
+    ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
+    args = ap.parse_args()
+
+    import numpy as np
+    from backend.evaluation import aggregate, plot, replay
+
+    seeds = list(range(args.seed0, args.seed0 + args.runs))
+    dirs = [str(args.logs / f"seed{s}") for s in seeds]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        infos = list(pool.map(generate, [(s, d, args.frame_rate, args.tables, args.image_ext)
+                                         for s, d in zip(seeds, dirs)]))
+    gen_wall = time.perf_counter() - t0
+    print(f"generated {len(dirs)} logs in {gen_wall:.0f} s", flush=True)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        runs = list(pool.map(evaluate_one, dirs))
+    eval_wall = time.perf_counter() - t0
+    for r in runs:
+        r["_samples"] = {k: np.asarray(v) for k, v in r["_samples"].items()}
+    summary = aggregate(runs)
+
+    # Figures against the targets.
+    ttff = [r["time_to_first_fix_s"] for r in runs if r.get("localized")]
+    started = sum(1 for v in ttff if v is not None and v < 15.0)
+    pantry_p95 = summary["final_at_pantry"]["error_p95_m"]
+    zone_p95 = summary["error_at_pantry_m"]["p95"]
+    near_p95 = summary["error_near_sign_m"]["p95"]
+    route_p95 = summary["error_m"]["p95"]
+    inside = summary["consistency"]["inside_95"]
+    log_s = sum(r["log_duration_s"] for r in runs)
+    replay_s = sum(r["replay_wall_s"] for r in runs)
+    replay_nv_s = sum(r["replay_no_vision_wall_s"] for r in runs)
+    speed = log_s / replay_s if replay_s else float("nan")
+    speed_nv = log_s / replay_nv_s if replay_nv_s else float("nan")
+    checks = [
+        ("Global start", f"{started} of {len(runs)} runs localized in < 15 s (max {max(ttff) if ttff else float('nan'):.1f} s)",
+         started == len(runs)),
+        ("Pantry stop error p95 (≤ 10 mm)", fmt_mm(pantry_p95), pantry_p95 is not None and pantry_p95 <= 0.010),
+        ("Over the tag grid, error p95", fmt_mm(zone_p95), zone_p95 is not None and zone_p95 <= 0.010),
+        ("Within 2 m of a sign, error p95 (≤ 3 cm)", fmt_cm(near_p95), near_p95 is not None and near_p95 <= 0.03),
+        ("Whole route, error p95 (≤ 10 cm)", fmt_cm(route_p95), route_p95 is not None and route_p95 <= 0.10),
+        ("95 % ellipse holds truth (90–98 %)", "n/a" if inside is None else f"{100 * inside:.1f} %",
+         inside is not None and 0.90 <= inside <= 0.98),
+        ("Replay speed vs real time (≥ 10×)", f"{speed:.1f}× (without vision {speed_nv:.0f}×)", speed >= 10.0),
+    ]
+    fp = summary["final_at_pantry"]
+    lines = [
+        "# Engine benchmark: the paper's experiment in the simulator",
+        "",
+        f"Generated by `bench/engine.py --runs {args.runs} --seed0 {args.seed0} --frame-rate {args.frame_rate:g} "
+        f"--tables {args.tables} --image-ext {args.image_ext}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"Seeds {seeds[0]}…{seeds[-1]} (`drivers.sim.generate.generate_log(outdir, seed)`): each a random, unknown "
+        f"start, {args.tables} tables served, then straight over the pantry's tag grid at the paper's 0.12 m/s.",
+        f"Machine: {os.cpu_count()} cores shared with other work; generation took {gen_wall:.0f} s, "
+        f"replay + scoring {eval_wall:.0f} s with {args.jobs} process(es).",
+        "",
+        "## Targets (issue 5)",
+        "",
+        "| target | measured | met |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {name} | {value} | {'yes' if ok else '**no**'} |" for name, value, ok in checks]
+    lines += [
+        "",
+        "## Paper Table 3 figures (stop at the pantry)",
+        "",
+        f"- runs that ended at the pantry: {fp['runs']} of {len(runs)}",
+        f"- repeatability (std of the stop error): x {fmt_mm(fp['repeatability_x_m'])}, "
+        f"y {fmt_mm(fp['repeatability_y_m'])}; largest |dx| {fmt_mm(fp['max_abs_dx_m'])}, |dy| {fmt_mm(fp['max_abs_dy_m'])}"
+        " (the paper reports ±20 mm)",
+        f"- mean velocity: {summary['mean_velocity_mps'] or float('nan'):.3f} m/s over the route, "
+        f"{summary['mean_velocity_at_pantry_mps'] or float('nan'):.3f} m/s over the tag grid",
+        f"- time to first fix: mean {summary['time_to_first_fix_s']['mean'] or float('nan'):.1f} s, "
+        f"max {summary['time_to_first_fix_s']['max'] or float('nan'):.1f} s",
+        f"- absolute fixes: {summary['fix_rate_hz'] or float('nan'):.2f} per second once localized",
+        f"- consistency: {100 * (inside or 0):.1f} % inside the 95 % ellipse, mean 2-D NEES "
+        f"{summary['consistency']['mean_nees'] or float('nan'):.2f} (2 when honest)",
+        f"- replay: {log_s:.0f} s of logs in {replay_s:.0f} s ({speed:.1f}× real time); without vision "
+        f"{replay_nv_s:.1f} s ({speed_nv:.0f}×)",
+        "",
+        "## Per run",
+        "",
+        "| seed | first fix (s) | route p95 | near sign p95 | pantry stop error | inside 95 % | fixes/s | events |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for seed, r in zip(seeds, runs):
+        if not r.get("localized"):
+            lines.append(f"| {seed} | never | | | | | | |")
+            continue
+        ev = ", ".join(sorted(set(r["events"]) - {"global_start"})) or ""
+        lines.append(
+            f"| {seed} | {r['time_to_first_fix_s']:.1f} | {fmt_cm(r['error_m']['p95'])} | "
+            f"{fmt_cm(r['error_near_sign_m']['p95'])} | {fmt_mm(r['final']['error'])} "
+            f"({'pantry' if r['final']['at_pantry'] else 'not at pantry'}) | "
+            f"{100 * r['consistency']['inside_95']:.0f} % | {r['fix_rate_hz']:.2f} | {ev} |")
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    args.report.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    res0 = replay(dirs[0])
+    plot(args.plot, res0.map_file, res0.truth, res0.poses, res0.fixes)
+    print("\n".join(lines[:20 + len(checks)]))
+    print(f"report → {args.report}; plot → {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
