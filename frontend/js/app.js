@@ -36,7 +36,9 @@ function showBanner(kind, title, text = '', problems = []) {
   const ul = $('#banner-problems');
   ul.replaceChildren(...problems.map((p) => { const li = document.createElement('li'); li.textContent = problemText(p); return li; }));
   b.hidden = false;
-  if (kind === 'ok') setTimeout(() => { if ($('#banner-title').textContent === title) b.hidden = true; }, 4000);
+  // Good news and hints go away by themselves; errors stay until read and closed.
+  clearTimeout(showBanner.timer);
+  if (kind === 'ok' || kind === 'info') showBanner.timer = setTimeout(() => { b.hidden = true; }, kind === 'ok' ? 4000 : 9000);
 }
 
 function showError(err, what) {
@@ -212,6 +214,7 @@ function startEditing() {
   state.problems = [];
   document.body.classList.add('editing');
   $('#edit-tools').hidden = false;
+  $('#rebase').hidden = true;
   $('#editor-panel').hidden = false;
   $('#edit-toggle').textContent = 'Stop editing';
   setTool('select');
@@ -235,7 +238,20 @@ function stopEditing(force = false) {
 $('#edit-toggle').addEventListener('click', () => (state.editing ? stopEditing() : startEditing()));
 $('#undo').addEventListener('click', () => undoRedo('undo'));
 $('#redo').addEventListener('click', () => undoRedo('redo'));
+$('#rebase').addEventListener('click', async () => {
+  try {
+    await loadMap();
+    const both = state.draft.rebase(state.map);
+    $('#rebase').hidden = true;
+    state.problems = [];
+    renderDraft();
+    scheduleValidate();
+    showBanner(both.length ? 'error' : 'ok', `Your changes are now on version ${state.map.version}.`,
+      both.length ? `You and the other person both changed: ${both.join(', ')}. Yours is shown; check it before saving.` : 'Check the map, then save.');
+  } catch (err) { showError(err, 'Could not load the newer map'); }
+});
 $('#discard').addEventListener('click', () => {
+  $('#rebase').hidden = true;
   if (state.draft?.dirty && !confirm('Throw away all unsaved changes?')) return;
   state.draft.reset(state.map); state.selected = null; state.problems = []; renderDraft();
 });
@@ -408,11 +424,14 @@ $('#save').addEventListener('click', async () => {
     state.draft.reset(state.map);
     state.problems = [];
     renderDraft();
+    $('#rebase').hidden = true;
     showBanner('ok', `Saved as version ${version ?? state.map.version}.`, 'The robots use it from now on.');
   } catch (err) {
     if (err.status === 409 || err.status === 412) {
-      showError(err, 'Not saved');
-      $('#banner-text').textContent = err.advice + ' Your changes are still here: press "Discard changes" to load the new map, or "Check" to compare.';
+      const cur = err.body?.current_version;
+      showBanner('error', `Not saved: someone else saved the map first${cur != null ? ` (version ${cur}; you started from ${d.version})` : ''}.`,
+        'Nothing was lost. Press "Put my changes on their map" to carry your changes over, check them and save; or "Discard changes" to start again from theirs.');
+      $('#rebase').hidden = false;
     } else if (err.status === 422) {
       state.problems = err.problems;
       renderDraft();
@@ -724,7 +743,8 @@ async function onMapChanged(version) {
   if (state.map && String(version) === String(state.map.version)) return;
   if (state.editing && state.draft?.dirty) {
     showBanner('info', `Someone saved map version ${version} while you edit version ${state.draft.version}.`,
-      'Saving yours would be refused; press "Discard changes" to load theirs, then redo your change.');
+      'Press "Put my changes on their map" to carry yours over to it before saving, or "Discard changes" to start from theirs.');
+    $('#rebase').hidden = false;
     await loadMap();
     return;
   }

@@ -133,6 +133,39 @@ export class MapDraft {
     return { map: data, version: etag ?? data?.version };
   }
 
+  // After a 409: carry this draft's changes (per table, tag and the pantry, against the version it
+  // started from) over onto the newer server map. Returns the items both sides changed, where
+  // this draft's version wins, so the editor can check them before saving.
+  rebase(newServerMap) {
+    const theirs = clone(newServerMap);
+    const both = [];
+    const merge = (key, id, label) => {
+      const base = new Map((this.base[key] || []).map((x) => [x[id], x]));
+      const mine = new Map((this.map[key] || []).map((x) => [x[id], x]));
+      const next = new Map((theirs[key] || []).map((x) => [x[id], x]));
+      for (const k of new Set([...base.keys(), ...mine.keys()])) {
+        const b = base.get(k), m = mine.get(k);
+        if (JSON.stringify(b) === JSON.stringify(m)) continue;
+        if (next.has(k) && JSON.stringify(next.get(k)) !== JSON.stringify(b)) both.push(`${label} ${k}`);
+        if (m) next.set(k, m); else next.delete(k);
+      }
+      theirs[key] = [...next.values()];
+    };
+    merge('tables', 'number', 'table');
+    merge('tags', 'uid', 'tag');
+    if (JSON.stringify(this.base.pantry) !== JSON.stringify(this.map.pantry)) {
+      if (JSON.stringify(theirs.pantry) !== JSON.stringify(this.base.pantry)) both.push('pantry');
+      theirs.pantry = clone(this.map.pantry);
+    }
+    const undo = JSON.stringify(this.map);
+    this.base = clone(newServerMap);
+    this.version = newServerMap.version;
+    this.map = theirs;
+    this.undoStack = [{ state: undo, what: 'carry changes over to the newer map' }];
+    this.redoStack = [];
+    return both;
+  }
+
   // A short list of what the draft changes against the version it started from.
   summary() {
     const out = [];

@@ -266,13 +266,21 @@ def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, art
     title = save_and_wait(page)
     text = page.text_content("#banner")
     assert title.startswith("Not saved")
-    assert "Someone else changed the map" in text and "Reload" in text
+    assert "someone else saved the map first" in text and "Put my changes on their map" in text
     page.screenshot(path=str(artifacts_dir / "dashboard-conflict.png"))
     now = active_map(service)
     mine = next(x for x in now["tables"] if x["number"] == t["number"])
     theirs = next(x for x in now["tables"] if x["number"] == other["number"])
     assert mine["radius"] == t["radius"], "the stale edit must not be applied"
     assert theirs["sign_height"] == pytest.approx(1.11), "the other edit must not be lost"
+
+    # Carry the change over onto their version and save: both edits are kept.
+    page.click("#rebase")
+    page.wait_for_function("v => document.querySelector('#draft-version').textContent === String(v)", arg=now["version"])
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    final = active_map(service)
+    assert next(x for x in final["tables"] if x["number"] == t["number"])["radius"] == pytest.approx(t["radius"] + 0.05)
+    assert next(x for x in final["tables"] if x["number"] == other["number"])["sign_height"] == pytest.approx(1.11)
 
 
 def test_tags_one_by_one_and_the_pantry_grid(page, service):
