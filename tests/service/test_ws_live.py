@@ -1,0 +1,61 @@
+"""The WebSocket over a real socket (uvicorn on loopback): a client that stops reading gets the
+latest pose when it resumes, and what the server holds for it stays bounded meanwhile."""
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import pytest
+import uvicorn
+
+from backend.app import create_app
+from backend.settings import Settings
+from conftest import make_pose
+
+
+@pytest.fixture
+def live_server(tmp_path):
+    app = create_app(Settings(db_path=tmp_path / "live.db", sim=False, viz_enabled=False, seed_demo=False))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.time() + 10
+    while not server.started and time.time() < deadline:
+        time.sleep(0.02)
+    assert server.started
+    yield app, port
+    server.should_exit = True
+    thread.join(timeout=10)
+
+
+def test_slow_client_is_coalesced_not_queued(live_server):
+    from websockets.sync.client import connect
+
+    app, port = live_server
+    bus = app.state.runtime.bus
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # a client on a poor link
+    with connect(f"ws://127.0.0.1:{port}/api/ws", sock=sock, max_size=2 ** 20) as ws:
+        deadline = time.time() + 5
+        while bus.subscriber_count < 2 and time.time() < deadline:   # the recorder + this client
+            time.sleep(0.01)
+        subs = [s for s in bus._subs if s is not app.state.runtime.recorder._sub]
+        assert len(subs) == 1
+        n = 20000
+        for i in range(n):              # the client reads nothing meanwhile
+            bus.publish_pose({**make_pose("r1", stamp=float(i)), "sources": ["odometry"] * 20})
+            assert subs[0].pending() <= 1
+        time.sleep(0.3)
+        received = []
+        while True:
+            msg = json.loads(ws.recv(timeout=5))
+            received.append(msg["data"]["stamp"])
+            if msg["data"]["stamp"] == n - 1:
+                break
+    assert received == sorted(received) and received[-1] == n - 1
+    assert len(received) < n / 2 and subs[0].coalesced_poses > n / 2
