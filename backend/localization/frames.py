@@ -20,6 +20,7 @@ from typing import Mapping
 import numpy as np
 
 TWO_PI = 2.0 * math.pi
+_I3 = np.eye(3)
 
 
 def wrap_angle(a):
@@ -148,18 +149,30 @@ class SE3:
     def __post_init__(self):
         R = np.array(self.R, dtype=float).reshape(3, 3)
         t = np.array(self.t, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        if not (np.isfinite(R).all() and np.isfinite(t).all()):
             raise ValueError("SE3 needs a finite rotation and translation")
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        if np.abs(R.T @ R - _I3).max() > 1e-6 or np.dot(np.cross(R[:, 0], R[:, 1]), R[:, 2]) < 0:
             raise ValueError("SE3.R must be a proper rotation matrix (orthonormal, det +1)")
         R.setflags(write=False)
         t.setflags(write=False)
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
 
+    @classmethod
+    def _trusted(cls, R: np.ndarray, t: np.ndarray) -> "SE3":
+        """Build from a product of rotations we made ourselves: skips the validation."""
+        T = object.__new__(cls)
+        R = np.array(R, dtype=float)
+        t = np.array(t, dtype=float)
+        R.setflags(write=False)
+        t.setflags(write=False)
+        object.__setattr__(T, "R", R)
+        object.__setattr__(T, "t", t)
+        return T
+
     @staticmethod
     def identity() -> "SE3":
-        return SE3(np.eye(3), np.zeros(3))
+        return SE3._trusted(np.eye(3), np.zeros(3))
 
     @staticmethod
     def from_translation(t) -> "SE3":
@@ -172,11 +185,11 @@ class SE3:
     def __matmul__(self, other: "SE3") -> "SE3":
         if not isinstance(other, SE3):
             return NotImplemented
-        return SE3(self.R @ other.R, self.R @ other.t + self.t)
+        return SE3._trusted(self.R @ other.R, self.R @ other.t + self.t)
 
     def inverse(self) -> "SE3":
         Rt = self.R.T
-        return SE3(Rt, -Rt @ self.t)
+        return SE3._trusted(Rt, -Rt @ self.t)
 
     def apply(self, pts) -> np.ndarray:
         """Map points ``pts[..., 3]`` from the child frame into the parent frame."""
@@ -243,7 +256,7 @@ def T_base_head(pan: float, tilt: float, head: HeadGeometry) -> SE3:
     """The head frame (after pan about z, CCW+, then tilt about y, down+) in base_link."""
     pan = _finite("pan", pan)
     tilt = _finite("tilt", tilt)
-    return SE3(rot_z(pan) @ rot_y(tilt), np.asarray(head.base_to_pan))
+    return SE3._trusted(rot_z(pan) @ rot_y(tilt), head.base_to_pan)
 
 
 def T_base_camera(pan: float, tilt: float, head: HeadGeometry) -> SE3:
@@ -255,12 +268,12 @@ def T_base_camera(pan: float, tilt: float, head: HeadGeometry) -> SE3:
     axes (x right, y forward, z up) relabelled to the optical frame's.
     """
     T_bh = T_base_head(pan, tilt, head)
-    return SE3(T_bh.R @ R_HEAD_OPTICAL, T_bh.R @ np.asarray(head.pan_to_camera) + T_bh.t)
+    return SE3._trusted(T_bh.R @ R_HEAD_OPTICAL, T_bh.R @ np.asarray(head.pan_to_camera) + T_bh.t)
 
 
 def T_map_base(pose: SE2, z: float = 0.0) -> SE3:
     """Lift a planar pose in ``map`` to SE(3) (paper eq. 11, written counter-clockwise)."""
-    return SE3(rot_z(pose.yaw), np.array([pose.x, pose.y, _finite("z", z)]))
+    return SE3._trusted(rot_z(pose.yaw), np.array([pose.x, pose.y, _finite("z", z)]))
 
 
 @dataclass

@@ -29,9 +29,6 @@ DEFAULT_SIGMA_YAW = math.radians(0.6)
 #: potentiometer read-back (the paper gives no figure).
 DEFAULT_SIGMA_HEAD = math.radians(0.5)
 
-_EZ = np.array([0.0, 0.0, 1.0])
-_EY = np.array([0.0, 1.0, 0.0])
-
 
 def _point(name: str, p) -> np.ndarray:
     a = np.asarray(p, dtype=float).reshape(-1)
@@ -75,7 +72,11 @@ def landmark_in_base_jacobians(p_camera, pan: float, tilt: float, head: HeadGeom
     h = np.asarray(head.pan_to_camera) + R_HEAD_OPTICAL @ p_c
     q = Ry @ h
     p_base = np.asarray(head.base_to_pan) + Rz @ q
-    return p_base, Rz @ Ry @ R_HEAD_OPTICAL, Rz @ np.cross(_EZ, q), Rz @ Ry @ np.cross(_EY, h)
+    # e_z × q = (−q_y, q_x, 0) and e_y × h = (h_z, 0, −h_x), written out (np.cross is slow).
+    ez_q = np.array([-q[1], q[0], 0.0])
+    ey_h = np.array([h[2], 0.0, -h[0]])
+    RzRy = Rz @ Ry
+    return p_base, RzRy @ R_HEAD_OPTICAL, Rz @ ez_q, RzRy @ ey_h
 
 
 def pose_from_landmark(p_camera, cov_camera, landmark_xy, pan: float, tilt: float, yaw: float,

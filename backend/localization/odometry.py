@@ -40,6 +40,16 @@ def ticks_delta(prev: int, cur: int, bits: int = 32) -> int:
     return d
 
 
+def ticks_to_angle(dticks, ticks_per_rev: float):
+    """Wheel rotation (rad) of ``dticks`` encoder ticks: ``2π · dticks / ticks_per_rev`` (the
+    integral ∫ω dt of eq. 17–18)."""
+    if not ticks_per_rev > 0:
+        raise ValueError("ticks_to_angle: ticks_per_rev must be positive")
+    if isinstance(dticks, np.ndarray):
+        return 2.0 * math.pi * dticks.astype(float) / ticks_per_rev
+    return 2.0 * math.pi * float(dticks) / ticks_per_rev
+
+
 def ticks_to_distance(dticks, ticks_per_rev: float, wheel_radius: float):
     """Wheel arc length of ``dticks`` encoder ticks: ``2π r · dticks / ticks_per_rev`` (the
     integral r∫ω dt of eq. 18)."""

@@ -10,7 +10,7 @@ from hypothesis import given, strategies as st
 from backend.localization.frames import SE2
 from backend.localization.odometry import (
     OdometryNoise, arc_jacobians, propagate, step_arc, step_constant_heading, ticks_delta,
-    ticks_to_distance,
+    ticks_to_angle, ticks_to_distance,
 )
 
 from .strategies import se2s
@@ -41,6 +41,8 @@ def test_ticks_delta_rejects_non_integers():
 
 
 def test_ticks_to_distance_one_revolution():
+    assert ticks_to_angle(500, 2000) == pytest.approx(math.pi / 2)
+    assert ticks_to_angle(np.array([-2000]), 2000)[0] == pytest.approx(-2 * math.pi)
     assert ticks_to_distance(2000, 2000, 0.075) == pytest.approx(2 * math.pi * 0.075)
     assert ticks_to_distance(-500, 2000, 0.1) == pytest.approx(-math.pi * 0.1 / 2)
     assert np.allclose(ticks_to_distance(np.array([0, 1000]), 2000, 0.1), [0.0, math.pi * 0.1])
