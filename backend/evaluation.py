@@ -67,33 +67,91 @@ def load_log_files(logdir: Path) -> tuple[dict, dict | None, object]:
     return robot, map_file, calib
 
 
-def replay(logdir, locate=None, use_vision: bool = True) -> ReplayResult:
-    """Run one sensor log through the engine; deterministic for a given log."""
+_worker_calib = None
+
+
+def _vision_worker_init(calib_path: str) -> None:
+    global _worker_calib
+    from backend.vision.calibration import StereoCalibration
+    _worker_calib = StereoCalibration.load(calib_path)
+
+
+def _vision_job(job):
+    """One stereo pair of a log through VISION's locate (in a worker process)."""
+    import cv2
+    from backend.vision.locate import locate
+
+    left_path, right_path = job
+    left, right = cv2.imread(left_path, cv2.IMREAD_COLOR), cv2.imread(right_path, cv2.IMREAD_COLOR)
+    if left is None or right is None or left.shape != right.shape:
+        return None
+    try:
+        return locate(left, right, _worker_calib)
+    except Exception as exc:  # noqa: BLE001 — one bad frame is a fault, not the end of the replay
+        return exc
+
+
+def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = None) -> ReplayResult:
+    """Run one sensor log through the engine; deterministic for a given log.
+
+    With VISION's own `locate` and `workers` > 1 the stereo pairs are located in a process
+    pool ahead of the estimator and consumed in log order, so the poses are the same as a
+    single-process replay, only sooner.
+    """
+    import os
+
     from drivers.log import read_log
     from backend.pipeline import Localizer
 
     logdir = Path(logdir)
     robot, map_file, calib = load_log_files(logdir)
+    default_locate = locate is None
     if use_vision and locate is None:
         try:
             from backend.vision.locate import locate as vision_locate
             locate = vision_locate
         except ImportError:
             locate = None
-    loc = Localizer(robot, map_file or {"tables": []}, calib if use_vision else None,
-                    locate=locate if use_vision else None)
+    vision = use_vision and locate is not None and calib is not None
+    if workers is None:
+        workers = min(4, os.cpu_count() or 1)
+    pooled = vision and default_locate and workers > 1
+    loc = Localizer(robot, map_file or {"tables": []}, calib if vision else None,
+                    locate=locate if vision else None)
     poses: list[dict] = []
     truth: list[tuple[float, float, float, float]] = []
     first_t = last_t = None
     wall0 = time.perf_counter()
-    for ev in read_log(logdir, load_images=use_vision and locate is not None):
+    located = None
+    if pooled:
+        events = list(read_log(logdir, load_images=False))
+        jobs = [(str(logdir / e.source[0]), str(logdir / e.source[1])) for e in events
+                if type(e).__name__ == "StereoFrame"]
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(max_workers=workers, initializer=_vision_worker_init,
+                                 initargs=(str(logdir / robot["calibration"]),)) as pool:
+            located = iter(list(pool.map(_vision_job, jobs, chunksize=4)))
+        source = iter(events)
+    else:
+        source = read_log(logdir, load_images=vision)
+    for ev in source:
         first_t = ev.t if first_t is None else first_t
         last_t = ev.t
         name = type(ev).__name__
         if name == "Truth":
             truth.append((ev.t, ev.x, ev.y, ev.yaw))
             continue
-        loc.handle(ev)
+        if name == "StereoFrame" and located is not None:
+            signs = next(located)
+            if signs is None or isinstance(signs, Exception):
+                loc.counters["vision_errors" if isinstance(signs, Exception) else "faults"] += 1
+            else:
+                loc.counters["frames"] += 1
+                loc.observe(ev.t, signs)
+        elif name == "StereoFrame" and not vision:
+            pass
+        else:
+            loc.handle(ev)
         if name == "WheelTicks":
             p = loc.pose()
             if p is not None:

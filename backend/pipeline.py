@@ -263,6 +263,26 @@ class Localizer:
         return d
 
 
+class PublishSchedule:
+    """Fixed-rate deadlines for the pose publisher: jitter in one period is made up in the next,
+    and a long stall restarts the schedule instead of bursting to catch up."""
+
+    def __init__(self, period: float = PUBLISH_PERIOD_S, now: float = 0.0):
+        self.period = period
+        self.next_due = now
+
+    def timeout(self, now: float) -> float:
+        return max(0.0, min(self.period, self.next_due - now))
+
+    def due(self, now: float) -> bool:
+        if now < self.next_due:
+            return False
+        self.next_due += self.period
+        if self.next_due < now:
+            self.next_due = now + self.period
+        return True
+
+
 class RobotPipeline:
     """One robot, live: a DeviceSet's events through a Localizer, poses to `publish`."""
 
@@ -366,10 +386,10 @@ class RobotPipeline:
                 "yaw": p["yaw"], "cov": p["cov"], "mode": p["mode"], "sources": p["sources"]}
 
     def _event_loop(self) -> None:
-        next_due = time.monotonic()
+        schedule = PublishSchedule(PUBLISH_PERIOD_S, time.monotonic())
         while not self._stop.is_set():
             try:
-                ev = self.devices.get(timeout=max(0.0, min(PUBLISH_PERIOD_S, next_due - time.monotonic())))
+                ev = self.devices.get(timeout=schedule.timeout(time.monotonic()))
             except Exception as exc:  # noqa: BLE001
                 log.warning("robot %s: reading devices: %s", self.name, exc)
                 time.sleep(PUBLISH_PERIOD_S)
@@ -391,11 +411,7 @@ class RobotPipeline:
                     if type(ev).__name__ == "DeviceFault" and self.on_event is not None:
                         self.on_event("device_fault", {"robot": self.name, "device": ev.device,
                                                        "message": ev.message})
-            now = time.monotonic()
-            if now >= next_due:
-                next_due += PUBLISH_PERIOD_S
-                if next_due < now:          # fell behind (a slow publish): restart the schedule
-                    next_due = now + PUBLISH_PERIOD_S
+            if schedule.due(time.monotonic()):
                 with self._lock:
                     p = self.localizer.pose()
                 if p is not None:

@@ -86,7 +86,8 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--frame-rate", type=float, default=5.0)
     ap.add_argument("--tables", type=int, default=2)
-    ap.add_argument("--image-ext", default=".png")
+    ap.add_argument("--image-ext", default=".jpg", help="as a camera's MJPEG stream gives it")
+    ap.add_argument("--generate-only", action="store_true")
     ap.add_argument("--logs", type=Path, default=ROOT / "var" / "bench-engine")
     ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
@@ -103,6 +104,8 @@ def main() -> int:
                                          for s, d in zip(seeds, dirs)]))
     gen_wall = time.perf_counter() - t0
     print(f"generated {len(dirs)} logs in {gen_wall:.0f} s", flush=True)
+    if args.generate_only:
+        return 0
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         runs = list(pool.map(evaluate_one, dirs))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.pipeline import Localizer, RobotPipeline
+from backend.pipeline import Localizer, PublishSchedule, RobotPipeline
 from drivers.devices import DeviceSet, LogDeviceSet
 from drivers.events import DeviceFault, GyroYaw, TagRead, WheelTicks
 from engine_synthetic import WHEEL_BASE, SyntheticRun
@@ -60,15 +60,13 @@ def test_pipeline_publishes_at_50hz_after_set_pose(tmp_path):
         assert pipe.pose() is None           # LOST: nothing to publish
         start = truth[round(pipe.diagnostics()["t"], 2)]
         pipe.set_pose(float(start[0]), float(start[1]), float(start[2]), np.diag([1e-4, 1e-4, 1e-4]))
-        t0 = time.monotonic()
-        time.sleep(1.5)
+        time.sleep(1.0)
         with lock:
             n = len(published)
             last = published[-1]
-        rate = n / (time.monotonic() - t0)
     finally:
         pipe.close()
-    assert rate >= 50.0, rate
+    assert n >= 10      # the rate itself is the schedule's (below), not a timed test
     assert set(last) == {"robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources"}
     assert last["robot"] == "r1" and last["frame"] == "map" and len(last["cov"]) == 9
     assert last["mode"] == "TRACKING" and "set_pose" in last["sources"]
@@ -78,6 +76,20 @@ def test_pipeline_publishes_at_50hz_after_set_pose(tmp_path):
     assert any(k == "localization" and d["event"] == "set_pose" for k, d in events)
     d = pipe.diagnostics()
     assert d["robot"] == "r1" and d["published"] >= n
+
+
+def test_publish_schedule_keeps_50hz_through_jitter_and_restarts_after_a_stall():
+    rng = np.random.default_rng(0)
+    sched = PublishSchedule(now=0.0)
+    now, published = 0.0, 0
+    while now < 10.0:
+        # The event loop wakes at the schedule's timeout, late by up to 8 ms of jitter.
+        now += sched.timeout(now) + rng.uniform(0.0, 0.008)
+        published += sched.due(now)
+    assert published / 10.0 >= 50.0
+    # A 1 s stall gives one publish, then the fixed rate again, not a burst of 60.
+    now += 1.0
+    assert sched.due(now) and not sched.due(now + 0.001)
 
 
 class BrokenCamera:
