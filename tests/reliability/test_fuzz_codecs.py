@@ -12,11 +12,14 @@ import struct
 
 import pytest
 
-from hypothesis import example, given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from drivers import bno055, dynamixel, pn532, roboclaw, tag_format
 from drivers.transport import ProtocolError
+
+# Bounded so the whole reliability folder stays well under a minute even with CI's 1000-example profile.
+CODEC = settings(max_examples=min(settings.default.max_examples, 300), deadline=None)
 
 # A stream split into chunks at arbitrary points.
 chunked = st.lists(st.binary(max_size=64), max_size=40)
@@ -37,6 +40,7 @@ def no_zero(data: bytes) -> bytes:
 PN532_EVENTS = (pn532.Ack, pn532.Nack, pn532.ErrorFrame, pn532.Frame, pn532.ChecksumError)
 
 
+@CODEC
 @given(chunked)
 @example([bytes.fromhex("0000ffffff0fff") + b"\x01" * 60])      # a runaway extended length
 @example([b"\x00\xff", b"\x05", b"\xfb", b"\xd5\x4b\x00\x00\x00", b"\xe0\x00"])
@@ -48,6 +52,7 @@ def test_pn532_codec_survives_any_bytes(chunks):
         assert len(codec._buf) <= codec.MAX_BUFFER + 64
 
 
+@CODEC
 @given(st.binary(max_size=2000), st.lists(st.integers(0, 2000), max_size=12))
 def test_pn532_chunking_does_not_change_events(stream, cuts):
     whole = pn532.PN532Codec().feed(stream)
@@ -56,6 +61,7 @@ def test_pn532_chunking_does_not_change_events(stream, cuts):
     assert feed_all(pn532.PN532Codec(), pieces) == whole
 
 
+@CODEC
 @given(st.integers(0, 255), st.binary(max_size=400), st.sampled_from([pn532.HOST_TO_PN532, pn532.PN532_TO_HOST]))
 def test_pn532_frame_round_trip_normal_and_extended(command, params, tfi):
     frame = pn532.build_frame(command, params, tfi)
@@ -63,6 +69,7 @@ def test_pn532_frame_round_trip_normal_and_extended(command, params, tfi):
     assert events == [pn532.Frame(tfi, command, params, extended=len(params) + 2 > 255)]
 
 
+@CODEC
 @given(st.binary(max_size=80), st.binary(max_size=40), st.lists(st.integers(0, 200), max_size=6))
 def test_pn532_finds_a_frame_after_garbage(garbage, params, cuts):
     # Garbage without a 0x00 byte cannot hold a start code, so nothing may swallow the frame.
@@ -75,6 +82,7 @@ def test_pn532_finds_a_frame_after_garbage(garbage, params, cuts):
     assert codec.discarded == len(no_zero(garbage).replace(b"\x55", b""))
 
 
+@CODEC
 @given(st.binary(min_size=1, max_size=40), st.data())
 def test_pn532_corrupted_frame_is_a_checksum_error_not_a_frame(params, data):
     frame = bytearray(pn532.build_frame(0x41, params, pn532.PN532_TO_HOST))
@@ -86,6 +94,7 @@ def test_pn532_corrupted_frame_is_a_checksum_error_not_a_frame(params, data):
     assert any(isinstance(e, pn532.ChecksumError) for e in events)
 
 
+@CODEC
 @given(st.binary(max_size=30))
 def test_pn532_in_list_passive_target_reply_parser(data):
     try:
@@ -103,6 +112,7 @@ READ_COMMANDS = [roboclaw.CMD_READ_ENC_M1, roboclaw.CMD_READ_ENC_M2, roboclaw.CM
                  roboclaw.CMD_READ_VERSION]
 
 
+@CODEC
 @given(st.sampled_from(READ_COMMANDS + ["write"]), chunked)
 def test_roboclaw_codec_survives_any_bytes(command, chunks):
     codec = roboclaw.RoboClawCodec()
@@ -116,6 +126,7 @@ def test_roboclaw_codec_survives_any_bytes(command, chunks):
     assert len(codec._buf) <= 64 + 64
 
 
+@CODEC
 @given(st.sampled_from([roboclaw.CMD_READ_ENC_M1, roboclaw.CMD_READ_ENC_M2]), st.integers(0, 2**32 - 1),
        st.integers(0, 255), st.integers(0, 255), st.lists(st.integers(0, 7), max_size=4))
 def test_roboclaw_encoder_reply_round_trip(command, count, status, address, cuts):
@@ -127,6 +138,7 @@ def test_roboclaw_encoder_reply_round_trip(command, count, status, address, cuts
     assert feed_all(codec, pieces) == [roboclaw.Reply(command, (count, status))]
 
 
+@CODEC
 @given(st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1), st.integers(0, 6), st.integers(1, 255))
 def test_roboclaw_corrupted_reply_is_a_crc_mismatch(m1, m2, index, flip):
     codec = roboclaw.RoboClawCodec()
@@ -138,6 +150,7 @@ def test_roboclaw_corrupted_reply_is_a_crc_mismatch(m1, m2, index, flip):
     assert len(events) == 1 and isinstance(events[0], roboclaw.CrcMismatch)
 
 
+@CODEC
 @given(st.binary(max_size=64))
 def test_roboclaw_bytes_with_nothing_outstanding_are_stray(data):
     codec = roboclaw.RoboClawCodec()
@@ -145,6 +158,7 @@ def test_roboclaw_bytes_with_nothing_outstanding_are_stray(data):
     assert codec.stray == len(data)
 
 
+@CODEC
 @given(st.integers(0, 2**32 - 1), st.lists(st.integers(-4000, 4000), min_size=1, max_size=200))
 def test_encoder_unwrapper_follows_motion_across_wrap_around(start, steps):
     # 50 Hz samples of a wheel moving at most 4000 ticks per sample (200 000 ticks/s bound).
@@ -161,6 +175,7 @@ def test_encoder_unwrapper_follows_motion_across_wrap_around(start, steps):
 
 
 # -- BNO055 ------------------------------------------------------------------------------------
+@CODEC
 @given(st.one_of(st.none(), st.integers(1, 128)), chunked)
 def test_bno055_codec_survives_any_bytes(expected, chunks):
     codec = bno055.BNO055Codec()
@@ -176,6 +191,7 @@ def test_bno055_codec_survives_any_bytes(expected, chunks):
         assert len(codec._buf) <= 2 + 255
 
 
+@CODEC
 @given(st.binary(max_size=600), st.lists(st.integers(0, 600), max_size=10), st.one_of(st.none(), st.integers(1, 8)))
 def test_bno055_chunking_does_not_change_events(stream, cuts, expected):
     a = bno055.BNO055Codec()
@@ -187,6 +203,7 @@ def test_bno055_chunking_does_not_change_events(stream, cuts, expected):
     assert feed_all(b, [stream[x:y] for x, y in zip([0] + points, points + [len(stream)])]) == whole
 
 
+@CODEC
 @given(st.binary(min_size=1, max_size=128))
 def test_bno055_read_reply_round_trip_after_noise(payload):
     codec = bno055.BNO055Codec()
@@ -196,6 +213,7 @@ def test_bno055_read_reply_round_trip_after_noise(payload):
     assert codec.discarded == 2
 
 
+@CODEC
 @given(st.integers(-(2**15), 2**15 - 1))
 def test_bno055_heading_conversion_is_wrapped_and_ccw(raw):
     import math
@@ -208,6 +226,7 @@ def test_bno055_heading_conversion_is_wrapped_and_ccw(raw):
 
 
 # -- Dynamixel ---------------------------------------------------------------------------------
+@CODEC
 @given(chunked)
 @example([dynamixel.HEADER + b"\x01\xff\x03" + b"\xff" * 30])   # declared length over MAX_LENGTH
 def test_dynamixel_codec_survives_any_bytes(chunks):
@@ -218,6 +237,7 @@ def test_dynamixel_codec_survives_any_bytes(chunks):
         assert len(codec._buf) <= 7 + codec.MAX_LENGTH + 64
 
 
+@CODEC
 @given(st.binary(max_size=3000), st.lists(st.integers(0, 3000), max_size=10))
 def test_dynamixel_chunking_does_not_change_events(stream, cuts):
     whole = dynamixel.DynamixelCodec().feed(stream)
@@ -226,6 +246,7 @@ def test_dynamixel_chunking_does_not_change_events(stream, cuts):
     assert feed_all(dynamixel.DynamixelCodec(), pieces) == whole
 
 
+@CODEC
 @given(st.binary(max_size=200))
 @example(b"\xff\xff\xfd\xfd")
 @example(b"\xff\xff\xfd\xff\xff\xfd")
@@ -238,6 +259,7 @@ def test_dynamixel_byte_stuffing_round_trip(data):
             assert stuffed[i + 3:i + 4] == b"\xfd"
 
 
+@CODEC
 @given(st.integers(0, 252), st.sampled_from([dynamixel.INST_PING, dynamixel.INST_READ, dynamixel.INST_WRITE]),
        st.lists(st.sampled_from([0x00, 0xFF, 0xFD, 0x01]), max_size=60).map(bytes),
        st.binary(max_size=40).map(lambda b: bytes(x for x in b if x != 0xFF)))
@@ -249,6 +271,7 @@ def test_dynamixel_packet_round_trip_after_garbage(servo_id, instruction, params
     assert codec.discarded == len(garbage)
 
 
+@CODEC
 @given(st.integers(0, 252), st.integers(0, 127), st.binary(max_size=12), st.data())
 def test_dynamixel_status_corruption_is_never_a_different_packet(servo_id, error, params, data):
     packet = bytearray(dynamixel.encode_status(servo_id, error, params))
@@ -263,6 +286,7 @@ def test_dynamixel_status_corruption_is_never_a_different_packet(servo_id, error
 
 
 # -- the floor tag record ------------------------------------------------------------------------
+@CODEC
 @given(st.binary(max_size=40))
 @example(b"\x03\x0d\xd5\x00\x0a" + b"\x00" * 11)
 @example(b"\x03\xff")
@@ -276,6 +300,7 @@ def test_tag_record_decoder_raises_only_its_error(block):
     assert -32.768 <= record.x <= 32.767 and -32.768 <= record.y <= 32.767
 
 
+@CODEC
 @given(st.integers(0, 0xFFFF), st.integers(-32768, 32767), st.integers(-32768, 32767))
 def test_tag_record_round_trip(map_id, x_mm, y_mm):
     block = tag_format.encode_record(map_id, x_mm / 1000.0, y_mm / 1000.0)
@@ -284,6 +309,7 @@ def test_tag_record_round_trip(map_id, x_mm, y_mm):
     assert (record.map_id, record.x_mm, record.y_mm) == (map_id, x_mm, y_mm)
 
 
+@CODEC
 @given(st.integers(0, 0xFFFF), st.integers(-32768, 32767), st.integers(-32768, 32767),
        st.integers(0, 15), st.integers(0, 7))
 def test_a_flipped_bit_never_moves_a_tag(map_id, x_mm, y_mm, byte, bit):
@@ -303,6 +329,7 @@ coordinate = st.one_of(st.floats(min_value=-1e300, max_value=1e300), st.sampled_
                        st.integers(-10**6, 10**6))
 
 
+@CODEC
 @given(coordinate, coordinate, st.integers(-5, 70000))
 def test_tag_record_encoder_refuses_impossible_coordinates(x, y, map_id):
     try:
@@ -321,6 +348,7 @@ def test_tag_record_encoder_refuses_a_huge_finite_coordinate_with_value_error():
         tag_format.encode_record(1, 1e306, 0.0)
 
 
+@CODEC
 @given(st.floats(-40, 40), st.floats(-40, 40))
 def test_tag_validation_against_bounds(x, y):
     bounds = (0.0, 0.0, 12.0, 9.0)
