@@ -10,8 +10,8 @@ import numpy as np
 from fastapi import APIRouter, Response
 from fastapi.concurrency import run_in_threadpool
 
-from backend.api.deps import ApiError, BusDep, DbDep, Editor, FleetDep, Reader, jsonable
-from backend.api.schemas import Pose, RobotDetail, RobotSummary, SetPose
+from backend.api.deps import Admin, ApiError, BusDep, DbDep, Editor, FleetDep, Reader, jsonable
+from backend.api.schemas import Pose, RobotConfig, RobotDetail, RobotSummary, SetPose
 from backend.store import maps as map_repo
 from backend.store import robots as robot_repo
 
@@ -67,6 +67,48 @@ def get_robot(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader)
             devices = {"error": f"device health unavailable: {exc}"}
     return {**_summary(robot_id, bus, fleet), "geometry": row["geometry"] if row else None,
             "devices": devices, "running": pipeline is not None}
+
+
+def _check_devices(devices: dict) -> None:
+    try:
+        from drivers.devices import DeviceSet
+    except ImportError:
+        return
+    try:
+        DeviceSet.from_config(devices)   # builds the drivers without opening a port
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ApiError(422, f"devices: {exc}") from None
+
+
+def _check_calibration(text: str) -> None:
+    import tempfile
+    from pathlib import Path
+
+    try:
+        from backend.vision.calibration import StereoCalibration
+    except ImportError:
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calib.yaml"
+        path.write_text(text)
+        try:
+            StereoCalibration.load(path)
+        except Exception as exc:
+            raise ApiError(422, f"calibration: not an OpenCV stereo calibration file: {exc}") from None
+
+
+@router.put("/{robot_id}", response_model=RobotDetail,
+            summary="Store a robot's geometry, devices and calibration (admin; used at the next start)")
+def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: FleetDep, who: Admin) -> dict:
+    if not robot_id.replace("-", "").replace("_", "").isalnum() or len(robot_id) > 64:
+        raise ApiError(422, f"robot name {robot_id!r} must be 1-64 letters, digits, '-' or '_'")
+    _check_devices(body.devices)
+    if body.calibration is not None:
+        _check_calibration(body.calibration)
+    with db.write() as conn:
+        robot_repo.upsert_robot(conn, robot_id, body.geometry.model_dump(), body.calibration, body.devices)
+    log.info("%s stored the configuration of robot %s", who["name"], robot_id)
+    return get_robot(robot_id, db, bus, fleet, None)
 
 
 @router.get("/{robot_id}/pose", response_model=Pose)

@@ -199,3 +199,34 @@ class SetPose(Strict):
     yaw: Radians
     sigma_xy: Annotated[float, Field(gt=0, le=10.0)] = 0.10
     sigma_yaw: Annotated[float, Field(gt=0, le=3.2)] = 0.10
+
+
+Vec2 = Annotated[list[Annotated[float, Field(ge=-5.0, le=5.0)]], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[Annotated[float, Field(ge=-5.0, le=5.0)]], Field(min_length=3, max_length=3)]
+
+
+class RfidReaders(Strict):
+    left: Vec2
+    middle: Vec2
+    right: Vec2
+
+
+class Head(Strict):
+    base_to_pan: Vec3
+    pan_to_camera: Vec3
+
+
+class RobotGeometry(BaseModel):
+    """DESIGN.md's robot file (metres, base_link); other keys (calibration, map file names) are kept."""
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    wheel_radius: Annotated[float, Field(gt=0, le=1.0)]
+    wheel_base: Annotated[float, Field(gt=0, le=3.0)]
+    ticks_per_rev: Annotated[int, Field(gt=0, le=10_000_000)]
+    rfid_readers: RfidReaders
+    head: Head
+
+
+class RobotConfig(Strict):
+    geometry: RobotGeometry
+    devices: dict = {}
+    calibration: Annotated[str, StringConstraints(max_length=200_000)] | None = None   # OpenCV FileStorage YAML

@@ -136,3 +136,45 @@ def test_openapi_lists_every_route(svc):
               "/api/users/{name}", "/api/signs/sheet.png", "/api/viz", "/api/health"):
         assert p in paths, p
     assert svc.client.get("/docs").status_code == 200
+
+
+GEOMETRY = {"wheel_radius": 0.05, "wheel_base": 0.3, "ticks_per_rev": 4096,
+            "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+            "head": {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}, "calibration": "calib.yaml"}
+
+
+def _robots_rows(svc):
+    import sqlite3
+    conn = sqlite3.connect(svc.db_path)
+    try:
+        return conn.execute("SELECT * FROM robots ORDER BY name").fetchall()
+    finally:
+        conn.close()
+
+
+def test_admin_stores_a_robot_configuration(svc):
+    c = svc.client
+    body = {"geometry": GEOMETRY, "devices": {"gyro": {"url": "/dev/ttyUSB3"}}}
+    assert c.put("/api/robots/w9", json=body, headers=svc.auth("editor")).status_code == 403
+    r = c.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
+    assert r.status_code == 200, r.text
+    assert r.json()["geometry"]["wheel_base"] == 0.3 and r.json()["geometry"]["calibration"] == "calib.yaml"
+    assert "w9" in {x["id"] for x in c.get("/api/robots").json()}
+
+
+@pytest.mark.parametrize("change,fragment", [
+    (lambda b: b["geometry"].update(wheel_base=-0.3), "wheel_base"),
+    (lambda b: b["geometry"]["rfid_readers"].pop("middle"), "middle"),
+    (lambda b: b["geometry"]["head"].update(base_to_pan=[0, 0]), "base_to_pan"),
+    (lambda b: b.update(devices={"gyro": {"port": "/dev/ttyUSB3"}}), "devices"),
+    (lambda b: b.update(devices={"lidar": {}}), "devices"),
+    (lambda b: b.update(calibration="%YAML:1.0\nnot: a calibration\n"), "calibration"),
+])
+def test_bad_robot_configuration_is_refused_and_stores_nothing(svc, change, fragment):
+    import copy
+    body = {"geometry": copy.deepcopy(GEOMETRY), "devices": {}}
+    change(body)
+    before = _robots_rows(svc)
+    r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
+    assert r.status_code == 422 and fragment in r.json()["detail"], r.text
+    assert _robots_rows(svc) == before
