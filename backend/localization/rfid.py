@@ -223,22 +223,26 @@ def fix_from_tag_reads(reads: Iterable, sigma_tag: float = TAG_POSITION_SIGMA, *
     t = pbar - rot2(yaw) @ qbar
 
     def normal_equations(t, yaw):
+        # All reads at once: S_i = σ²I + R Σ_q,i Rᵀ, W_i = S_i⁻¹ (2×2 closed form),
+        # J_i = [I | R'·q_i], H = Σ J_iᵀ W_i J_i, g = Σ J_iᵀ W_i r_i.
         R, dR = rot2(yaw), rot2(yaw + 0.5 * math.pi)
-        H = np.zeros((3, 3))
-        g = np.zeros(3)
-        chi2 = 0.0
-        res = np.empty(n)
-        for i in range(n):
-            ri = t + R @ Q[i] - P[i]
-            Si = sigma_tag ** 2 * np.eye(2) + R @ Sq[i] @ R.T
-            Wi = np.linalg.inv(Si)
-            Ji = np.column_stack([np.eye(2), dR @ Q[i]])
-            H += Ji.T @ Wi @ Ji
-            g += Ji.T @ Wi @ ri
-            e = float(ri @ Wi @ ri)
-            chi2 += e
-            res[i] = math.sqrt(e)
-        return H, g, chi2, res
+        S = np.einsum("ab,nbc,dc->nad", R, Sq, R)
+        S[:, 0, 0] += sigma_tag ** 2
+        S[:, 1, 1] += sigma_tag ** 2
+        det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+        W = np.empty_like(S)
+        W[:, 0, 0], W[:, 1, 1] = S[:, 1, 1] / det, S[:, 0, 0] / det
+        W[:, 0, 1], W[:, 1, 0] = -S[:, 0, 1] / det, -S[:, 1, 0] / det
+        r = t + Q @ R.T - P                       # (n, 2) residuals
+        c = Q @ dR.T                              # (n, 2) ∂r/∂yaw
+        Wr, Wc = np.einsum("nab,nb->na", W, r), np.einsum("nab,nb->na", W, c)
+        H = np.empty((3, 3))
+        H[:2, :2] = W.sum(axis=0)
+        H[:2, 2] = H[2, :2] = Wc.sum(axis=0)
+        H[2, 2] = float(np.sum(c * Wc))
+        g = np.array([*Wr.sum(axis=0), float(np.sum(c * Wr))])
+        e = np.sum(r * Wr, axis=1)
+        return H, g, float(e.sum()), np.sqrt(e)
 
     for _ in range(2):
         H, g, chi2, res = normal_equations(t, yaw)
