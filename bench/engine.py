@@ -84,11 +84,12 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=60)
     ap.add_argument("--seed0", type=int, default=1000)
     ap.add_argument("--jobs", type=int, default=1)
-    ap.add_argument("--frame-rate", type=float, default=5.0)
-    ap.add_argument("--tables", type=int, default=2)
+    # 2 Hz pairs and one table keep 60 rendered runs inside an hour on 2 shared cores.
+    ap.add_argument("--frame-rate", type=float, default=2.0)
+    ap.add_argument("--tables", type=int, default=1)
     ap.add_argument("--image-ext", default=".jpg", help="as a camera's MJPEG stream gives it")
     ap.add_argument("--generate-only", action="store_true")
-    ap.add_argument("--logs", type=Path, default=ROOT / "var" / "bench-engine")
+    ap.add_argument("--logs", type=Path, default=None, help="default var/bench-engine/fr<rate>-t<tables>")
     ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
     args = ap.parse_args()
@@ -96,6 +97,8 @@ def main() -> int:
     import numpy as np
     from backend.evaluation import aggregate, plot, replay
 
+    if args.logs is None:
+        args.logs = ROOT / "var" / "bench-engine" / f"fr{args.frame_rate:g}-t{args.tables}"
     seeds = list(range(args.seed0, args.seed0 + args.runs))
     dirs = [str(args.logs / f"seed{s}") for s in seeds]
     t0 = time.perf_counter()

@@ -151,6 +151,42 @@ def test_failed_camera_is_a_warning_not_a_crash():
     assert diag["counters"]["faults"] >= 1 and faults and faults[0]["device"] == "camera"
 
 
+class RecordingHead(ListDriver):
+    def __init__(self):
+        super().__init__([])
+        self.commands = []
+
+    def command(self, pan, tilt):
+        self.commands.append((pan, tilt))
+
+
+def test_lost_with_too_few_signs_turns_the_head():
+    from drivers.events import StereoFrame
+    now = time.time()
+    img = np.zeros((4, 4, 3), np.uint8)
+    frames = [StereoFrame(now + 0.3 * k, img, img) for k in range(12)]
+    head = RecordingHead()
+    devices = DeviceSet({"camera": ListDriver(frames), "head": head})
+    seen = []
+
+    def one_sign(left, right, calib):
+        seen.append(1)
+        return []          # nothing readable in view
+
+    pipe = RobotPipeline("r3", ROBOT, MAP, object(), devices, lambda p: None, locate=one_sign)
+    pipe.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while len(head.commands) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        pipe.close()
+    assert seen, "vision never ran"
+    assert len(head.commands) >= 2
+    pans = [p for p, _ in head.commands]
+    assert len(set(pans)) == len(pans) and all(abs(p) <= math.radians(150) + 1e-9 for p in pans)
+
+
 def test_tag_pass_becomes_one_fix_at_its_middle():
     loc = Localizer(ROBOT, MAP)
     loc.set_pose(0.0, 1.0, 2.0, 0.0, np.diag([0.02 ** 2, 0.02 ** 2, 1e-4]))
