@@ -59,3 +59,28 @@ def test_slow_client_is_coalesced_not_queued(live_server):
                 break
     assert received == sorted(received) and received[-1] == n - 1
     assert len(received) < n / 2 and subs[0].coalesced_poses > n / 2
+
+
+def test_the_edit_map_example_moves_a_table_and_names_refusals(live_server, tmp_path):
+    """examples/edit_map.py against a real server: a move lands; an overlapping move is refused."""
+    import importlib.util
+    from pathlib import Path
+
+    from backend.store import maps as map_repo
+    from backend.store import users as user_repo
+    from conftest import room_map
+
+    app, port = live_server
+    db = app.state.runtime.db
+    with db.write() as conn:
+        token = user_repo.add_user(conn, "planner", "editor")
+        map_repo.save_version(conn, room_map(), author="t")
+    spec = importlib.util.spec_from_file_location(
+        "edit_map", Path(__file__).resolve().parents[2] / "examples" / "edit_map.py")
+    edit_map = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(edit_map)
+    base = f"http://127.0.0.1:{port}"
+    moved = edit_map.move_table(base, token, 7, 0.25, 0.0)
+    assert moved["x"] == pytest.approx(6.45)
+    with pytest.raises(SystemExit, match="overlap"):
+        edit_map.move_table(base, token, 7, 1.5, 0.0)     # onto table 8
