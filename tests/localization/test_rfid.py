@@ -148,3 +148,21 @@ def test_multi_read_degenerate_and_inconsistent():
         fix_from_tag_reads([one, "tag 7"])
     with pytest.raises(InvalidMeasurement):
         fix_from_tag_reads([one, second], sigma_tag=0.0)
+
+
+def test_multi_read_covariance_matches_monte_carlo_spread():
+    rng = np.random.default_rng(9)
+    truth = SE2(1.0, -0.5, 0.8)
+    moves = [SE2(), SE2(0.08, 0.0, 0.05), SE2(0.16, 0.01, 0.1), SE2(0.24, 0.02, 0.15)]
+    names = ["left", "middle", "right", "middle"]
+    exact = [(truth @ m).apply(np.array(DEMO_READERS[r])) for m, r in zip(moves, names)]
+    _, nominal = fix_from_tag_reads([RfidRead(t, DEMO_READERS[r], m) for t, r, m in zip(exact, names, moves)])
+    est = []
+    for _ in range(1500):
+        reads = [RfidRead(t + rng.normal(0, TAG_POSITION_SIGMA, 2), DEMO_READERS[r], m)
+                 for t, r, m in zip(exact, names, moves)]
+        pose, _ = fix_from_tag_reads(reads, gate=10.0)
+        est.append([pose.x, pose.y, math.remainder(pose.yaw - truth.yaw, 2 * math.pi)])
+    est = np.array(est)
+    assert est[:, :2].mean(0) == pytest.approx(truth.xy, abs=2e-3)
+    assert np.sqrt(np.diag(np.cov(est.T))) == pytest.approx(np.sqrt(np.diag(nominal)), rel=0.12)

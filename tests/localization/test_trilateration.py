@@ -251,3 +251,16 @@ def test_nearly_tangent_circles_give_one_bounded_fix():
     assert fix.xy == pytest.approx([2.005, 0.0], abs=1e-9)
     assert not fix.ambiguous
     assert np.all(np.isfinite(fix.cov)) and np.max(np.linalg.eigvalsh(fix.cov)) <= 4.0 + 1e-9
+
+
+def test_covariance_matches_monte_carlo_spread():
+    """The nominal covariance (consistent ranges) equals the spread of fixes under range noise."""
+    rng = np.random.default_rng(5)
+    L = np.array([[0.0, 0.0], [5.0, 0.5], [1.0, 4.0], [4.5, 4.2]])
+    robot, sigma = np.array([2.0, 1.5]), 0.03
+    D = np.hypot(*(L - robot).T)
+    nominal = trilaterate(L, D, sigmas=sigma)
+    fixes = np.array([trilaterate(L, D + rng.normal(0, sigma, 4), sigmas=sigma, gate=10.0).xy
+                      for _ in range(1500)])
+    assert fixes.mean(0) == pytest.approx(robot, abs=3e-3)
+    assert np.sqrt(np.diag(np.cov(fixes.T))) == pytest.approx(np.sqrt(np.diag(nominal.cov)), rel=0.1)
