@@ -1,0 +1,55 @@
+"""Properties of map validation: any JSON gets an answer (never an exception), and the overlap and
+outside-the-walls verdicts agree with the geometry they claim."""
+from __future__ import annotations
+
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from backend.store.validation import validate_map
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=8)
+map_like = st.fixed_dictionaries({}, optional={
+    "tables": st.lists(st.dictionaries(st.sampled_from(["number", "x", "y", "radius", "sign_height", "sign_yaw"]),
+                                       json_values, max_size=6) | json_values, max_size=4) | json_values,
+    "tags": st.lists(st.dictionaries(st.sampled_from(["uid", "x", "y"]), json_values) | json_values, max_size=4),
+    "pantry": json_values, "walls": json_values, "sign_diameter": json_values})
+
+
+@settings(max_examples=100)
+@given(st.one_of(json_values, map_like))
+def test_any_json_gets_problems_not_an_exception(doc):
+    problems = validate_map(doc)
+    assert isinstance(problems, list)
+    assert all(isinstance(p["message"], str) and p["message"] and p["kind"] for p in problems)
+
+
+coord = st.floats(min_value=1.0, max_value=9.0)
+radius = st.floats(min_value=0.2, max_value=0.8)
+
+
+@settings(max_examples=300)
+@given(coord, coord, radius, coord, coord, radius)
+def test_overlap_verdict_matches_the_distance(x1, y1, r1, x2, y2, r2):
+    gap = math.hypot(x1 - x2, y1 - y2) - r1 - r2
+    m = {"tables": [{"number": 1, "x": x1, "y": y1, "radius": r1, "sign_height": 1.3, "sign_yaw": 0.0},
+                    {"number": 2, "x": x2, "y": y2, "radius": r2, "sign_height": 1.3, "sign_yaw": 0.0}],
+         "walls": [[0, 0, 10, 0], [10, 0, 10, 10], [10, 10, 0, 10], [0, 10, 0, 0]]}
+    overlap = any(p["kind"] == "table_overlap" for p in validate_map(m))
+    if abs(gap) > 1e-9:
+        assert overlap == (gap < 0)
+
+
+@settings(max_examples=300)
+@given(st.floats(min_value=-3, max_value=13), st.floats(min_value=-3, max_value=13))
+def test_tag_outside_verdict_matches_the_walls(x, y):
+    m = {"tables": [], "tags": [{"uid": "ab", "x": x, "y": y}],
+         "walls": [[0, 0, 10, 0], [10, 0, 10, 10], [10, 10, 0, 10], [0, 10, 0, 0]]}
+    outside = [p for p in validate_map(m) if p["kind"] == "tag_outside"]
+    assert bool(outside) == (not (0 <= x <= 10 and 0 <= y <= 10))
+    if outside:
+        assert outside[0]["tag"] == "ab"
