@@ -192,7 +192,7 @@ class LogDeviceSet:
         self.frames = 0
         self.last_seen: float | None = None
         self.head_commands: list[tuple[float, float]] = []
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
 
     def start(self) -> None:
         with self._lock:

@@ -1,0 +1,127 @@
+"""Stereo cameras through OpenCV's real VideoCapture (on MJPG video files standing in for UVC
+devices), image-pair directories, and the faults: corrupt frames and lost devices."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.camera import (DirectoryCamera, DualUvcCamera, FunctionCamera, UvcStereoCamera,
+                            camera_from_config, list_pairs, split_side_by_side)
+from drivers.events import DeviceFault, StereoFrame
+
+W, H = 160, 120
+LEFT_BGR, RIGHT_BGR = (200, 40, 40), (40, 40, 200)
+
+
+def _write_video(path, frames):
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (frames[0].shape[1], frames[0].shape[0]))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+
+
+def _sbs_frame():
+    frame = np.zeros((H, 2 * W, 3), np.uint8)
+    frame[:, :W] = LEFT_BGR
+    frame[:, W:] = RIGHT_BGR
+    return frame
+
+
+def _step_events(camera, n):
+    events = []
+    camera.emit = events.append
+    for _ in range(n):
+        if not camera.step():
+            break
+    return events
+
+
+def test_side_by_side_split():
+    left, right = split_side_by_side(_sbs_frame())
+    assert left.shape == right.shape == (H, W, 3)
+    assert tuple(left[0, 0]) == LEFT_BGR and tuple(right[0, 0]) == RIGHT_BGR
+    gray_left, _ = split_side_by_side(np.zeros((4, 8), np.uint8))
+    assert gray_left.shape == (4, 4, 3)
+    with pytest.raises(ValueError):
+        split_side_by_side(np.zeros((4, 7, 3), np.uint8))
+
+
+def test_uvc_side_by_side_via_videocapture_and_reconnect_at_end_of_stream(tmp_path):
+    video = tmp_path / "sbs.avi"
+    _write_video(video, [_sbs_frame()] * 3)
+    camera = UvcStereoCamera(str(video), max_failures=1)
+    events = _step_events(camera, 6)
+    frames = [e for e in events if isinstance(e, StereoFrame)]
+    faults = [e for e in events if isinstance(e, DeviceFault)]
+    assert len(frames) >= 4 and faults  # 3 frames, the stream ends (fault), reopened, frames again
+    assert camera.reconnects >= 1
+    left = frames[0].left.astype(int)
+    assert frames[0].left.shape == (H, W, 3)
+    assert np.abs(left.mean(axis=(0, 1)) - LEFT_BGR).max() < 12  # MJPG is lossy
+    assert np.abs(frames[0].right.astype(int).mean(axis=(0, 1)) - RIGHT_BGR).max() < 12
+    assert all(a.t <= b.t for a, b in zip(frames, frames[1:]))
+    camera.release()
+
+
+def test_dual_camera_grabs_both(tmp_path):
+    single_l = np.full((H, W, 3), LEFT_BGR, np.uint8)
+    single_r = np.full((H, W, 3), RIGHT_BGR, np.uint8)
+    _write_video(tmp_path / "l.avi", [single_l] * 2)
+    _write_video(tmp_path / "r.avi", [single_r] * 2)
+    camera = DualUvcCamera(str(tmp_path / "l.avi"), str(tmp_path / "r.avi"))
+    frames = [e for e in _step_events(camera, 2) if isinstance(e, StereoFrame)]
+    assert len(frames) == 2
+    assert frames[0].left.mean(axis=(0, 1))[0] > frames[0].right.mean(axis=(0, 1))[0] + 100
+    camera.release()
+
+
+def test_unopenable_device_is_a_fault(tmp_path):
+    bogus = tmp_path / "bogus.avi"
+    bogus.write_bytes(b"this is not a video" * 10)
+    events = _step_events(UvcStereoCamera(str(bogus)), 2)
+    assert events and all(isinstance(e, DeviceFault) for e in events)
+    assert "cannot open" in events[0].message
+
+
+def test_directory_camera_skips_a_corrupt_pair(tmp_path):
+    img = np.full((H, W, 3), 90, np.uint8)
+    for name in ("a", "c"):
+        cv2.imwrite(str(tmp_path / f"{name}_left.png"), img)
+        cv2.imwrite(str(tmp_path / f"{name}_right.png"), img)
+    (tmp_path / "b_left.png").write_bytes(b"broken")
+    (tmp_path / "b_right.png").write_bytes(b"broken")
+    (tmp_path / "lonely_left.png").write_bytes(b"no partner")
+    assert [n for n, _, _ in list_pairs(tmp_path)] == ["a", "b", "c"]
+    camera = DirectoryCamera(tmp_path)
+    events = _step_events(camera, 10)
+    assert [type(e).__name__ for e in events] == ["StereoFrame", "DeviceFault", "StereoFrame"]
+    assert "'b'" in events[1].message and camera.finished
+    assert camera.health()["frames"] == 2 and camera.health()["errors"] == 1
+
+
+def test_function_camera_and_threaded_run():
+    import time
+
+    calls = []
+
+    def render():
+        calls.append(1)
+        return np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8)
+
+    got = []
+    camera = FunctionCamera(render, emit=got.append, rate_hz=50)
+    camera.start()
+    deadline = time.monotonic() + 3
+    while len(got) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    camera.close()
+    assert len(got) >= 3 and all(isinstance(e, StereoFrame) for e in got)
+
+
+@pytest.mark.parametrize("config", [{"kind": "laser"}, {"kind": "uvc"}, {"kind": "dual", "left": 0},
+                                    {"kind": "directory", "path": "x", "zoom": 2}])
+def test_bad_camera_config(config):
+    with pytest.raises(ValueError):
+        camera_from_config(config)
