@@ -119,8 +119,12 @@ def read_log(logdir: str | os.PathLike, load_images: bool = True) -> Iterator:
     if not path.is_file():
         raise FileNotFoundError(f"{logdir} is not a sensor log: {LOG_NAME} is missing")
     last_t = -math.inf
-    with path.open("r", encoding="utf-8") as fh:
-        for number, text in enumerate(fh, start=1):
+    with path.open("rb") as fh:
+        for number, raw in enumerate(fh, start=1):
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise LogFormatError(path, number, f"not UTF-8 text (byte {exc.start})") from None
             if not text.strip():
                 continue
             try:

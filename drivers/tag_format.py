@@ -79,7 +79,8 @@ def map_id_for(name: str) -> int:
 def _to_mm(value: float, axis: str) -> int:
     if not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ValueError(f"{axis} must be a finite number of metres, got {value!r}")
-    mm = round(value * 1000)
+    # Compare before scaling: value * 1000 overflows to inf for |value| > 1.8e305.
+    mm = round(value * 1000) if abs(value) < 1e6 else 1 << 20
     if not -32768 <= mm <= 32767:
         raise ValueError(f"{axis}={value} m does not fit the tag record (+-32.767 m)")
     return mm

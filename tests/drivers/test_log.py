@@ -74,6 +74,13 @@ def test_malformed_line_names_its_number(tmp_path, line, needle):
     assert info.value.line == 3 and needle in str(info.value) and ":3:" in str(info.value)
 
 
+def test_binary_garbage_line_names_its_number(tmp_path):
+    (tmp_path / "log.jsonl").write_bytes(b'{"t": 1, "type": "gyro", "yaw": 0}\n\xff\xfe\x00garbage\n')
+    with pytest.raises(LogFormatError) as info:
+        list(read_log(tmp_path))
+    assert info.value.line == 2 and "UTF-8" in info.value.reason
+
+
 def test_unknown_types_and_blank_lines_are_ignored(tmp_path):
     (tmp_path / "log.jsonl").write_text(
         '{"t": 0, "type": "lidar", "ranges": []}\n\n{"t": 1, "type": "head", "pan": 0.5, "tilt": 0}\n')

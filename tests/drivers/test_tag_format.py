@@ -37,7 +37,7 @@ def test_round_trip_to_the_millimetre(map_id, x, y):
     assert abs(rec.x - x) <= 0.0005 + 1e-12 and abs(rec.y - y) <= 0.0005 + 1e-12
 
 
-@pytest.mark.parametrize("value", [math.nan, math.inf, 32.8, -40.0])
+@pytest.mark.parametrize("value", [math.nan, math.inf, 32.8, -40.0, 1e306, -1.7e308])
 def test_unencodable_coordinates_are_refused(value):
     with pytest.raises(ValueError):
         tf.encode_record(1, value, 0.0)
