@@ -41,3 +41,12 @@ class LiveService:
 
     def dump(self) -> list[str]:
         return dump(self.db_path)
+
+
+def free_port() -> int:
+    """A TCP port free on loopback right now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
