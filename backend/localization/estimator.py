@@ -105,6 +105,7 @@ class EstimatorConfig:
     map_sigma: float = 0.005                  # sign centres as surveyed
     gate_probability: str = "0.99"
     history_s: float = 3.0                    # how late a fix may be and still be applied
+    lost_window_s: float = 3.0                # views combined for a global start
     relocalize_after: int = 3                 # K consecutive gated-out fixes that agree
     confirm_after: int = 2                    # fixes to confirm a staff set pose
     precise_window_s: float = 3.0
@@ -142,11 +143,13 @@ class _Core:
     odom_t: float | None = None                               # end of the last odometry increment
     gyro_disagree: int = 0
     scales_known: bool = False
+    lost_views: list = field(default_factory=list)            # recent views while LOST
 
     def copy(self) -> "_Core":
         c = _Core(self.X.copy(), self.P.copy(), self.t, self.localized, self.gyro_ready,
                   self.last_gyro, self.odom.copy(), self.path, dict(self.last_accept),
-                  list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree, self.scales_known)
+                  list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree, self.scales_known,
+                  list(self.lost_views))
         if self.tentative is not None:
             c.tentative = dict(self.tentative)
             if self.tentative.get("fallback") is not None:
@@ -519,18 +522,7 @@ class Estimator:
         c = self.core
         obs = list(m.observations)
         if not c.localized:
-            if len(obs) < 3:
-                self._reject(m, "lost", f"global start needs ≥ 3 signs, saw {len(obs)}")
-                return False
-            sol = self.solve_global(obs)
-            if sol is None:
-                self._reject(m, "inconsistent", "the signs do not agree on one pose")
-                return False
-            pose, cov, used = sol
-            self._initialise(m.t, pose, cov)
-            self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]), "signs": used})
-            self._event(m.t, "global_start", x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2]), signs=used)
-            return True
+            return self._global_start(m, obs)
         z, zhat, H, R = self._obs_model(obs, c.X)
         ok, d2, dof = self._update(z - zhat, H, R)
         source = "landmark" if len(obs) == 1 else "landmarks"
@@ -548,6 +540,57 @@ class Estimator:
         return False
 
     # ------------------------------------------------------------------ global start / relocalization
+    def _global_start(self, m, obs) -> bool:
+        """LOST: start from ≥ 3 signs — in one view, or in the views of the last few seconds
+        (the head sweeping, the robot turning) carried into this view by odometry and gyro."""
+        c, cfg = self.core, self.config
+        g_now = c.last_gyro[1] if c.last_gyro is not None else None
+        view = (m.t, tuple(obs), c.odom.copy(), c.path, g_now)
+        recent = [v for v in c.lost_views if m.t - v[0] <= cfg.lost_window_s]
+        combined = {o.number: o for o in obs}
+        for v in reversed(recent):
+            for o in v[1]:
+                if o.number not in combined:
+                    combined[o.number] = self._carry_observation(o, v)
+        everything = list(combined.values())
+        if len(everything) < 3:
+            c.lost_views = recent + [view]
+            self._reject(m, "lost", f"global start needs ≥ 3 signs, saw {len(everything)} in {len(recent) + 1} views")
+            return False
+        sol = self.solve_global(everything)
+        if sol is None and len(obs) >= 3:
+            sol = self.solve_global(obs)       # the older views may be what disagrees
+        if sol is None:
+            c.lost_views = recent + [view]
+            self._reject(m, "inconsistent", "the signs do not agree on one pose")
+            return False
+        pose, cov, used = sol
+        self._initialise(m.t, pose, cov)
+        c.lost_views = []
+        self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]), "signs": used})
+        self._event(m.t, "global_start", x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2]), signs=used,
+                    views=len(recent) + 1)
+        return True
+
+    def _carry_observation(self, o: LandmarkObservation, view) -> LandmarkObservation:
+        """A sign seen at an earlier time, moved into the current base_link by the motion since."""
+        c, cfg = self.core, self.config
+        _, _, odom_then, path_then, g_then = view
+        odom_now = c.odom
+        yaw_then = odom_then[2]
+        if g_then is not None and c.last_gyro is not None:
+            yaw_then = odom_now[2] - wrap_angle(c.last_gyro[1] - g_then)   # the gyro turns better than wheels
+        dyaw = wrap_angle(odom_now[2] - yaw_then)
+        q = odom_then[:2] + _rot(yaw_then) @ o.p_base
+        p_now = _rot(odom_now[2]).T @ (q - odom_now[:2])
+        R = _rot(-dyaw)
+        travelled = max(0.0, c.path - path_then)
+        s_trans = cfg.wheel_sigma_per_sqrt_m * math.sqrt(travelled) + 0.02 * travelled
+        s_rot = math.radians(0.5) + cfg.gyro_scale_sigma * abs(dyaw)
+        r2 = float(p_now @ p_now)
+        cov = R @ o.cov_base @ R.T + (s_trans ** 2 + s_rot ** 2 * r2) * np.eye(2)
+        return LandmarkObservation(o.number, o.landmark_xy, p_now, cov)
+
     def solve_global(self, obs: list[LandmarkObservation], yaw_prior: tuple[float, float] | None = None):
         """Pose from ≥ 2 signs (or 1 with a heading prior): initial guess, Gauss–Newton, χ² check.
 

@@ -9,6 +9,7 @@ y left) or the left camera's optical frame (x right, y down, z forward).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,11 @@ def _as_cov(c, n: int) -> np.ndarray:
 
 def _finite(name: str, *values: float) -> None:
     for v in values:
-        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+        if isinstance(v, (int, float)):
+            ok = math.isfinite(v)      # the common case, 50 times a second: keep it cheap
+        else:
+            ok = bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
+        if not ok:
             raise ValueError(f"{name} must be finite")
 
 

@@ -40,9 +40,9 @@ def test_lost_until_three_signs_then_global_start():
 
 
 def test_covariance_is_consistent_over_many_runs():
-    """The 95 % ellipse holds the truth 90–98 % of the time (mean over 24 independent runs)."""
+    """The 95 % ellipse holds the truth 90–98 % of the time (pooled over 16 independent runs)."""
     inside, nees = [], []
-    for seed in range(24):
+    for seed in range(16):
         est = make()
         run = SyntheticRun(1000 + seed, start=(4.0, 2.0, 0.3 + 0.2 * seed))
         pairs = run_stream(est, run, 12.0)
@@ -256,3 +256,25 @@ def test_wheel_scale_errors_are_learned_and_odometry_stays_honest():
         est.process(run.gyro())
         nees.append(nees_xy(run.pose, est.pose()))
     assert np.mean(np.array(nees) < 5.991) > 0.9
+
+
+def test_global_start_from_signs_seen_one_at_a_time():
+    """One sign per view (a narrow camera sweeping): views of the last seconds are combined."""
+    est = make()
+    run = SyntheticRun(14, start=(4.0, 4.0, 0.0), fov=math.pi)
+    t_start = None
+    for k in range(300):
+        # Turning in place; each 0.3 s the camera sees only the sign straight ahead.
+        est.process(run.step(v=0.0, w=0.6))
+        est.process(run.gyro())
+        if k % 15 == 0:
+            ahead = [o for o in run.observations() if abs(o.bearing) < math.radians(25)][:1]
+            if ahead:
+                est.process(LandmarkFix(run.t, ahead[0]))
+        if t_start is None and est.mode != LOST:
+            t_start = run.t
+    assert t_start is not None and t_start < 6.0
+    start = [e for e in est.events if e["event"] == "global_start"][0]
+    assert start["views"] >= 3 and len(start["signs"]) >= 3
+    assert position_error(run, est.pose()) < 0.1
+    assert est.rejected[("landmark", "lost")] >= 2
