@@ -57,8 +57,7 @@ def test_bad_if_match_is_a_clear_400(svc):
     assert r.status_code == 400 and "If-Match" in r.json()["detail"]
 
 
-@pytest.mark.parametrize("who", [None, "viewer"])
-@pytest.mark.parametrize("method,path,body", [
+REFUSABLE_WRITES = [
     ("post", "/api/tables", {"number": 40, "x": 5.0, "y": 2.8, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0.0}),
     ("patch", "/api/tables/1", {"x": 1.7}),
     ("delete", "/api/tables/1", None),
@@ -70,19 +69,42 @@ def test_bad_if_match_is_a_clear_400(svc):
     ("put", "/api/map", room_map()),
     ("post", "/api/map/versions/1/activate", None),
     ("post", "/api/robots/r1/set-pose", {"x": 1.0, "y": 1.0, "yaw": 0.0}),
+    ("put", "/api/robots/r9", {"geometry": {}, "devices": {}}),
     ("post", "/api/users", {"name": "eve", "role": "admin"}),
     ("delete", "/api/users/admin1", None),
-])
-def test_refused_writes_change_nothing(svc, who, method, path, body):
-    headers = svc.auth(who) if who else {}
-    if path == "/api/map":
-        headers["If-Match"] = f'"{svc.version()}"'
+]
+
+
+@pytest.mark.parametrize("who", [None, "viewer"])
+def test_refused_writes_change_nothing(svc, who):
+    """Every write route, anonymous and as a viewer: refused, and nothing stored changes."""
     before = svc.snapshot()
-    r = getattr(svc.client, method)(path, headers=headers, **({"json": body} if body is not None else {}))
-    assert r.status_code == (401 if who is None else 403), r.text
-    assert r.json()["detail"]
-    assert svc.snapshot() == before
+    for method, path, body in REFUSABLE_WRITES:
+        headers = svc.auth(who) if who else {}
+        if path == "/api/map":
+            headers["If-Match"] = f'"{svc.version()}"'
+        r = getattr(svc.client, method)(path, headers=headers, **({"json": body} if body is not None else {}))
+        assert r.status_code == (401 if who is None else 403), (method, path, r.text)
+        assert r.json()["detail"]
+        assert svc.snapshot() == before, (method, path)
     assert not any(p.set_poses for p in svc.fleet.pipelines.values())
+    # and every write route of the app is in the list above (a new route must be added to it)
+    writes = {(m, path) for path, item in svc.client.get("/openapi.json").json()["paths"].items()
+              for m in item if m in ("post", "put", "patch", "delete")}
+    assert len(writes) >= 15
+    listed = {(m, p) for m, p, _ in REFUSABLE_WRITES}
+    covered = {w for w in writes if any(_matches(w, l) for l in listed)}
+    # logging in/out and validating (stores nothing) are the only POSTs open to anyone
+    assert writes - covered <= {("post", "/api/auth/login"), ("post", "/api/auth/logout"),
+                                ("post", "/api/map/validate")}, writes - covered
+
+
+def _matches(route: tuple, concrete: tuple) -> bool:
+    import re
+    method, template = route
+    if method != concrete[0]:
+        return False
+    return re.fullmatch(re.sub(r"\{[^}]+\}", "[^/]+", template), concrete[1]) is not None
 
 
 def test_editor_cannot_manage_users(svc):
