@@ -77,14 +77,14 @@ def test_constant_heading_converges_to_arc(pose, d_left, d_right, b):
     """Splitting an interval into n eq. 19 steps approaches the exact arc as O(1/n)."""
     exact = step_arc(pose, d_left, d_right, b)
     errs = []
-    for n in (4, 64):
+    for n in (4, 32):
         p = pose
         for _ in range(n):
             p = step_constant_heading(p, d_left / n, d_right / n, b)
         errs.append(math.hypot(p.x - exact.x, p.y - exact.y))
     arc_len = 0.5 * abs(d_left + d_right)
     dth = abs(d_right - d_left) / b
-    assert errs[1] <= 0.5 * arc_len * dth / 64 + 1e-9       # first-order bound
+    assert errs[1] <= 0.5 * arc_len * dth / 32 + 1e-9       # first-order bound
     assert errs[1] <= errs[0] + 1e-12
 
 

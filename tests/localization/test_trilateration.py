@@ -54,18 +54,11 @@ def test_noisy_ranges_recover_within_the_reported_covariance(scene, sigma, seed)
     err = fix.xy - robot
     # Mahalanobis² of a 2-D Gaussian exceeds 40 with probability 2e-9: a real failure, not noise.
     assert float(err @ np.linalg.solve(fix.cov, err)) < 40.0
-    # And the covariance is no looser than the geometry allows: σ_xy within 3σ/sin-ish bounds.
+    # And the covariance is no looser than the geometry allows.
     assert math.sqrt(np.max(np.linalg.eigvalsh(fix.cov))) < 30 * sigma * max(1.0, math.sqrt(fix.chi2))
-
-
-@given(scenes(), st.floats(0.005, 0.03, **finite), seeds)
-def test_gauss_newton_beats_linear_on_range_residuals(scene, sigma, seed):
-    robot, L = scene
-    D = np.hypot(*(L - robot).T) + np.random.default_rng(seed).normal(0.0, sigma, len(L))
-    D = np.abs(D)
-    lin = trilaterate_linear(L, D)
-    fix = trilaterate(L, D, sigmas=sigma, gate=8.0)
-    lin_cost = np.sum((np.hypot(*(L - lin).T) - D) ** 2)
+    # Gauss–Newton minimises the range residuals; the paper's linear solve cannot do better.
+    lin = trilaterate_linear(L, np.abs(D))
+    lin_cost = np.sum((np.hypot(*(L - lin).T) - np.abs(D)) ** 2)
     assert np.sum(fix.residuals ** 2) <= lin_cost + 1e-12
 
 
@@ -116,29 +109,22 @@ def test_too_few_and_bad_shapes():
         trilaterate([[0, 0], [1, 0], [0, 1]], [1, 1, 1], initial=[float("nan"), 0])
 
 
-@given(scenes(), st.integers(0, 5), st.sampled_from([float("nan"), float("inf"), -float("inf")]),
+@given(scenes(), st.integers(0, 5),
+       st.one_of(st.sampled_from([float("nan"), float("inf"), -float("inf")]), st.floats(-10.0, -1e-9, **finite)),
        st.booleans())
-def test_non_finite_input_raises(scene, index, bad, in_landmarks):
+def test_non_finite_or_negative_input_raises(scene, index, bad, in_landmarks):
     robot, L = scene
     D = np.hypot(*(L - robot).T)
     i = index % len(D)
-    if in_landmarks:
+    if in_landmarks and not math.isfinite(bad):
         L = L.copy(); L[i, i % 2] = bad
     else:
         D = D.copy(); D[i] = bad
-    with pytest.raises(InvalidMeasurement):
+    message = "non-negative" if math.isfinite(bad) else "finite"
+    with pytest.raises(InvalidMeasurement, match=message):
         trilaterate(L, D)
-    with pytest.raises(InvalidMeasurement):
+    with pytest.raises(InvalidMeasurement, match=message):
         trilaterate_linear(L, D)
-
-
-@given(scenes(), st.integers(0, 5), st.floats(1e-6, 10.0, **finite))
-def test_negative_range_raises(scene, index, neg):
-    robot, L = scene
-    D = np.hypot(*(L - robot).T)
-    D[index % len(D)] = -neg
-    with pytest.raises(InvalidMeasurement, match="non-negative"):
-        trilaterate(L, D)
 
 
 @given(scenes(), st.integers(0, 5), st.floats(0.02, 0.3, **finite))
