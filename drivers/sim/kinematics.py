@@ -14,6 +14,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def _clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
 def wrap_angle(a: float) -> float:
     """Wrap to (-pi, pi]."""
     a = math.fmod(a + math.pi, 2.0 * math.pi)
@@ -86,7 +90,7 @@ class DiffDriveRobot:
     rate_right: float = 0.0
     t: float = 0.0
     _target: tuple[float, float] = (0.0, 0.0)
-    _slip_state: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    _slip_state: tuple[float, float] = (0.0, 0.0)
     v: float = 0.0                     # true body velocities of the last step
     w: float = 0.0
 
@@ -97,19 +101,22 @@ class DiffDriveRobot:
 
     def step(self, dt: float) -> None:
         lim = self.max_wheel_accel * dt
-        self.rate_left += float(np.clip(self._target[0] - self.rate_left, -lim, lim))
-        self.rate_right += float(np.clip(self._target[1] - self.rate_right, -lim, lim))
+        self.rate_left += _clamp(self._target[0] - self.rate_left, -lim, lim)
+        self.rate_right += _clamp(self._target[1] - self.rate_right, -lim, lim)
         dphi_l, dphi_r = self.rate_left * dt, self.rate_right * dt
         self.phi_left += dphi_l
         self.phi_right += dphi_r
         # Slip: exact OU discretisation, then the turn-rate skid.
         a = math.exp(-dt / self.slip.tau)
-        self._slip_state = (a * self._slip_state
-                            + self.slip.sigma * math.sqrt(1 - a * a) * self.rng.normal(size=2))
+        noise = self.rng.normal(size=4)
+        b = self.slip.sigma * math.sqrt(1 - a * a)
+        sl = a * self._slip_state[0] + b * float(noise[0])
+        sr = a * self._slip_state[1] + b * float(noise[1])
+        self._slip_state = (sl, sr)
         turn = abs(self.rate_right - self.rate_left) * self.nominal_radius / self.nominal_base
-        skid = self.slip.turn_skid * turn * self.rng.normal(size=2)
-        d_l = self.truth.wheel_radius_left * dphi_l * (1.0 + self._slip_state[0] + skid[0])
-        d_r = self.truth.wheel_radius_right * dphi_r * (1.0 + self._slip_state[1] + skid[1])
+        skid = self.slip.turn_skid * turn
+        d_l = self.truth.wheel_radius_left * dphi_l * (1.0 + sl + skid * float(noise[2]))
+        d_r = self.truth.wheel_radius_right * dphi_r * (1.0 + sr + skid * float(noise[3]))
         x0, y0, yaw0 = self.x, self.y, self.yaw
         self.x, self.y, self.yaw = arc_step(x0, y0, yaw0, d_l, d_r, self.truth.wheel_base)
         self.v = 0.5 * (d_l + d_r) / dt
@@ -191,14 +198,14 @@ class HeadServo:
                    tilt_offset=float(rng.normal(0, math.radians(0.1))))
 
     def command(self, pan: float, tilt: float) -> None:
-        self.target_pan = float(np.clip(pan, *self.pan_limits))
-        self.target_tilt = float(np.clip(tilt, *self.tilt_limits))
+        self.target_pan = _clamp(float(pan), *self.pan_limits)
+        self.target_tilt = _clamp(float(tilt), *self.tilt_limits)
 
     def step(self, dt: float) -> None:
         k = 1.0 - math.exp(-dt / self.tau)
         lim = self.max_rate * dt
-        dp = float(np.clip((self.target_pan - self.pan) * k, -lim, lim))
-        dt_ = float(np.clip((self.target_tilt - self.tilt) * k, -lim, lim))
+        dp = _clamp((self.target_pan - self.pan) * k, -lim, lim)
+        dt_ = _clamp((self.target_tilt - self.tilt) * k, -lim, lim)
         self.pan += dp
         self.tilt += dt_
         self.pan_rate = dp / dt if dt > 0 else 0.0

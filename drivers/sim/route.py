@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from drivers.sim.demo import ROBOT_RADIUS, wall_segments
-from drivers.sim.kinematics import wrap_angle
+from drivers.sim.kinematics import _clamp, wrap_angle
 
 GRID_RES = 0.05              # m per occupancy cell
 CLEARANCE_MARGIN = 0.08      # m kept between the robot body and any obstacle
@@ -281,7 +281,7 @@ class RouteFollower:
         p = np.array([x, y])
         if self.phase == "drive":
             goal = leg.path[-1]
-            dist_goal = float(np.linalg.norm(goal - p))
+            dist_goal = math.hypot(goal[0] - x, goal[1] - y)
             if dist_goal < (0.01 if leg.straight else 0.04):
                 self.phase = "turn" if leg.final_yaw is not None else "dwell"
                 self._dwell_left = leg.dwell
@@ -289,18 +289,18 @@ class RouteFollower:
                 target = self._lookahead_point(leg, p)
                 heading_err = wrap_angle(math.atan2(target[1] - y, target[0] - x) - yaw)
                 if abs(heading_err) > math.radians(45) and not leg.straight:
-                    return 0.0, float(np.clip(2.0 * heading_err, -self.max_w, self.max_w))
+                    return 0.0, _clamp(2.0 * heading_err, -self.max_w, self.max_w)
                 v = min(leg.speed, math.sqrt(2 * self.accel * max(dist_goal - 0.01, 0.0)) + 0.02)
                 # Pure pursuit curvature 2 sin(alpha) / L.
-                ld = max(float(np.linalg.norm(target - p)), 1e-3)
-                w = float(np.clip(v * 2.0 * math.sin(heading_err) / ld, -self.max_w, self.max_w))
+                ld = max(math.hypot(target[0] - x, target[1] - y), 1e-3)
+                w = _clamp(v * 2.0 * math.sin(heading_err) / ld, -self.max_w, self.max_w)
                 return v, w
         if self.phase == "turn":
             err = wrap_angle(leg.final_yaw - yaw)
             if abs(err) < math.radians(1.0):
                 self.phase = "dwell"
             else:
-                return 0.0, float(np.clip(2.5 * err, -self.max_w, self.max_w))
+                return 0.0, _clamp(2.5 * err, -self.max_w, self.max_w)
         # dwell
         self._dwell_left -= dt
         if self._dwell_left <= 0.0:
@@ -315,21 +315,22 @@ class RouteFollower:
         while self._seg < len(path) - 2:
             a, b = path[self._seg], path[self._seg + 1]
             ab = b - a
-            if np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12) >= 1.0 or np.linalg.norm(p - b) < self.lookahead:
+            if np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12) >= 1.0 or \
+                    math.hypot(p[0] - b[0], p[1] - b[1]) < self.lookahead:
                 self._seg += 1
             else:
                 break
         a, b = path[self._seg], path[self._seg + 1]
         ab = b - a
         L2 = max(float(np.dot(ab, ab)), 1e-12)
-        s = float(np.clip(np.dot(p - a, ab) / L2, 0.0, 1.0))
+        s = _clamp(float(np.dot(p - a, ab)) / L2, 0.0, 1.0)
         foot = a + s * ab
         # March `lookahead` along the path from the foot point.
         remaining = self.lookahead
         pt, seg = foot, self._seg
         while True:
             end = path[seg + 1]
-            d = float(np.linalg.norm(end - pt))
+            d = math.hypot(end[0] - pt[0], end[1] - pt[1])
             if d >= remaining or seg + 1 >= len(path) - 1:
                 if d >= remaining:
                     return pt + (end - pt) * (remaining / max(d, 1e-12))

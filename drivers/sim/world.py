@@ -401,10 +401,43 @@ def _square(cx: float, cy: float, side: float, yaw: float) -> np.ndarray:
 def overlap_fraction(antenna_xy, antenna_yaw: float, tag_xy, tag_yaw: float = 0.0,
                      antenna_size: float = ANTENNA_SIZE, tag_size: float = TAG_SIZE) -> float:
     """Fraction of the antenna's square area that lies over the tag's square."""
-    a = _square(antenna_xy[0], antenna_xy[1], antenna_size, antenna_yaw).astype(np.float32)
-    b = _square(tag_xy[0], tag_xy[1], tag_size, tag_yaw).astype(np.float32)
-    area, _ = cv2.intersectConvexConvex(a, b)
-    return float(max(area, 0.0)) / (antenna_size * antenna_size)
+    # Relative to the tag centre, so the metre-scale map offset costs no precision.
+    a = _square(antenna_xy[0] - tag_xy[0], antenna_xy[1] - tag_xy[1], antenna_size, antenna_yaw)
+    b = _square(0.0, 0.0, tag_size, tag_yaw)
+    return _polygon_area(_clip_convex(a, b)) / (antenna_size * antenna_size)
+
+
+def _clip_convex(subject: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman: `subject` clipped to the convex, counter-clockwise `clip`.
+    (cv2.intersectConvexConvex returns areas above the smaller polygon's for some
+    rotated squares, hence our own.)"""
+    out = [tuple(p) for p in subject]
+    for i in range(len(clip)):
+        a, b = clip[i], clip[(i + 1) % len(clip)]
+        edge = b - a
+        inp, out = out, []
+        if not inp:
+            break
+        def inside(p):
+            return edge[0] * (p[1] - a[1]) - edge[1] * (p[0] - a[0]) >= 0.0
+        for j in range(len(inp)):
+            p, q = np.asarray(inp[j]), np.asarray(inp[(j + 1) % len(inp)])
+            pin, qin = inside(p), inside(q)
+            if pin:
+                out.append(tuple(p))
+            if pin != qin:
+                d = q - p
+                denom = edge[0] * d[1] - edge[1] * d[0]
+                t = (edge[1] * (p[0] - a[0]) - edge[0] * (p[1] - a[1])) / denom
+                out.append(tuple(p + t * d))
+    return np.array(out).reshape(-1, 2)
+
+
+def _polygon_area(poly: np.ndarray) -> float:
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2.0)
 
 
 class RfidField:

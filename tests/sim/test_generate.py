@@ -19,7 +19,7 @@ from drivers.sim.generate import LogExistsError, generate_log
 def full_route(tmp_path_factory):
     """One whole service route (start -> tables -> pantry), few frames to stay fast."""
     out = tmp_path_factory.mktemp("route")
-    summary = generate_log(out, seed=21, frame_rate=0.5)
+    summary = generate_log(out, seed=21, frame_rate=0.25)
     return out, summary, list(read_log(out))
 
 
@@ -93,7 +93,7 @@ def test_odometry_and_gyro_follow_truth_with_realistic_errors(full_route):
 def test_same_seed_same_bytes_other_seed_other_run(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     for d, seed in ((a, 5), (b, 5), (c, 6)):
-        generate_log(d, seed=seed, duration=2.0, frame_rate=2.0)
+        generate_log(d, seed=seed, duration=1.0, frame_rate=2.0)
     assert (a / "log.jsonl").read_bytes() == (b / "log.jsonl").read_bytes()
     assert sorted(p.name for p in (a / "frames").iterdir()) == sorted(p.name for p in (b / "frames").iterdir())
     for p in (a / "frames").iterdir():
@@ -102,8 +102,16 @@ def test_same_seed_same_bytes_other_seed_other_run(tmp_path):
 
 
 def test_duration_beyond_the_route_keeps_serving(tmp_path):
-    s = generate_log(tmp_path / "long", seed=3, duration=4.0, frame_rate=1.0, n_tables=0)
-    assert s["duration"] == pytest.approx(4.0)
+    from drivers.sim.demo import demo_map
+    from drivers.sim.route import pantry_lane
+    lineup, _, heading = pantry_lane(demo_map()["pantry"])
+    # From the pantry line-up the first route is over in ~15 s; the log goes on past it.
+    s = generate_log(tmp_path / "long", seed=3, duration=20.0, frame_rate=0.2, n_tables=0,
+                     start=(lineup[0], lineup[1], heading))
+    assert s["duration"] == pytest.approx(20.0)
+    labels = [a["label"] for a in s["route"]]
+    assert labels[:2] == ["pantry line-up", "pantry"]
+    assert s["pantry_stop"]["t"] < 20.0
 
 
 def test_refuses_to_append_to_an_existing_log(tmp_path):

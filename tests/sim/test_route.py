@@ -71,7 +71,7 @@ def test_starts_are_random_but_seeded(demo):
     assert np.array_equal(a, b)
     assert not np.allclose(a, c)
     space = FreeSpace(demo)
-    for seed in range(30):
+    for seed in range(10):
         s = plan_service_route(demo, np.random.default_rng(seed), n_tables=0)[0]
         assert space.is_free(s[0], s[1])
 

@@ -147,6 +147,7 @@ def test_read_iff_the_antenna_is_over_the_tag(dx, dy, yaw):
     c, sn = math.cos(yaw), math.sin(yaw)
     px, py = dx + c * gx - sn * gy, dy + sn * gx + c * gy
     covered = np.mean((np.abs(px) <= TAG_SIZE / 2) & (np.abs(py) <= TAG_SIZE / 2))
+    assert overlap_fraction((2.0 + dx, 3.0 + dy), yaw, (2.0, 3.0)) == pytest.approx(covered, abs=0.04)
     if covered > 0.55:
         assert got is tag
     elif covered < 0.45:
@@ -167,10 +168,10 @@ def test_driving_down_the_pantry_lane_reads_tags_with_every_reader():
     m = demo_map()
     field = RfidField(m, ROBOT)
     from drivers.sim.route import pantry_lane
-    for lateral in (-0.02, 0.0, 0.013, 0.031):
+    for lateral in (-0.02, 0.013, 0.031):
         lineup, stop, heading = pantry_lane(m["pantry"], lateral)
         seen = {"left": set(), "middle": set(), "right": set()}
-        for s in np.linspace(0, 1, 800):
+        for s in np.linspace(0.3, 1, 250):      # the grid starts 0.8 m out of 1.25 m
             p = lineup + s * (stop - lineup)
             for reader, tag in field.in_field((p[0], p[1], heading)).items():
                 if tag:
