@@ -117,3 +117,15 @@ def test_replay_without_fixes_stays_lost_and_writes_no_pose(tmp_path, capsys):
     assert summary["mode"] == "LOST" and summary["poses"] == 0
     assert out.read_text() == ""
     assert read_truth(logdir).shape == (101, 4)
+
+
+def test_simulate_writes_a_log_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["simulate", "--seed", "3", "--out", str(out), "--duration", "1.0", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["seed"] == 3 and (out / "log.jsonl").is_file() and (out / "robot.json").is_file()
+    assert read_truth(out).shape[0] >= 50
+    assert main(["simulate", "--seed", "3", "--out", str(out)]) != 0
+    assert "not empty" in capsys.readouterr().err
+    assert main(["simulate", "--seed", "3", "--out", str(tmp_path / "x"), "--duration", "-1"]) != 0
+    assert "positive" in capsys.readouterr().err
