@@ -70,6 +70,10 @@ class Nack:
     pass
 
 
+ACK = Ack()
+NACK = Nack()
+
+
 @dataclass(frozen=True)
 class ErrorFrame:
     """The chip could not parse the last host frame (syntax error)."""
@@ -177,68 +181,77 @@ class PN532Codec:
         self._buf.clear()
 
     def feed(self, data: bytes) -> list:
+        # Parse by offset and cut the buffer once at the end: deleting from the front of a
+        # bytearray per frame makes a long burst quadratic.
         self._buf += data
         events: list = []
         buf = self._buf
+        pos = 0
+        n_buf = len(buf)
         while True:
-            i = buf.find(START)
+            i = buf.find(START, pos)
             if i < 0:
-                keep = 1 if buf.endswith(b"\x00") else 0
-                self._drop(len(buf) - keep)
+                keep = 1 if n_buf > pos and buf[-1] == 0 else 0
+                self._count_garbage(pos, n_buf - keep)
+                pos = n_buf - keep
                 break
-            self._drop(i)
-            if len(buf) < 4:
+            self._count_garbage(pos, i)
+            pos = i
+            if n_buf - pos < 4:
                 break
-            b0, b1 = buf[2], buf[3]
+            b0, b1 = buf[pos + 2], buf[pos + 3]
             if b0 == 0x00 and b1 == 0xFF:
-                events.append(Ack())
-                del buf[:4]
+                events.append(ACK)
+                pos += 4
                 continue
             if b0 == 0xFF and b1 == 0x00:
-                events.append(Nack())
-                del buf[:4]
+                events.append(NACK)
+                pos += 4
                 continue
             if b0 == 0xFF and b1 == 0xFF:  # extended frame
-                if len(buf) < 7:
+                if n_buf - pos < 7:
                     break
-                hi, lo, lcs = buf[4], buf[5], buf[6]
+                hi, lo, lcs = buf[pos + 4], buf[pos + 5], buf[pos + 6]
                 if (hi + lo + lcs) & 0xFF or (hi << 8 | lo) == 0:
-                    self._bad(events, "LCS", bytes(buf[:8]))
+                    pos = self._bad(events, "LCS", bytes(buf[pos:pos + 8]), pos)
                     continue
                 header, length, extended = 7, hi << 8 | lo, True
             else:
                 if (b0 + b1) & 0xFF or b0 == 0:
-                    self._bad(events, "LCS", bytes(buf[:8]))
+                    pos = self._bad(events, "LCS", bytes(buf[pos:pos + 8]), pos)
                     continue
                 header, length, extended = 4, b0, False
-            end = header + length  # index of DCS
-            if len(buf) <= end:
+            start = pos + header
+            end = start + length  # index of DCS
+            if n_buf <= end:
                 break
-            body = bytes(buf[header:end])
+            body = bytes(buf[start:end])
             if (sum(body) + buf[end]) & 0xFF:
-                self._bad(events, "DCS", bytes(buf[: end + 1]))
+                pos = self._bad(events, "DCS", bytes(buf[pos:end + 1]), pos)
                 continue
-            del buf[: end + 1]
+            pos = end + 1
             if length == 1 and body[0] == 0x7F:
                 events.append(ErrorFrame())
             elif length >= 2:
                 events.append(Frame(body[0], body[1], body[2:], extended))
             else:
                 events.append(Frame(body[0], -1, b"", extended))
+        del buf[:pos]
         if len(buf) > self.MAX_BUFFER:  # a runaway length field: start over
-            self._drop(len(buf))
+            self._count_garbage(0, len(buf))
+            buf.clear()
         return events
 
-    def _drop(self, n: int) -> None:
-        if n > 0:
+    def _count_garbage(self, start: int, stop: int) -> None:
+        if stop > start:
             # Leading zeros are preamble, 0x55 the wake-up byte: not garbage.
-            self.discarded += sum(1 for b in self._buf[:n] if b not in (0x00, 0x55))
-            del self._buf[:n]
+            chunk = self._buf[start:stop]
+            self.discarded += len(chunk) - chunk.count(0) - chunk.count(0x55)
 
-    def _bad(self, events: list, field: str, raw: bytes) -> None:
+    def _bad(self, events: list, field: str, raw: bytes, pos: int) -> int:
         self.checksum_errors += 1
         events.append(ChecksumError(field, raw))
-        del self._buf[:2]  # resync just past this start code; a real frame may begin inside
+        return pos + 2  # resync just past this start code; a real frame may begin inside
 
 
 # -- transport -------------------------------------------------------------------------------
