@@ -20,6 +20,10 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 TRAIL_LENGTH = 300
+CAMERA_HFOV = 2 * math.atan(256 / 420.0)     # the demo head (512 px wide, fx 420 px)
+CAMERA_ASPECT = 4 / 3
+CAMERA_VFOV = 2 * math.atan(math.tan(CAMERA_HFOV / 2) / CAMERA_ASPECT)
+SIGN_RANGE = 6.0                             # m, beyond which a sign is too small to read
 TABLE_HEIGHT = 0.75
 ROBOT_COLOURS = [(230, 80, 40), (40, 120, 230), (40, 170, 80), (170, 60, 200), (220, 170, 30)]
 
@@ -88,6 +92,7 @@ class VizScene:
         self.port: int | None = None
         self.nodes: dict[str, Any] = {}
         self.map_version: int | None = None
+        self._map: dict | None = None
         self.frames_drawn = 0
         self._trails: dict[str, deque] = {}
         self._geometry: dict[str, dict] = {}
@@ -162,6 +167,7 @@ class VizScene:
         if m is None:
             return
         self.map_version = m.get("version")
+        self._map = m
         walls = np.asarray(m.get("walls") or [], float).reshape(-1, 4)
         if len(walls):
             xmin, ymin = walls[:, [0, 2]].min(), walls[:, [1, 3]].min()
@@ -231,6 +237,36 @@ class VizScene:
                                                                  colour, thickness=0.01))
         self._draw_camera(name, base, x, y, yaw)
 
+    def _head_angles(self, pipeline: Any, diag: dict) -> tuple[float, float]:
+        head = diag.get("head")
+        if isinstance(head, dict) and "pan" in head:
+            return float(head["pan"]), float(head.get("tilt", 0.0))
+        head_at = getattr(getattr(pipeline, "localizer", None), "head_at", None)
+        if head_at is not None:
+            try:
+                angles = head_at(time.time())
+                if angles is not None:
+                    return float(angles[0]), float(angles[1])
+            except Exception:
+                pass
+        return 0.0, 0.0
+
+    def _signs_in_view(self, x: float, y: float, yaw: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Map signs inside the camera frustum from pose (x, y, yaw), in the camera optical frame."""
+        m = self._map or {}
+        if not m.get("tables"):
+            return np.zeros((0, 3))
+        signs_map = np.array([[tb["x"], tb["y"], tb["sign_height"]] for tb in m["tables"]], float)
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        R_mb = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+        in_base = (signs_map - np.array([x, y, 0.0])) @ R_mb          # map → base_link
+        in_cam = (in_base - t) @ R                                     # base_link → optical
+        z = in_cam[:, 2]
+        ok = (z > 0.3) & (np.linalg.norm(in_cam, axis=1) < SIGN_RANGE)
+        ok &= np.abs(in_cam[:, 0]) < z * math.tan(CAMERA_HFOV / 2)
+        ok &= np.abs(in_cam[:, 1]) < z * math.tan(CAMERA_VFOV / 2)
+        return in_cam[ok]
+
     def _draw_camera(self, name: str, base: str, x: float, y: float, yaw: float) -> None:
         """Frustum, rays to signs in view and the stereo points, from the pipeline's diagnostics
         (read at most 5 times a second: the pipeline already did the vision work)."""
@@ -250,22 +286,26 @@ class VizScene:
         if name not in self._geometry:
             self._geometry[name] = (self.robots_provider() or {}).get(name) or {}
         head = (self._geometry[name] or {}).get("head") or {"base_to_pan": (0, 0, 1.0), "pan_to_camera": (0, 0, 0)}
-        angles = diag.get("head") or {}
-        R, t = camera_in_base(float(angles.get("pan", 0.0)), float(angles.get("tilt", 0.0)), head)
+        pan, tilt = self._head_angles(pipeline, diag)
+        R, t = camera_in_base(pan, tilt, head)
         scene = self.server.scene
         cam = f"{base}/camera"
-        self._add(cam, scene.add_camera_frustum(cam, fov=math.radians(60), aspect=4 / 3, scale=0.25,
+        self._add(cam, scene.add_camera_frustum(cam, fov=CAMERA_VFOV, aspect=CAMERA_ASPECT, scale=0.25,
                                                 color=(20, 20, 20), position=tuple(t),
                                                 wxyz=vtf.SO3.from_matrix(R).wxyz))
-        obs = [o for o in (diag.get("observations") or diag.get("signs") or [])
-               if isinstance(o, dict) and o.get("position") is not None]
-        if obs:
-            seg = np.zeros((len(obs), 2, 3), np.float32)
-            seg[:, 1, :] = np.asarray([o["position"] for o in obs], np.float32).reshape(-1, 3)
-            self._add(f"{cam}/rays", scene.add_line_segments(f"{cam}/rays", seg, (0, 200, 0), thickness=0.005))
+        # Rays: to the signs the pipeline measured (camera frame) when it reports them, else to the
+        # map's signs that fall inside the frustum from the estimated pose (what it should see).
+        measured = [o["position"] for o in (diag.get("observations") or [])
+                    if isinstance(o, dict) and o.get("position") is not None]
+        targets = np.asarray(measured, float).reshape(-1, 3) if measured else self._signs_in_view(x, y, yaw, R, t)
+        if len(targets):
+            seg = np.zeros((len(targets), 2, 3), np.float32)
+            seg[:, 1, :] = targets
+            colour = (0, 200, 0) if measured else (150, 150, 150)
+            self._add(f"{cam}/rays", scene.add_line_segments(f"{cam}/rays", seg, colour, thickness=0.006))
         else:
             self._remove_prefix(f"{cam}/rays")
-        cloud = diag.get("point_cloud")
+        cloud = diag.get("point_cloud")   # camera frame, metres, if the pipeline reports one
         if cloud is not None and len(cloud):
             pts = np.asarray(cloud, np.float32).reshape(-1, 3)[:20000]
             self._add(f"{cam}/cloud", scene.add_point_cloud(f"{cam}/cloud", pts, (90, 160, 255), point_size=0.01))

@@ -80,3 +80,19 @@ def test_camera_looks_along_the_pan_direction():
     R, t = camera_in_base(np.pi / 2, 0.0, {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]})
     assert R[:, 2] == pytest.approx([0, 1, 0], abs=1e-9)     # optical z along base +y after a 90° pan
     assert t == pytest.approx([-0.06, 0.05, 1.15], abs=1e-9)
+
+
+def test_predicted_signs_in_view_follow_the_pose_and_head():
+    v = VizScene("127.0.0.1", 0, Bus(), map_provider=lambda: None)
+    v._map = room_map()
+    head = {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}
+    R, t = camera_in_base(0.0, 0.0, head)
+    # standing at (1.6, 0.6) facing +y: tables 1 (1 m ahead) and 5 (3.4 m ahead) straight on
+    ahead = v._signs_in_view(1.6, 0.6, np.pi / 2, R, t)
+    assert len(ahead) >= 2 and np.all(ahead[:, 2] > 0)
+    assert np.min(np.linalg.norm(ahead, axis=1)) == pytest.approx(1.0, abs=0.1)
+    # facing the south wall (−y) nothing is in view
+    assert len(v._signs_in_view(1.6, 0.6, -np.pi / 2, R, t)) == 0
+    # the head panned by 180° sees them again
+    R2, t2 = camera_in_base(np.pi, 0.0, head)
+    assert len(v._signs_in_view(1.6, 0.6, -np.pi / 2, R2, t2)) == len(ahead)
