@@ -29,7 +29,9 @@ def get_map(db: DbDep, response: Response, _: Reader) -> dict:
     return m
 
 
-@router.put("", response_model=MapPublic, summary="Replace the whole map as a new version (If-Match required)")
+@router.put("", response_model=MapPublic, summary="Replace the whole map as a new version (If-Match required)",
+            description='Send `If-Match: "<version>"` of the map you edited (409 with both versions if it moved on), '
+                        'or `If-Match: *` to replace whatever is active (e.g. the very first import).')
 def put_map(body: MapImport, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
             if_match: Annotated[str | None, Header()] = None) -> dict:
     expected = parse_if_match(if_match, required=True)

@@ -11,7 +11,7 @@ from backend.api.schemas import TableCreate, TablePublic, TableUpdate
 from backend.store import maps as map_repo
 
 router = APIRouter(prefix="/tables", tags=["tables"])
-IfMatch = Annotated[str | None, Header(description='"<map version>" this edit is based on')]
+IfMatch = Annotated[str | None, Header(description='"<map version>" this edit is based on (409 if the map moved on); without it the edit applies to the current version')]
 
 
 def _public(t: dict, sign_diameter: float) -> dict:

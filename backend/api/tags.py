@@ -12,7 +12,7 @@ from backend.api.schemas import TagCreate, TagGrid, TagPublic, TagUpdate
 from backend.store import maps as map_repo
 
 router = APIRouter(prefix="/tags", tags=["tags"])
-IfMatch = Annotated[str | None, Header(description='"<map version>" this edit is based on')]
+IfMatch = Annotated[str | None, Header(description='"<map version>" this edit is based on (409 if the map moved on); without it the edit applies to the current version')]
 MAX_GRID_TAGS = 2000
 
 
