@@ -1,7 +1,7 @@
 // The staff dashboard: wires the map view, robot panels, editor, history, 3D view and login together.
 import { api, ApiError } from './api.js';
 import { MapDraft } from './editor.js';
-import { gridPoints, pantryApproach } from './geometry.js';
+import { gridPoints, pantryApproach, wrapAngle } from './geometry.js';
 import { MapView } from './mapview.js';
 import { describeDevice, describeState, formatPlusMinus, errorBound, LEVEL_COLOURS } from './words.js';
 
@@ -180,6 +180,11 @@ const mapView = new MapView(svg, {
 });
 
 $('#fit').addEventListener('click', () => mapView.fit());
+svg.addEventListener('click', (e) => {
+  const g = e.target.closest?.('.robot');
+  const card = g && state.robots.get(g.dataset.robot)?.card;
+  if (card) { card.scrollIntoView({ behavior: 'smooth', block: 'start' }); card.classList.add('flash'); setTimeout(() => card.classList.remove('flash'), 1200); }
+});
 $('#zoom-in').addEventListener('click', () => mapView.zoom(1.4));
 $('#zoom-out').addEventListener('click', () => mapView.zoom(1 / 1.4));
 
@@ -504,6 +509,7 @@ async function loadRobots() {
       const id = String(r.id ?? r.name);
       ids.add(id);
       const rec = robotRecord(id, r.name);
+      rec.mode = r.mode;
       if (r.pose && (!rec.pose || (r.pose.stamp ?? 0) >= (rec.pose.stamp ?? 0))) acceptPose(id, r.pose);
       else if (!r.pose && !rec.pose) refreshRobot(id);
     }
@@ -535,7 +541,7 @@ function refreshRobot(id) {
   const r = state.robots.get(id);
   if (!r) return;
   const age = r.pose ? performance.now() / 1000 - r.receivedAt : 0;
-  const s = describeState(r.pose, { ageSec: age });
+  const s = describeState(r.pose, { ageSec: age, mode: r.mode });
   mapView.updateRobot(id, r.pose, s.level);
   const c = r.card;
   if (!c) return;
@@ -545,8 +551,9 @@ function refreshRobot(id) {
   $('.detail', c).textContent = s.detail;
   const p = r.pose;
   $('.pose', c).textContent = p
-    ? `x ${p.x.toFixed(2)} m · y ${p.y.toFixed(2)} m · heading ${Math.round((p.yaw || 0) * DEG)}° · 95 % within ${formatPlusMinus(errorBound(p))}${p.mode ? ` · mode "${p.mode}"` : ''}${Array.isArray(p.sources) && p.sources.length ? ` · from ${p.sources.join(', ')}` : ''}`
+    ? `At x ${p.x.toFixed(2)} m, y ${p.y.toFixed(2)} m, facing ${Math.round(wrapAngle(p.yaw || 0) * DEG)}° · 95 % within ${formatPlusMinus(errorBound(p))}`
     : '';
+  $('.tech', c).textContent = p ? `mode ${p.mode ?? '?'}${Array.isArray(p.sources) && p.sources.length ? ` · from ${p.sources.map(sourceWords).join(', ')}` : ''}` : '';
 }
 
 function renderRobotCards() {
@@ -569,7 +576,8 @@ function buildRobotCard(r) {
     <header class="robot-head"><span class="dot"></span><h2></h2><button class="btn small centre">Show</button></header>
     <p class="headline"></p>
     <p class="detail muted"></p>
-    <p class="pose mono"></p>
+    <p class="pose"></p>
+    <p class="tech muted mono"></p>
     <div class="views">
       <figure><img class="camera" alt="Camera view with the signs it found"><figcaption>Camera, with signs found</figcaption><p class="img-msg muted"></p></figure>
       <figure><img class="depth" alt="Depth view"><figcaption>Depth (near = warm)</figcaption><p class="img-msg muted"></p></figure>
@@ -645,7 +653,7 @@ async function refreshDiagnostics() {
   for (const r of state.robots.values()) {
     if (!r.card) continue;
     const id = encodeURIComponent(r.id);
-    try { const { data } = await api.get(`/api/robots/${id}/diagnostics`); renderDiagnostics($('.diag', r.card), data); }
+    try { const { data } = await api.get(`/api/robots/${id}/diagnostics`); r.diag = data; renderDiagnostics($('.diag', r.card), data, r.pose?.stamp); }
     catch (err) { $('.diag', r.card).textContent = err.status === 503 ? 'No fixes yet.' : `Not available: ${err.message}`; }
     try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data); }
     catch (err) { $('.devices', r.card).replaceChildren(Object.assign(document.createElement('li'), { textContent: `Not available: ${err.message}` })); }
@@ -664,7 +672,7 @@ function fmt(v) {
 export function describeFix(f) {
   if (!f || typeof f !== 'object') return fmt(f);
   const parts = [];
-  const kind = f.kind || f.source || f.type;
+  const kind = (f.kind || f.source || f.type) && sourceWords(f.kind || f.source || f.type);
   const signs = f.signs || f.numbers || f.landmarks || f.tables;
   if (Array.isArray(signs) && signs.length) {
     parts.push(signs.map((s) => (typeof s === 'object' ? `table ${s.number ?? s.table ?? '?'}${s.score != null ? ` (score ${Number(s.score).toFixed(2)})` : ''}` : `table ${s}`)).join(', '));
@@ -679,28 +687,74 @@ export function describeFix(f) {
   return `${kind ? kind + ': ' : ''}${parts.join(' · ') || fmt(f)}`;
 }
 
-function renderDiagnostics(box, d) {
+// The estimator's diagnostics (backend/localization/estimator.py + pipeline): fixes it used, the
+// measurements it refused and why, counts, events. Times are shown relative to the robot's clock.
+function ago(t, now) {
+  if (!Number.isFinite(Number(t)) || !Number.isFinite(Number(now))) return '';
+  const s = Math.max(0, Number(now) - Number(t));
+  return s < 1 ? 'just now' : s < 90 ? `${Math.round(s)} s ago` : `${Math.round(s / 60)} min ago`;
+}
+
+const words = (k) => String(k).replaceAll('_', ' ');
+
+// The estimator's measurement kinds in the staff's words.
+const SOURCE_WORDS = { landmark: 'table sign', landmarks: 'table signs', multi_landmark: 'several table signs', trilateration: 'three table signs',
+  rfid: 'floor tag', tag: 'floor tag', odometry: 'wheels', wheels: 'wheels', gyro: 'gyro', bearing: 'sign bearings', set_pose: 'set by hand' };
+export function sourceWords(k) { return SOURCE_WORDS[String(k).toLowerCase()] || words(k); }
+
+export function describeRejection(r, now) {
+  const what = sourceWords(r.kind || 'measurement');
+  return `${what}: ${words(r.reason || 'refused')}${r.detail ? ` — ${r.detail}` : ''}${r.t != null ? ` (${ago(r.t, now)})` : ''}`;
+}
+
+function renderDiagnostics(box, d, now) {
   box.replaceChildren();
   if (!d || typeof d !== 'object') { box.textContent = 'No fixes yet.'; return; }
-  const section = (title, items, cls) => {
-    if (!items || (Array.isArray(items) && !items.length)) return;
-    const h = Object.assign(document.createElement('h3'), { textContent: title });
+  now = Number.isFinite(Number(now)) ? now : d.t;
+  const add = (title, lines, cls) => {
+    if (!lines.length) return;
     const ul = document.createElement('ul');
-    ul.className = cls || '';
-    for (const it of (Array.isArray(items) ? items : [items]).slice(-8).reverse()) ul.appendChild(Object.assign(document.createElement('li'), { textContent: describeFix(it) }));
-    box.append(h, ul);
+    ul.className = cls;
+    ul.replaceChildren(...lines.map((l) => Object.assign(document.createElement('li'), { textContent: l })));
+    box.append(Object.assign(document.createElement('h3'), { textContent: title }), ul);
   };
-  const used = new Set();
-  const take = (...keys) => { for (const k of keys) if (d[k] != null) { used.add(k); return d[k]; } return null; };
-  section('Accepted fixes', take('last_fixes', 'fixes', 'accepted'), 'fixes');
-  section('Table signs read', take('signs', 'numbers', 'landmarks'), 'signs');
-  section('Floor tags read', take('tags', 'rfid'), 'tags');
-  section('Rejected — and why', take('rejected', 'rejections'), 'rejected');
-  const rest = Object.entries(d).filter(([k, v]) => !used.has(k) && v != null);
+  const used = new Set(['robot', 't', 'mode']);
+  const list = (...keys) => { for (const k of keys) if (Array.isArray(d[k])) { used.add(k); return d[k]; } return []; };
+  const fixes = list('fixes', 'last_fixes');
+  add('Fixes it used (newest first)', fixes.slice(-6).reverse().map((f) => `${describeFix(f)}${f.t != null ? ` (${ago(f.t, now)})` : ''}`), 'fixes');
+  if (d.signs_in_view != null) { used.add('signs_in_view'); box.append(Object.assign(document.createElement('p'), { className: 'signs-in-view', textContent: `Table signs in view now: ${d.signs_in_view}` })); }
+  const rej = list('recent_rejections', 'rejections');
+  add('Refused — and why', rej.slice(-6).reverse().map((r) => describeRejection(r, now)), 'rejected');
+  const counts = [];
+  if (d.accepted && typeof d.accepted === 'object') { used.add('accepted'); counts.push('used: ' + Object.entries(d.accepted).map(([k, n]) => `${sourceWords(k)} ${n}`).join(', ')); }
+  if (d.rejected && typeof d.rejected === 'object' && !Array.isArray(d.rejected)) {
+    used.add('rejected');
+    const r = Object.entries(d.rejected);
+    if (r.length) counts.push('refused: ' + r.map(([k, n]) => { const [kind, why] = k.split(':'); return `${sourceWords(kind)}${why ? ` (${words(why)})` : ''} ${n}`; }).join(', '));
+  } else if (Array.isArray(d.rejected)) {
+    used.add('rejected');
+    add('Refused — and why', d.rejected.slice(-6).reverse().map((r) => describeRejection(r, now)), 'rejected');
+  }
+  add('Counts', counts, 'counts');
+  const events = list('events');
+  add('Events', events.slice(-4).reverse().map((e) => {
+    const extra = Object.entries(e).filter(([k]) => k !== 't' && k !== 'event').map(([k, v]) => `${words(k)} ${fmt(v)}`).join(', ');
+    return `${words(e.event || e.kind || 'event')}${extra ? ` (${extra})` : ''}${e.t != null ? ` — ${ago(e.t, now)}` : ''}`;
+  }), 'events');
+  // Device faults: the latest per device, so a chattering sensor does not flood the panel.
+  const latest = new Map();
+  for (const f of list('faults')) if (f && typeof f === 'object') latest.set(f.device ?? '?', f);
+  const problems = [...latest.values()].sort((x, y) => (y.t ?? 0) - (x.t ?? 0)).slice(0, 6)
+    .map((f) => `${words(f.device ?? 'device')}: ${f.message ?? fmt(f)}${f.t != null ? ` (${ago(f.t, now)})` : ''}`);
+  add('Device problems (latest of each)', [...problems, ...list('warnings').map(String)], 'rejected');
+  const rest = Object.entries(d).filter(([k, v]) => !used.has(k) && v != null && !(Array.isArray(v) && v.length > 12));
   if (rest.length) {
+    const more = document.createElement('details');
+    more.append(Object.assign(document.createElement('summary'), { textContent: 'Technical details' }));
     const dl = document.createElement('dl');
-    for (const [k, v] of rest) dl.append(Object.assign(document.createElement('dt'), { textContent: k.replaceAll('_', ' ') }), Object.assign(document.createElement('dd'), { textContent: fmt(v) }));
-    box.appendChild(dl);
+    for (const [k, v] of rest) dl.append(Object.assign(document.createElement('dt'), { textContent: words(k) }), Object.assign(document.createElement('dd'), { textContent: fmt(v) }));
+    more.appendChild(dl);
+    box.appendChild(more);
   }
 }
 

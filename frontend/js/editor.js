@@ -177,10 +177,15 @@ export class MapDraft {
       else if (key(before.get(n)) !== key(t)) out.push(`table ${n} changed`);
     }
     for (const n of before.keys()) if (!after.has(n)) out.push(`table ${n} removed`);
-    const tb = new Set((this.base.tags || []).map((t) => key(t)));
-    const ta = new Set((this.map.tags || []).map((t) => key(t)));
-    const added = [...ta].filter((t) => !tb.has(t)).length, removed = [...tb].filter((t) => !ta.has(t)).length;
-    if (added || removed) out.push(`tags: ${added} added/moved, ${removed} removed/moved`);
+    const tb = new Map((this.base.tags || []).map((t) => [t.uid.toUpperCase(), t]));
+    const ta = new Map((this.map.tags || []).map((t) => [t.uid.toUpperCase(), t]));
+    const added = [...ta.keys()].filter((u) => !tb.has(u));
+    const removed = [...tb.keys()].filter((u) => !ta.has(u));
+    const moved = [...ta.keys()].filter((u) => tb.has(u) && key(tb.get(u)) !== key(ta.get(u)));
+    const few = (verb, uids) => (uids.length === 1 ? `tag ${uids[0]} ${verb}` : `${uids.length} tags ${verb}`);
+    if (added.length) out.push(few('added', added));
+    if (removed.length) out.push(few('removed', removed));
+    if (moved.length) out.push(few('moved', moved));
     if (key(this.base.pantry) !== key(this.map.pantry)) out.push('pantry changed');
     return out;
   }

@@ -25,14 +25,21 @@ const MODE_WORDS = [
   // [pattern on the engine's mode name, level, headline, what to do]
   [/lost|search|init|global|unlocali|none|unknown/, 'lost', 'Searching for table signs',
     'It does not know where it is yet. It needs to see two or three table signs; keep the aisle in front of it clear.'],
-  [/pantry|rfid|tag/, 'good', 'At the pantry, fixed by the floor tags', 'Positioned precisely for loading.'],
+  [/pantry|rfid|tag|precise/, 'good', 'Exactly placed by the floor tags', 'Precise enough to dock at the pantry.'],
   [/odom|dead|reckon|coast|wheel/, 'warn', 'Going by its wheels only',
     'No table sign seen for a while; the position drifts slowly until it sees one again.'],
   [/degrad|fault|error/, 'warn', 'Working, but a device has a problem', 'See the device list below.'],
 ];
 
-export function describeState(pose, { ageSec = 0, staleAfterSec = 5 } = {}) {
+export function describeState(pose, { ageSec = 0, staleAfterSec = 5, mode = null } = {}) {
   if (!pose) {
+    const m = String(mode || '').toLowerCase();
+    if (/offline/.test(m)) return { level: 'stale', headline: 'Offline', detail: 'The service has no connection to this robot. Check that it is switched on.' };
+    if (/start/.test(m)) return { level: 'unknown', headline: 'Starting up', detail: 'Its devices are starting; it looks for table signs next.' };
+    if (MODE_WORDS[0][0].test(m) && m) {
+      return { level: 'lost', headline: 'Searching for table signs',
+        detail: 'It has not found its position yet. It needs to see two or three table signs, or an editor can set its position by hand.' };
+    }
     return { level: 'unknown', headline: 'Not located yet', detail: 'Waiting for its first table sign or floor tag.' };
   }
   const err = errorBound(pose);
@@ -41,9 +48,9 @@ export function describeState(pose, { ageSec = 0, staleAfterSec = 5 } = {}) {
     return { level: 'stale', headline: `No news for ${Math.round(ageSec)} s`,
       detail: 'The robot stopped reporting. Check that it is switched on and within Wi-Fi range.' };
   }
-  const mode = String(pose.mode || '').toLowerCase();
+  const poseMode = String(pose.mode || mode || '').toLowerCase();
   for (const [pattern, level, headline, detail] of MODE_WORDS) {
-    if (!pattern.test(mode)) continue;
+    if (!pattern.test(poseMode)) continue;
     if (level === 'lost') return { level, headline, detail };
     return { level: err > 0.5 ? 'lost' : level, headline: `${headline} (${pm})`, detail };
   }
@@ -64,6 +71,11 @@ export function describeDevice(name, d, nowSec = Date.now() / 1000) {
     const age = Math.max(0, nowSec - Number(d.last_seen));
     parts.push(age < 2 ? 'live' : `last heard ${Math.round(age)} s ago`);
   }
+  const recent = d.last_seen != null && nowSec - Number(d.last_seen) < 5;
+  if (d.last_error && d.errors) parts.push(`last problem: ${d.last_error}`);
+  if (d.warning) parts.push(String(d.warning));
   if (d.message) parts.push(String(d.message));
-  return { ok: connected && !d.errors_recent, text: `${name}: ${connected ? 'connected' : 'NOT CONNECTED'}${parts.length ? ' · ' + parts.join(' · ') : ''}` };
+  if (d.error) parts.push(String(d.error));
+  const label = String(name).replaceAll('_', ' ');
+  return { ok: connected && (d.last_seen == null || recent), text: `${label}: ${connected ? 'connected' : 'NOT CONNECTED'}${parts.length ? ' · ' + parts.join(' · ') : ''}` };
 }

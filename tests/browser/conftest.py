@@ -113,9 +113,11 @@ def service(tmp_path_factory):
     port, viz_port = free_port(), free_port()
     log = tmp / "serve.log"
     with open(log, "wb") as out:
+        # One simulated robot is enough for the dashboard and halves the rendering load on shared cores.
+        env = {**os.environ, "TABLESIDE_SIM_ROBOTS": "1"}
         proc = subprocess.Popen([TABLESIDE, "serve", "--sim", "--db", str(db), "--port", str(port),
                                  "--viz-port", str(viz_port)], stdout=out, stderr=subprocess.STDOUT, cwd=tmp,
-                                start_new_session=True)
+                                start_new_session=True, env=env)
     base = f"http://127.0.0.1:{port}"
     try:
         _wait_healthy(base, proc, log)

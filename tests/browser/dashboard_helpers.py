@@ -59,7 +59,10 @@ def free_spot(map_file: dict, clearance: float = 0.9, avoid: list[tuple[float, f
 
 def open_dashboard(page, service) -> None:
     page.goto(service.base + "/")
-    page.wait_for_selector("body[data-ready='1']", timeout=20000)
+    try:
+        page.wait_for_selector("body[data-ready='1']", timeout=20000)
+    except Exception as exc:
+        raise AssertionError(f"the dashboard did not start; errors in the page: {getattr(page, 'js_errors', '?')}") from exc
 
 
 def login(page, name: str, token: str) -> None:

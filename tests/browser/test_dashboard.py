@@ -384,31 +384,56 @@ def running_robots(service) -> list[dict]:
 
 
 def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
-    if not running_robots(service):
+    robots = running_robots(service)
+    if not robots:
         pytest.skip(f"no simulated robots are running in this build: {service.get('/api/health').get('problems')}")
     open_dashboard(page, service)
-    page.wait_for_selector("#map .robot[data-x]", timeout=30000)
-    rid = page.get_attribute("#map .robot[data-x]", "data-robot")
+    login(page, "ed", service.tokens["ed"])
+    rid = robots[0]["id"]
+    card = page.locator(f".robot-card[data-robot='{rid}']")
+    card.wait_for()
     sel = f"#map .robot[data-robot='{rid}']"
+    if service.request("GET", f"/api/robots/{rid}/pose")[0] != 200:
+        # Not localized yet (it starts lost): an editor tells it where it is, through its panel.
+        assert "Searching" in card.locator(".headline").text_content() or "Starting" in card.locator(".headline").text_content()
+        x, y = free_spot(active_map(service))
+        card.locator(".set-pose summary").click()
+        form = card.locator(".set-pose form")
+        form.locator("input[name=x]").fill(str(x))
+        form.locator("input[name=y]").fill(str(y))
+        form.locator("input[name=yaw]").fill("90")
+        form.locator("button.primary").click()
+        page.wait_for_function("() => /position set/.test(document.querySelector('#banner-title').textContent)",
+                               timeout=15000)
+    page.wait_for_selector(f"{sel}[data-x]", timeout=40000)
 
     def pos():
         return float(page.get_attribute(sel, "data-x")), float(page.get_attribute(sel, "data-y"))
 
     p0 = pos()
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 30
     while time.monotonic() < deadline and math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) < 0.05:
         page.wait_for_timeout(250)
     p1 = pos()
     assert math.hypot(p1[0] - p0[0], p1[1] - p0[1]) >= 0.05, "the robot marker should move"
-    # The marker is drawn at the pose over REST (same robot, fresh pose within a few cm of motion).
-    card = page.locator(f".robot-card[data-robot='{rid}']")
+    # The marker is where the service says the robot is (it keeps moving: allow a little travel).
+    status, _, rest = service.request("GET", f"/api/robots/{rid}/pose")
+    assert status == 200 and math.hypot(rest["x"] - pos()[0], rest["y"] - pos()[1]) < 1.0
     headline = card.locator(".headline").text_content()
-    assert any(w in headline for w in ("Knows", "Searching", "Going by", "Not sure", "Lost", "Not located", "At the pantry",
-                                       "Working", "No news"))
+    assert any(w in headline for w in ("Knows", "Searching", "Going by", "Not sure", "Lost", "Exactly", "Working"))
     assert page.locator(f"{sel} .cov").get_attribute("visibility") == "visible"
     assert len(page.get_attribute(f"#map .trail[data-robot='{rid}']", "points").split()) >= 2
-    page.wait_for_function(f"() => Number(document.querySelector(\".robot-card[data-robot='{rid}'] img.camera\").dataset.loaded || 0) > 0",
-                           timeout=20000)
+    # Device health and the estimator's reasons are listed.
+    page.wait_for_function("rid => document.querySelector(`.robot-card[data-robot='${rid}'] .devices li`) !== null", arg=rid)
+    assert "connected" in card.locator(".devices").text_content().lower()
+    page.wait_for_function("rid => document.querySelector(`.robot-card[data-robot='${rid}'] .diag`).textContent.length > 0", arg=rid)
+    # The camera view: the picture when the service has one, otherwise a message saying why not.
+    if service.request("GET", f"/api/robots/{rid}/camera.jpg")[0] == 200:
+        page.wait_for_function("rid => Number(document.querySelector(`.robot-card[data-robot='${rid}'] img.camera`).dataset.loaded || 0) > 0",
+                               arg=rid, timeout=20000)
+    else:
+        page.wait_for_function("rid => document.querySelector(`.robot-card[data-robot='${rid}'] .img-msg`).textContent.length > 0",
+                               arg=rid, timeout=20000)
     page.screenshot(path=str(artifacts_dir / "dashboard-robots.png"))
 
 
@@ -422,6 +447,30 @@ def test_the_3d_view_loads_in_its_tab(page, service, artifacts_dir):
     assert str(service.viz_port) in frame_el.get_attribute("src")
     frame = frame_el.content_frame()
     frame.wait_for_load_state("load", timeout=20000)
-    frame.wait_for_selector("canvas", timeout=30000)
+    # viser draws the scene in a WebGL canvas once its websocket is up.
+    frame.wait_for_function("() => [...document.querySelectorAll('canvas')].some(c => c.width > 0 && c.height > 0)",
+                            timeout=45000)
     page.wait_for_timeout(1500)
     page.screenshot(path=str(artifacts_dir / "dashboard-3d.png"))
+
+
+def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
+    """The panel's and the history's sentences, from the shapes the engine and the service answer."""
+    open_dashboard(page, service)
+    out = page.evaluate("""async () => { const a = await import('/js/app.js');
+        return {
+          fix: a.describeFix({t: 10, source: 'landmark', signs: [{number: 4, score: 0.934}, {number: 8, score: 0.88}], residuals: [0.012, 0.021]}),
+          tag: a.describeFix({t: 11, source: 'rfid', tags: [{uid: '04AB12', reader: 'middle'}]}),
+          rej: a.describeRejection({t: 8, kind: 'landmark', reason: 'unknown_number', detail: 'read 31, not on the map'}, 12),
+          diff: a.diffLines({tables: {added: [{number: 20, x: 1, y: 2}], removed: [{number: 3}],
+                                      changed: [{number: 5, fields: {sign_yaw: {from: 0, to: Math.PI / 2}, x: {from: 1.5, to: 2.25}}}]},
+                             tags: {added: Array.from({length: 9}, (_, i) => ({uid: 'a' + i, x: 0, y: 0})), removed: [], changed: []},
+                             pantry: null, walls: null}),
+          words: a.sourceWords('rfid') + '|' + a.sourceWords('odometry') + '|' + a.sourceWords('something_new'),
+        }; }""")
+    assert out["fix"] == "table sign: table 4 (score 0.93), table 8 (score 0.88) · residuals 1.2 cm, 2.1 cm"
+    assert out["tag"] == "floor tag: tags 04AB12 (middle)"
+    assert out["rej"] == "table sign: unknown number — read 31, not on the map (4 s ago)"
+    assert out["diff"] == ["add table 20 at (1, 2) m", "remove table 3",
+                           "change table 5 (sign yaw 0° → 90°, x 1.50 → 2.25)", "add 9 tags"]
+    assert out["words"] == "floor tag|wheels|something new"
