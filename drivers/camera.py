@@ -6,6 +6,7 @@
 - `DualUvcCamera`: two separate devices; `grab()` both first, then `retrieve()` both, so the
   two exposures are as close in time as the driver allows.
 - `DirectoryCamera`: plays `NAME_left.png` / `NAME_right.png` pairs (any OpenCV format).
+- `LogCamera`: plays the stereo pairs of a sensor log.
 - `FunctionCamera`: frames from a callable (the simulator renders its pixels through this).
 
 Every camera runs one thread, stamps each pair with the time it was grabbed, emits
@@ -317,9 +318,37 @@ class FunctionCamera(StereoCamera):
         return t, left, right
 
 
+class LogCamera(StereoCamera):
+    """Plays the stereo pairs of a sensor log (other line types are skipped), stamped with
+    their recorded `t`; a missing or corrupt frame in the log is a DeviceFault."""
+
+    device = "log"
+
+    def __init__(self, logdir: str | os.PathLike, **kw):
+        super().__init__(**kw)
+        self.logdir = Path(logdir)
+        self._events = None
+
+    def open(self) -> None:
+        from drivers.log import read_log
+
+        if not (self.logdir / "log.jsonl").is_file():
+            raise OSError(f"{self.logdir} is not a sensor log")
+        self._events = read_log(self.logdir)
+        self.opened = True
+
+    def capture(self):
+        for event in self._events:
+            if isinstance(event, StereoFrame):
+                return event.t, event.left, event.right
+            if isinstance(event, DeviceFault):
+                raise ValueError(event.message)
+        return None
+
+
 def camera_from_config(config: dict, emit: Callable[[object], None] | None = None) -> StereoCamera:
     """`{"kind": "uvc", "device": 0, "width", "height", "fps"}` | `{"kind": "dual", "left", "right", ...}`
-    | `{"kind": "directory", "path", "loop"}`; `rate_hz` for any."""
+    | `{"kind": "directory", "path", "loop"}` | `{"kind": "log", "path"}`; `rate_hz` for any."""
     config = dict(config)
     kind = config.pop("kind", "uvc")
     rate = float(config.pop("rate_hz", 10.0))
@@ -330,8 +359,10 @@ def camera_from_config(config: dict, emit: Callable[[object], None] | None = Non
             return DualUvcCamera(config.pop("left"), config.pop("right"), emit=emit, rate_hz=rate, **config)
         if kind == "directory":
             return DirectoryCamera(config.pop("path"), emit=emit, rate_hz=rate, **config)
+        if kind == "log":
+            return LogCamera(config.pop("path"), emit=emit, rate_hz=rate, **config)
     except KeyError as exc:
         raise ValueError(f"camera config of kind {kind!r} needs {exc}") from None
     except TypeError as exc:
         raise ValueError(f"camera config of kind {kind!r}: {exc}") from None
-    raise ValueError(f"unknown camera kind {kind!r} (uvc, dual, directory)")
+    raise ValueError(f"unknown camera kind {kind!r} (uvc, dual, directory, log)")

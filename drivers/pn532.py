@@ -384,7 +384,16 @@ class PN532Reader(PolledSerialDevice):
         self.seen()
         if target is None:
             return
-        block = self.client.read(tag_format.USER_PAGE)
+        try:
+            block = self.client.read(tag_format.USER_PAGE)
+        except ProtocolError as exc:
+            if exc.counter != "tag_errors":
+                raise
+            # The tag left the field mid-exchange (normal while driving over tags): the
+            # reader is fine, so this neither counts towards a re-init nor raises a fault.
+            self.count("tag_errors")
+            self.seen()
+            return
         t = self.seen()
         try:
             record = tag_format.read_record(block, self.map_id, self.map_bounds)

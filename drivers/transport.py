@@ -226,6 +226,8 @@ class PolledSerialDevice:
             "device": self.device,
             "url": self.url,
             "connected": self.port is not None and self._initialized,
+            # Port open but no good frame for a second: silent device or broken cable.
+            "responding": self.last_seen is not None and self.clock() - self.last_seen < 1.0,
             "frames": self.counters["frames"],
             "errors": self.counters["errors"],
             "last_seen": self.last_seen,

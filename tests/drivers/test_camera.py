@@ -6,8 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.camera import (DirectoryCamera, DualUvcCamera, FunctionCamera, UvcStereoCamera,
+from drivers.camera import (DirectoryCamera, DualUvcCamera, FunctionCamera, LogCamera, UvcStereoCamera,
                             camera_from_config, list_pairs, split_side_by_side)
+from drivers.events import GyroYaw
+from drivers.log import LogWriter
 from drivers.events import DeviceFault, StereoFrame
 
 W, H = 160, 120
@@ -99,6 +101,20 @@ def test_directory_camera_skips_a_corrupt_pair(tmp_path):
     assert [type(e).__name__ for e in events] == ["StereoFrame", "DeviceFault", "StereoFrame"]
     assert "'b'" in events[1].message and camera.finished
     assert camera.health()["frames"] == 2 and camera.health()["errors"] == 1
+
+
+def test_log_camera_plays_the_recorded_pairs(tmp_path):
+    img = np.full((H, W, 3), 60, np.uint8)
+    with LogWriter(tmp_path) as writer:
+        writer.write(GyroYaw(0.5, 0.0))
+        writer.write(StereoFrame(1.0, img, img + 1))
+        writer.write(StereoFrame(2.0, img, img + 2))
+    (tmp_path / "frames/000001_left.png").unlink()
+    camera = camera_from_config({"kind": "log", "path": str(tmp_path)})
+    assert isinstance(camera, LogCamera)
+    events = _step_events(camera, 5)
+    assert [type(e).__name__ for e in events] == ["StereoFrame", "DeviceFault"]
+    assert events[0].t == 1.0 and np.array_equal(events[0].right, img + 1) and camera.finished
 
 
 def test_function_camera_and_threaded_run():

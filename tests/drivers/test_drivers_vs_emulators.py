@@ -85,7 +85,17 @@ def test_driver_reads_its_emulator(rig):
     world.heading_cw = 300.0
     events.wait_for(good)
     h = drv.health()
-    assert h["connected"] and h["frames"] > 0 and h["last_seen"] is not None
+    assert h["connected"] and h["responding"] and h["frames"] > 0 and h["last_seen"] is not None
+
+
+def test_silent_device_shows_as_not_responding(rig, wait_until):
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    emu.inject("silence", duration=1.6)
+    assert wait_until(lambda: not drv.health()["responding"], timeout=3.0)
+    events.drain()
+    events.wait_for(good, timeout=5.0)
+    assert drv.health()["responding"]
 
 
 @pytest.mark.parametrize("fault", ["garbage", "truncate", "bad_checksum", "silence"])
@@ -135,6 +145,29 @@ def test_pn532_reports_a_foreign_tag_without_using_it(collector):
         assert not [e for e in collector.drain() if isinstance(e, (TagRead, TagRejected))]
         assert drv.health()["counters"]["polls"] > 10
     assert not any(isinstance(e, TagRead) for e in collector.seen)
+
+
+def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector):
+    """A tag that answers InListPassiveTarget but is gone for the READ: counted, no re-init."""
+    world = World()
+
+    def flickering():  # present while listing, gone by the READ
+        return world.tag if emu.commands and emu.commands[-1] == 0x4A else None
+
+    emu = PN532Emulator(flickering).start()
+    drv = PN532Reader(emu.port, collector, reader="middle", rate_hz=40)
+    with emu, drv:
+        assert _wait(lambda: drv.health()["counters"].get("tag_errors", 0) >= 5)
+        h = drv.health()
+    assert h["counters"]["reinits"] == 0 and h["errors"] == 0
+    assert not any(isinstance(e, DeviceFault) for e in collector.drain())
+
+
+def _wait(predicate, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not predicate():
+        time.sleep(0.02)
+    return predicate()
 
 
 def test_pn532_without_max_retries_never_answers_a_poll(tag_memory):
