@@ -243,6 +243,29 @@ def pose_latency(samples: int) -> list[float] | str:
     return latencies
 
 
+def reader_rates(seconds: float = 2.0) -> dict[str, float]:
+    """Three PN532 readers polled concurrently, a tag under each: reads per second per reader."""
+    memory = ntag213_memory(bytes([4, 9, 2, 3, 4, 5, 6]), tag_format.encode_record(1, 1.0, 1.0))
+    emus = {r: PN532Emulator(lambda: memory).start() for r in ("left", "middle", "right")}
+    devices = DeviceSet.from_config({"rfid": {**{r: e.port for r, e in emus.items()}, "map_id": 1}})
+    devices.start()
+    counts = {r: 0 for r in emus}
+    try:
+        time.sleep(0.5)  # initialization
+        while devices.get(timeout=0) is not None:
+            pass
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            e = devices.get(timeout=0.05)
+            if isinstance(e, TagRead):
+                counts[e.reader] += 1
+    finally:
+        devices.close()
+        for e in emus.values():
+            e.close()
+    return {r: n / seconds for r, n in counts.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20000)
@@ -271,6 +294,10 @@ def main() -> None:
         if kind == "roboclaw":
             event_p50 = p50
         print(f"{kind + ' → event':32s} {p50:8.3f} {percentile(lat, 0.99) * 1e3:8.3f} {len(lat):5d} {p50 / f50:9.2f}")
+
+    rates = reader_rates()
+    print("\nThree PN532 readers polled concurrently (configured 25 Hz; issue asks >= 20 Hz each)")
+    print("  " + "  ".join(f"{r}: {hz:.1f} reads/s" for r, hz in rates.items()))
 
     print("\nLatency, wheel bytes → published pose (ENGINE RobotPipeline, publishes every 16 ms)")
     lat = pose_latency(max(20, args.samples // 3))
