@@ -238,6 +238,7 @@ def score(poses: list[dict], truth: np.ndarray, map_file: dict | None, fixes: li
     out: dict = {"duration_s": end_t - start_t, "poses": len(poses)}
     if not poses:
         out.update({"localized": False, "time_to_first_fix_s": None})
+        out["_samples"] = {k: np.zeros(0) for k in ("err", "near", "at_pantry", "nees")}
         return out
     t = np.array([p["t"] for p in poses])
     est = np.array([[p["x"], p["y"], p["yaw"]] for p in poses])

@@ -52,9 +52,9 @@ def generate(args_tuple) -> dict:
     return info
 
 
-def evaluate_one(logdir: str) -> dict:
+def evaluate_one(logdir: str, workers: int = 1) -> dict:
     from backend.evaluation import public, replay, score
-    res = replay(logdir)
+    res = replay(logdir, workers=workers)
     run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)
     run["replay_wall_s"] = res.wall_time
     run["log_duration_s"] = res.log_duration
@@ -64,9 +64,8 @@ def evaluate_one(logdir: str) -> dict:
     t0 = time.perf_counter()
     replay(logdir, use_vision=False)
     run["replay_no_vision_wall_s"] = time.perf_counter() - t0
-    samples = run.pop("_samples")
     out = public(run)
-    out["_samples"] = {k: v.tolist() for k, v in samples.items()}
+    out["_samples"] = run["_samples"]
     out["log"] = logdir
     return out
 
@@ -110,12 +109,21 @@ def main() -> int:
     if args.generate_only:
         return 0
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        runs = list(pool.map(evaluate_one, dirs))
+    # One log at a time, its stereo pairs spread over `jobs` processes.
+    runs = []
+    for i, d in enumerate(dirs):
+        runs.append(evaluate_one(d, workers=args.jobs))
+        r = runs[-1]
+        print(f"{Path(d).name}: first fix {r.get('time_to_first_fix_s')}, "
+              f"p95 {r.get('error_m', {}).get('p95')}, replay {r['replay_wall_s']:.1f} s "
+              f"for {r['log_duration_s']:.0f} s", flush=True)
     eval_wall = time.perf_counter() - t0
-    for r in runs:
-        r["_samples"] = {k: np.asarray(v) for k, v in r["_samples"].items()}
     summary = aggregate(runs)
+    try:
+        import backend.vision.locate  # noqa: F401
+        vision_ok = True
+    except ImportError:
+        vision_ok = False
 
     # Figures against the targets.
     ttff = [r["time_to_first_fix_s"] for r in runs if r.get("localized")]
@@ -149,6 +157,8 @@ def main() -> int:
         f"--tables {args.tables} --image-ext {args.image_ext}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
         f"Seeds {seeds[0]}…{seeds[-1]} (`drivers.sim.generate.generate_log(outdir, seed)`): each a random, unknown "
         f"start, {args.tables} tables served, then straight over the pantry's tag grid at the paper's 0.12 m/s.",
+        f"Stereo pairs located: {sum(r['frames'] for r in runs)} "
+        f"({'VISION locate()' if vision_ok else 'NONE: backend.vision.locate is missing, so no run can localize'}).",
         f"Machine: {os.cpu_count()} cores shared with other work; generation took {gen_wall:.0f} s, "
         f"replay + scoring {eval_wall:.0f} s with {args.jobs} process(es).",
         "",
