@@ -49,12 +49,19 @@ def trilateration_problems(rng, count: int, n: int, sigma: float):
 
 def best_time(fn, items, repeat: int) -> float:
     """Best-of-``repeat`` mean seconds per call of ``fn(item)`` over ``items``."""
-    best = math.inf
+    return best_times([fn], items, repeat)[0]
+
+
+def best_times(fns, items, repeat: int) -> list[float]:
+    """Like :func:`best_time` for several functions, interleaved pass by pass so a shared
+    machine's changing load hits ours and the peer alike."""
+    best = [math.inf] * len(fns)
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        for it in items:
-            fn(it)
-        best = min(best, (time.perf_counter() - t0) / len(items))
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for it in items:
+                fn(it)
+            best[k] = min(best[k], (time.perf_counter() - t0) / len(items))
     return best
 
 
@@ -83,10 +90,9 @@ def main(argv=None) -> int:
     rows = []   # (name, µs, peer µs or None, max disagreement m or None)
     for n in (3, 6):
         probs = trilateration_problems(rng, args.problems, n, 0.02)
-        ours_lin = best_time(lambda p: trilaterate_linear(p[0], p[1]), probs, args.repeat)
-        ours_gn = best_time(lambda p: trilaterate(p[0], p[1], p[2]), probs, args.repeat)
-        peer_trf = best_time(lambda p: scipy_fix(p, "trf"), probs, args.repeat)
-        peer_lm = best_time(lambda p: scipy_fix(p, "lm"), probs, args.repeat)
+        ours_lin, ours_gn, peer_trf, peer_lm = best_times(
+            [lambda p: trilaterate_linear(p[0], p[1]), lambda p: trilaterate(p[0], p[1], p[2]),
+             lambda p: scipy_fix(p, "trf"), lambda p: scipy_fix(p, "lm")], probs, args.repeat)
         # Same problems, same answers? (largest distance between our GN fix and scipy's)
         gap_trf = max(float(np.hypot(*(trilaterate(*p).xy - scipy_fix(p, "trf")))) for p in probs)
         gap_lm = max(float(np.hypot(*(trilaterate(*p).xy - scipy_fix(p, "lm")))) for p in probs)
@@ -142,7 +148,7 @@ def main(argv=None) -> int:
         gap_s = f"{gap:10.1e}" if gap is not None else ""
         print(f"{name:48s} {ours * 1e6:9.1f} {peer_s} {ratio} {gap_s}")
     print("peer = scipy.optimize.least_squares (method trf unless noted) on the same problems, "
-          "seeded by the same linear solve, with the analytic Jacobian.")
+          "seeded by the same linear solve, with the analytic Jacobian; passes interleaved, best of each.")
     return 0
 
 
