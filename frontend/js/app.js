@@ -347,6 +347,9 @@ function renderSelectionForm() {
   }
   const row = document.createElement('div');
   row.className = 'row';
+  if (s.kind === 'table' && state.draft.base.tables?.some((x) => x.number === s.id)) {
+    row.appendChild(Object.assign(document.createElement('a'), { className: 'btn', href: `/api/signs/${s.id}.png?size=1024`, target: '_blank', rel: 'noopener', textContent: 'Printable sign' }));
+  }
   row.append(
     Object.assign(document.createElement('button'), { className: 'btn primary', textContent: 'Apply', type: 'submit' }),
     Object.assign(document.createElement('button'), { className: 'btn danger', textContent: 'Delete', type: 'button', onclick: deleteSelected }),
@@ -864,10 +867,14 @@ async function showDiff(v, active) {
   const box = $('#diff');
   box.replaceChildren();
   $('#activate').hidden = !canEdit() || v.active;
-  if (v.active || !active) { $('#diff-title').textContent = `Version ${v.version} is the active map.`; return; }
+  if (v.active || !active) { $('#diff-title').textContent = `Version ${v.version} is the active map.`; $('.preview-wrap').hidden = true; return; }
   $('#diff-title').textContent = `Going from the active version ${active.version} back to version ${v.version} would:`;
   try {
-    const { data } = await api.get(`/api/map/diff?from=${encodeURIComponent(active.version)}&to=${encodeURIComponent(v.version)}`);
+    const [{ data }, { data: old }] = await Promise.all([
+      api.get(`/api/map/diff?from=${encodeURIComponent(active.version)}&to=${encodeURIComponent(v.version)}`),
+      api.get(`/api/map/versions/${encodeURIComponent(v.version)}`),
+    ]);
+    showPreview(old, data);
     const lines = diffLines(data);
     const ul = document.createElement('ul');
     ul.className = 'diff-list';
@@ -878,6 +885,20 @@ async function showDiff(v, active) {
 
 // GET /api/map/diff answers {tables|tags: {added, removed, changed: [{number|uid, fields: {f: {from, to}}}]},
 // pantry: {from, to} | null, walls: {from, to} | null}; this turns it into sentences.
+let previewView = null;
+function showPreview(map, diff) {
+  const wrap = $('.preview-wrap');
+  wrap.hidden = false;
+  $('#preview-version').textContent = String(map.version);
+  if (!previewView) previewView = new MapView($('#preview-map'));
+  previewView.userMovedView = false;
+  previewView.setMap(map);
+  const t = diff?.tables || {}, g = diff?.tags || {};
+  const nums = [...(t.added || []), ...(t.removed || []), ...(t.changed || [])].map((x) => x.number);
+  const uids = [...(g.added || []), ...(g.removed || []), ...(g.changed || [])].map((x) => x.uid);
+  previewView.highlight(nums, uids);
+}
+
 export function diffLines(d) {
   const out = [];
   const show = (f, v) => (v == null ? 'none' : f === 'sign_yaw' || f === 'yaw' ? `${Math.round(Number(v) * DEG)}°` : fmt(v));

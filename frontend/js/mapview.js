@@ -142,6 +142,18 @@ export class MapView {
     }
   }
 
+  // Rings in another colour for items a history diff mentions.
+  highlight(numbers = [], uids = []) {
+    this.layers.preview.replaceChildren();
+    if (!this.map) return;
+    for (const t of this.map.tables || []) {
+      if (numbers.includes(t.number)) el('circle', { class: 'change-ring', cx: t.x, cy: t.y, r: (t.radius || 0.4) + 0.15 }, this.layers.preview);
+    }
+    for (const g of this.map.tags || []) {
+      if (uids.includes(g.uid)) el('circle', { class: 'change-ring', cx: g.x, cy: g.y, r: 0.06 }, this.layers.preview);
+    }
+  }
+
   showPreviewPoints(points) {
     this.layers.preview.replaceChildren();
     for (const [x, y] of points || []) el('circle', { class: 'preview-tag', cx: x, cy: y, r: 0.05 }, this.layers.preview);

@@ -331,6 +331,12 @@ def test_history_shows_the_diff_and_rolls_back(page, service, artifacts_dir):
     page.wait_for_selector("#diff li")
     diff = page.text_content("#diff")
     assert f"change table {t['number']}" in diff and "sign yaw" in diff
+    # The old version is drawn beside the diff, with the changed table ringed.
+    page.wait_for_selector("#preview-map .change-ring")
+    assert page.locator("#preview-map .table").count() == len(before["tables"])
+    ring = page.locator("#preview-map .change-ring").first.bounding_box()
+    table = page.locator(f"#preview-map .table[data-number='{t['number']}'] .table-top").bounding_box()
+    assert abs((ring["x"] + ring["width"] / 2) - (table["x"] + table["width"] / 2)) < 2
     page.screenshot(path=str(artifacts_dir / "dashboard-history.png"))
     page.click("#activate")
     page.wait_for_function("() => /is active again/.test(document.querySelector('#banner-title').textContent)")
