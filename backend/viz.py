@@ -109,6 +109,8 @@ class VizScene:
         self.port = self.server.get_port()
         self.server.gui.configure_theme(show_share_button=False)
         self.server.scene.set_up_direction("+z")
+        self.server.scene.configure_environment_map(None)       # plain lights: true colours, cheap to render
+        self.server.scene.configure_default_lights(True, cast_shadow=False)
         self.draw_map(self.map_provider())
         self._sub = self.bus.subscribe()
         self._thread = threading.Thread(target=self._run, name="viz", daemon=True)
@@ -179,6 +181,10 @@ class VizScene:
             pts = [(t["x"], t["y"]) for t in m["tables"]] + [(0.0, 0.0)]
             xmin, ymin = min(p[0] for p in pts) - 1, min(p[1] for p in pts) - 1
             xmax, ymax = max(p[0] for p in pts) + 1, max(p[1] for p in pts) + 1
+        # Every new browser starts looking down at the whole room from the south.
+        cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
+        self.server.initial_camera.position = (cx, ymin - 0.6 * (ymax - ymin), 0.9 * max(xmax - xmin, ymax - ymin))
+        self.server.initial_camera.look_at = (cx, cy, 0.0)
         self._add("/map/floor", scene.add_grid("/map/floor", width=float(xmax - xmin), height=float(ymax - ymin),
                                                cell_size=0.5, section_size=1.0,
                                                position=((xmin + xmax) / 2, (ymin + ymax) / 2, 0.0)))
@@ -189,14 +195,15 @@ class VizScene:
             n = t["number"]
             self._add(f"/map/tables/{n}", scene.add_cylinder(
                 f"/map/tables/{n}", radius=t["radius"], height=TABLE_HEIGHT, color=(200, 170, 120),
-                position=(t["x"], t["y"], TABLE_HEIGHT / 2), wxyz=vtf.SO3.from_x_radians(math.pi / 2).wxyz))
-            # The sign: a thin disk whose normal is sign_yaw (cylinder axis is its local y).
-            R = _rot_z(t["sign_yaw"]) @ np.array([[0, 1.0, 0], [-1, 0, 0], [0, 0, 1]])
+                position=(t["x"], t["y"], TABLE_HEIGHT / 2)))      # viser's cylinder axis is its z
+            # The sign: a thin disk whose normal (the cylinder's z axis) points along sign_yaw.
+            R = _rot_z(t["sign_yaw"]) @ _rot_y(math.pi / 2)
             self._add(f"/map/signs/{n}", scene.add_cylinder(
                 f"/map/signs/{n}", radius=(t.get("sign_diameter") or sd) / 2, height=0.01, color=(220, 30, 30),
                 position=(t["x"], t["y"], t["sign_height"]), wxyz=vtf.SO3.from_matrix(R).wxyz))
             self._add(f"/map/labels/{n}", scene.add_label(
-                f"/map/labels/{n}", str(n), position=(t["x"], t["y"], t["sign_height"] + sd / 2 + 0.1)))
+                f"/map/labels/{n}", str(n), position=(t["x"], t["y"], t["sign_height"] + sd / 2 + 0.1),
+                font_screen_scale=1.6, anchor="bottom-center"))
         p = m.get("pantry")
         if p:
             self._add("/map/pantry", scene.add_box(
@@ -220,8 +227,7 @@ class VizScene:
         if base not in self.nodes:
             self._add(base, scene.add_frame(base, axes_length=0.4, axes_radius=0.02))
             self._add(f"{base}/body", scene.add_cylinder(f"{base}/body", radius=0.25, height=0.3, color=colour,
-                                                         opacity=0.6, position=(0, 0, 0.15),
-                                                         wxyz=vtf.SO3.from_x_radians(math.pi / 2).wxyz))
+                                                         opacity=0.6, position=(0, 0, 0.15)))
             self._add(f"{base}/label", scene.add_label(f"{base}/label", name, position=(0, 0, 1.6)))
         handle = self.nodes[base]
         handle.position = (x, y, 0.0)
