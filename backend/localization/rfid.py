@@ -17,7 +17,9 @@ against ours. :func:`robot_centre_from_tag` keeps the equations verbatim;
 positions) reproduces them.
 
 Beyond the paper, :func:`fix_from_tag_reads` solves (x, y, yaw) from two or more reads in a short
-window with odometry between them — no gyroscope zero needed.
+window with odometry between them — no gyroscope zero needed. Time each read at the middle of its
+pass over the tag: the first read of a pass sits up to half the read window before the tag, on
+the same side for every tag, and that bias does not average out.
 """
 from __future__ import annotations
 
