@@ -250,3 +250,15 @@ def test_covariance_matches_monte_carlo_spread():
                       for _ in range(1500)])
     assert fixes.mean(0) == pytest.approx(robot, abs=3e-3)
     assert np.sqrt(np.diag(np.cov(fixes.T))) == pytest.approx(np.sqrt(np.diag(nominal.cov)), rel=0.1)
+
+
+def test_two_landmark_covariance_matches_monte_carlo_spread():
+    rng = np.random.default_rng(8)
+    L = np.array([[0.0, 0.0], [4.0, 0.5]])
+    robot, sigma = np.array([1.5, 2.0]), 0.02
+    D = np.hypot(*(L - robot).T)
+    nominal = two_landmark_update(L, D, robot, sigmas=sigma)
+    fixes = np.array([two_landmark_update(L, D + rng.normal(0, sigma, 2), robot, sigmas=sigma).xy
+                      for _ in range(1500)])
+    assert fixes.mean(0) == pytest.approx(robot, abs=3e-3)
+    assert np.sqrt(np.diag(np.cov(fixes.T))) == pytest.approx(np.sqrt(np.diag(nominal.cov)), rel=0.1)
