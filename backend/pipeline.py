@@ -58,6 +58,16 @@ class LocalizerConfig:
     head_sigma: float = math.radians(0.3)
 
 
+def _observation_dict(sign) -> dict:
+    """A vision observation as plain JSON-able numbers (camera frame, metres; pixels)."""
+    def num(v):
+        return None if v is None else [float(x) for x in np.asarray(v, dtype=float).reshape(-1)]
+    return {"number": getattr(sign, "number", None), "position": num(getattr(sign, "position", None)),
+            "center_px": num(getattr(sign, "center_px", None)),
+            "radius_px": (None if getattr(sign, "radius_px", None) is None else float(sign.radius_px)),
+            "score": (None if getattr(sign, "score", None) is None else float(sign.score))}
+
+
 class Localizer:
     """Events → measurements → estimator, synchronously. Not thread-safe: one caller at a time."""
 
@@ -81,6 +91,7 @@ class Localizer:
                          "signs_unreadable": 0, "signs_wrong_height": 0, "signs_duplicated": 0,
                          "vision_errors": 0, "tag_reads": 0, "tag_unknown_reader": 0, "faults": 0}
         self.last_signs_in_view = 0
+        self.last_observations: list[dict] = []
         self.last_frame_t: float | None = None
         self.faults: list[dict] = []
 
@@ -241,6 +252,7 @@ class Localizer:
                 continue
             observations.append(obs)
         self.last_signs_in_view = len(observations)
+        self.last_observations = [_observation_dict(sg) for sg in signs]
         if not observations:
             return
         if len(observations) == 1:
@@ -259,7 +271,11 @@ class Localizer:
     def diagnostics(self) -> dict:
         d = self.estimator.diagnostics()
         d.update({"counters": dict(self.counters), "signs_in_view": self.last_signs_in_view,
+                  "observations": list(self.last_observations), "frame_t": self.last_frame_t,
                   "faults": list(self.faults)})
+        if self._head:
+            t, pan, tilt = self._head[-1]
+            d["head"] = {"t": t, "pan": pan, "tilt": tilt}
         return d
 
 
@@ -313,6 +329,7 @@ class RobotPipeline:
         self._events_seen = 0
         self._n_events_reported = 0
         self._head_search = {"t": -1e9, "pan": 0.0, "dir": 1.0}
+        self._latest_frame: dict | None = None
         self.warnings: list[str] = []
 
     # ------------------------------------------------------------------ lifecycle
@@ -369,6 +386,11 @@ class RobotPipeline:
         d.update({"robot": self.name, "published": self._published, "events": self._events_seen,
                   "warnings": list(self.warnings)})
         return d
+
+    def latest_frame(self) -> dict | None:
+        """The newest stereo pair vision has read, with what it saw: {t, left, right, observations}."""
+        with self._lock:
+            return None if self._latest_frame is None else dict(self._latest_frame)
 
     def device_health(self) -> dict:
         try:
@@ -439,6 +461,8 @@ class RobotPipeline:
             with self._lock:
                 self.localizer.counters["frames"] += 1
                 self.localizer.observe(frame.t, signs)
+                self._latest_frame = {"t": frame.t, "left": frame.left, "right": frame.right,
+                                      "observations": list(self.localizer.last_observations)}
                 lost = self.localizer.estimator.mode == LOST
                 n = self.localizer.last_signs_in_view
             if lost and n < 3:

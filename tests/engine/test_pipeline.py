@@ -110,8 +110,9 @@ class BrokenCamera:
 class ListDriver:
     """Emits pre-made events from a thread, like a driver would."""
 
-    def __init__(self, events):
+    def __init__(self, events, delay=0.001):
         self.events = events
+        self.delay = delay
         self.emit = None
         self._th = None
 
@@ -119,7 +120,7 @@ class ListDriver:
         def run():
             for e in self.events:
                 self.emit(e)
-                time.sleep(0.001)
+                time.sleep(self.delay)
         self._th = threading.Thread(target=run, daemon=True)
         self._th.start()
 
@@ -164,9 +165,10 @@ def test_lost_with_too_few_signs_turns_the_head():
     from drivers.events import StereoFrame
     now = time.time()
     img = np.zeros((4, 4, 3), np.uint8)
-    frames = [StereoFrame(now + 0.3 * k, img, img) for k in range(12)]
+    frames = [StereoFrame(now + 0.5 * k, img, img) for k in range(16)]
     head = RecordingHead()
-    devices = DeviceSet({"camera": ListDriver(frames), "head": head})
+    # A frame every 0.1 s of wall time: vision keeps up even on a loaded machine.
+    devices = DeviceSet({"camera": ListDriver(frames, delay=0.1), "head": head})
     seen = []
 
     def one_sign(left, right, calib):
