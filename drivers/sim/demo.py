@@ -101,6 +101,24 @@ def wall_segments(map_file: dict) -> list[tuple[float, float, float, float]]:
     return out
 
 
+def map_bounds(map_file: dict, margin: float = 0.5) -> tuple[float, float, float, float]:
+    """(x_min, y_min, x_max, y_max) of the walls (or of tables, tags and pantry), grown."""
+    xs, ys = [], []
+    for x0, y0, x1, y1 in wall_segments(map_file):
+        xs += [x0, x1]
+        ys += [y0, y1]
+    if not xs:
+        for item in list(map_file.get("tables") or []) + list(map_file.get("tags") or []):
+            xs.append(float(item["x"]))
+            ys.append(float(item["y"]))
+        if map_file.get("pantry"):
+            xs.append(float(map_file["pantry"]["x"]))
+            ys.append(float(map_file["pantry"]["y"]))
+    if not xs:
+        raise ValueError("the map has no walls, tables, tags or pantry to bound it")
+    return (min(xs) - margin, min(ys) - margin, max(xs) + margin, max(ys) + margin)
+
+
 def demo_map() -> dict:
     """The demo dining room in the map-file format (see module doc)."""
     cx, cy = ROOM_WIDTH / 2, ROOM_DEPTH / 2

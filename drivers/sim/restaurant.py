@@ -35,7 +35,7 @@ import numpy as np
 
 from drivers.camera import StereoCamera
 from drivers.sim.body import SimBody
-from drivers.sim.demo import demo_robot, ideal_calibration, wall_segments
+from drivers.sim.demo import demo_robot, ideal_calibration, map_bounds
 from drivers.sim.emulators.bno055 import BNO055Emulator
 from drivers.sim.emulators.head import HeadEmulator
 from drivers.sim.emulators.pn532 import PN532Emulator, ntag213_memory
@@ -47,24 +47,6 @@ log = logging.getLogger(__name__)
 
 PHYSICS_HZ = 100.0
 TRUTH_HISTORY_S = 30.0
-
-
-def map_bounds(map_file: dict, margin: float = 0.5) -> tuple[float, float, float, float]:
-    """(x_min, y_min, x_max, y_max) of the walls (or of tables, tags and pantry), grown."""
-    xs, ys = [], []
-    for x0, y0, x1, y1 in wall_segments(map_file):
-        xs += [x0, x1]
-        ys += [y0, y1]
-    if not xs:
-        for item in list(map_file.get("tables") or []) + list(map_file.get("tags") or []):
-            xs.append(float(item["x"]))
-            ys.append(float(item["y"]))
-        if map_file.get("pantry"):
-            xs.append(float(map_file["pantry"]["x"]))
-            ys.append(float(map_file["pantry"]["y"]))
-    if not xs:
-        raise ValueError("the map has no walls, tables, tags or pantry to bound it")
-    return (min(xs) - margin, min(ys) - margin, max(xs) + margin, max(ys) + margin)
 
 
 class SimHeadEmulator(HeadEmulator):

@@ -7,9 +7,10 @@ y = head -z); it is written out here independently of `backend.localization.fram
 test can check the two agree. `RoomRenderer` ray-casts a textured room (two-colour carpet
 tiles, walls with a wainscot, posters and red/orange/green distractors, the tables and the
 pantry as clutter, each eye from its own viewpoint so the background has true disparity) and
-hands it, with every sign in view and the sign posts, to
-`backend.vision.synth.render_stereo_pair`, which composites far to near (a nearer sign or
-post hides a farther one). Signs are double-sided disks: the renderer reads either face.
+hands it, with every sign in view, to
+`backend.vision.synth.render_stereo_pair`, which composites far to near (a nearer sign
+hides a farther one; the thin sign posts belong to the room, behind every sign). Signs are
+double-sided disks: the renderer draws whichever face the camera sees.
 
 RFID (paper §4.1): a reader's 2.2 x 2.2 cm antenna, turned with the robot, reads a
 2.8 x 2.8 cm tag when at least `FIELD_OVERLAP` of the antenna's area lies over the tag
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from drivers.sim.demo import ANTENNA_SIZE, ROOM_DEPTH, ROOM_WIDTH, TAG_SIZE, wall_segments
+from drivers.sim.demo import ANTENNA_SIZE, TAG_SIZE, map_bounds, wall_segments
 from drivers.sim.route import pantry_corners
 
 FIELD_OVERLAP = 0.5          # fraction of the antenna area over the tag for a read
@@ -88,7 +89,7 @@ class SignView:
     pixel: np.ndarray              # projected centre (u, v) in the left image
     radius_px: float
     in_image: bool                 # the centre projects inside the image
-    occluded_by: list[int]         # nearer signs whose disk crosses the line of sight
+    occluded_by: list[int]         # nearer signs whose image overlaps this one's (partly hidden)
 
 
 def _box_hit(o: np.ndarray, d: np.ndarray, lo, hi) -> np.ndarray:
@@ -113,16 +114,11 @@ class RoomRenderer:
     def __init__(self, map_file: dict, calib, seed: int = 0, background_scale: float = 0.4):
         self.map = map_file
         self.calib = calib
-        self.diameter = float(map_file.get("sign_diameter", 0.30))
+        self.diameter = float(map_file.get("sign_diameter") or 0.30)
         self.scale = background_scale
         rng = np.random.default_rng(seed)
-        walls = wall_segments(map_file)
-        if walls:
-            xs = [c for w in walls for c in (w[0], w[2])]
-            ys = [c for w in walls for c in (w[1], w[3])]
-            self.room = (min(xs), min(ys), max(xs), max(ys))
-        else:
-            self.room = (0.0, 0.0, ROOM_WIDTH, ROOM_DEPTH)
+        # The room box: the walls' extent, or 1.5 m around everything when a map has none.
+        self.room = map_bounds(map_file, margin=0.0 if wall_segments(map_file) else 1.5)
         self._pantry_box = None
         if map_file.get("pantry"):
             c = pantry_corners(map_file["pantry"])
@@ -133,6 +129,9 @@ class RoomRenderer:
         self._wall_imgs = self._bake_walls(rng)
         self._sign_tables = [t for t in map_file["tables"] if t.get("sign_height") is not None]
         self._T_map_signs = {t["number"]: T_map_sign(t) for t in self._sign_tables}
+        # A table may carry its own sign size (the store's per-table `sign_diameter`).
+        self._diameters = {t["number"]: float(t.get("sign_diameter") or self.diameter)
+                           for t in self._sign_tables}
         w, h = calib.image_width, calib.image_height
         self._bw, self._bh = max(2, int(round(w * self.scale))), max(2, int(round(h * self.scale)))
         # Ray directions of the (rectified) left camera's pixels, at background resolution.
@@ -219,22 +218,17 @@ class RoomRenderer:
                 continue
             q = np.asarray(c.R1) @ p
             u, v = c.fx * q[0] / q[2] + c.cx, c.fy * q[1] / q[2] + c.cy
-            r = c.fx * self.diameter / 2 / q[2]
+            r = c.fx * self._diameters[table["number"]] / 2 / q[2]
             if u < -r or v < -r or u > c.image_width + r or v > c.image_height + r:
                 continue
             views.append(SignView(int(table["number"]), T, p, np.array([u, v]), float(r),
                                   bool(0 <= u < c.image_width and 0 <= v < c.image_height), []))
         views.sort(key=lambda s: float(np.linalg.norm(s.position)))
+        # A nearer sign whose image overlaps this one's hides part of it (sign disks are the
+        # only things drawn in front of others; tables are lower than every line of sight).
         for i, far in enumerate(views):
-            ray = far.position / np.linalg.norm(far.position)
             for near in views[:i]:
-                n = near.T_camera_sign[:3, 2]
-                denom = float(ray @ n)
-                if abs(denom) < 1e-9:
-                    continue
-                s = float(near.position @ n) / denom
-                if 0 < s < np.linalg.norm(far.position) and \
-                        np.linalg.norm(ray * s - near.position) < self.diameter / 2:
+                if np.linalg.norm(far.pixel - near.pixel) < far.radius_px + near.radius_px:
                     far.occluded_by.append(near.number)
         return views
 
@@ -375,7 +369,8 @@ class RoomRenderer:
         # The signs as synth patches with cached textures (rendering a sign costs more than
         # warping it); the texture size follows synth's rule, about twice the projected size.
         patches = [Patch(self._sign_texture(v.number, v.radius_px), v.T_camera_sign,
-                         self.diameter, self.diameter, double_sided=True) for v in views]
+                         self._diameters[v.number], self._diameters[v.number], double_sided=True)
+                   for v in views]
         left, right = render_stereo_pair(self.calib, [], background=lambda eye, shape: bgs[eye],
                                          rng=rng, conditions=conditions, extra_patches=patches)
         return left, right, views

@@ -177,3 +177,51 @@ def test_driving_down_the_pantry_lane_reads_tags_with_every_reader():
                 if tag:
                     seen[reader].add(tag["uid"])
         assert all(len(v) >= 3 for v in seen.values()), (lateral, {k: len(v) for k, v in seen.items()})
+
+
+def test_a_tables_own_sign_diameter_is_drawn(renderer):
+    m = demo_map()
+    m["tables"][5]["sign_diameter"] = 0.45
+    calib = ideal_calibration()
+    big = RoomRenderer(m, calib, seed=3)
+    pose, _ = _facing(m, 6, 2.0)
+    T = T_map_camera(pose, 0.0, 0.0, ROBOT["head"])
+    r_big = next(v for v in big.sign_views(T) if v.number == 6).radius_px
+    r_std = next(v for v in renderer.sign_views(T) if v.number == 6).radius_px
+    assert r_big == pytest.approx(r_std * 1.5, rel=1e-6)
+
+
+def test_a_bare_map_without_walls_tags_or_pantry_still_works():
+    from drivers.sim.route import RouteFollower, plan_service_route
+    m = {"name": "bare", "sign_diameter": 0.3, "tags": [], "pantry": None,
+         "tables": [{"number": n, "x": x, "y": y, "radius": 0.4, "sign_height": 1.3, "sign_yaw": 0.0}
+                    for n, (x, y) in enumerate([(0, 0), (3, 0), (0, 3), (3, 3)], start=1)]}
+    start, legs = plan_service_route(m, np.random.default_rng(0), n_tables=2)
+    assert [l.label for l in legs][-1].startswith("table")
+    field = RfidField(m, ROBOT)
+    assert all(v is None for v in field.in_field(tuple(start)).values())
+    calib = ideal_calibration()
+    left, right, views = RoomRenderer(m, calib).render(
+        T_map_camera((1.5, -3.0, math.pi / 2), 0.0, 0.0, ROBOT["head"]), rng=np.random.default_rng(0))
+    assert left.shape == (384, 512, 3) and {v.number for v in views} >= {1, 2}
+
+
+def test_the_detector_finds_every_clear_sign_and_nothing_else(renderer):
+    detect = pytest.importorskip("backend.vision.detect").detect
+    m = demo_map()
+    for k, (pose, pan) in enumerate((((5.0, 0.9, math.pi / 2), 0.3), ((2.3, 2.4, 0.2), -0.4),
+                                     ((8.0, 6.3, -2.5), 0.0))):
+        T = T_map_camera(pose, pan, math.radians(-4), ROBOT["head"])
+        left, _, views = renderer.render(T, rng=np.random.default_rng(k), conditions={"noise_sigma": 1.5})
+        found = [np.asarray(d.center_px) for d in detect(left)]
+        touching = {n for v in views for n in v.occluded_by} | {v.number for v in views if v.occluded_by}
+        clear = [v for v in views if v.in_image and v.number not in touching and v.radius_px >= 10
+                 and 2 * v.radius_px < v.pixel[0] < 512 - 2 * v.radius_px
+                 and 2 * v.radius_px < v.pixel[1] < 384 - 2 * v.radius_px
+                 and abs(v.T_camera_sign[2, 2]) > 0.5]          # not seen nearly edge-on
+        assert clear, "pose chosen badly: no clear sign in view"
+        for v in clear:
+            assert any(np.linalg.norm(f - v.pixel) < 3.0 for f in found), (k, v.number, v.pixel, found)
+        # Posters, carpets and tables are not signs: every detection is some sign's image.
+        for f in found:
+            assert any(np.linalg.norm(f - v.pixel) < max(4.0, v.radius_px) for v in views), (k, f)
