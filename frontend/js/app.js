@@ -315,8 +315,14 @@ function field(name, labelText, value, attrs = {}) {
 
 function renderSelectionForm() {
   const box = $('#selection-form');
-  box.replaceChildren();
   const s = state.selected;
+  // Rebuild only when the selection or its stored values changed, never under a person's typing
+  // (a validation answer arriving re-renders the draft).
+  const obj = s && (s.kind === 'table' ? state.draft.table(s.id) : state.draft.tag(s.id));
+  const key = s && obj ? `${s.kind}:${JSON.stringify(obj)}` : '';
+  if (key && key === box.dataset.key && box.firstChild) return;
+  box.dataset.key = key;
+  box.replaceChildren();
   if (!s) return;
   const form = document.createElement('form');
   form.className = 'grid-form selection';

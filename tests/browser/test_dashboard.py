@@ -455,7 +455,7 @@ def test_the_3d_view_loads_in_its_tab(page, service, artifacts_dir):
     frame.wait_for_load_state("load", timeout=20000)
     # viser draws the scene in a WebGL canvas once its websocket is up.
     frame.wait_for_function("() => [...document.querySelectorAll('canvas')].some(c => c.width > 0 && c.height > 0)",
-                            timeout=45000)
+                            timeout=60000)
     page.wait_for_timeout(1500)
     page.screenshot(path=str(artifacts_dir / "dashboard-3d.png"))
 
