@@ -8,6 +8,7 @@ counted when a client does not keep up.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import threading
@@ -17,12 +18,21 @@ from typing import Callable
 log = logging.getLogger(__name__)
 
 
+def _to_json(message: dict) -> str:
+    """Serialised once per publish, shared by every client (20 clients cost one dumps, not 20)."""
+    def default(o):
+        if hasattr(o, "tolist"):
+            return o.tolist()
+        return str(o)
+    return json.dumps(message, default=default, allow_nan=False, separators=(",", ":"))
+
+
 class Subscription:
     def __init__(self, bus: "Bus", max_events: int = 256):
         self._bus = bus
         self._lock = threading.Lock()
-        self._poses: dict[str, dict] = {}
-        self._events: deque[dict] = deque(maxlen=max_events)
+        self._poses: dict[str, tuple[dict, str]] = {}
+        self._events: deque[tuple[dict, str]] = deque(maxlen=max_events)
         self._wakers: list[Callable[[], None]] = []
         self._sync_ready = threading.Event()
         self.coalesced_poses = 0
@@ -30,18 +40,19 @@ class Subscription:
         self.closed = False
 
     # -- bus side -------------------------------------------------------------------------
-    def _offer_pose(self, pose: dict) -> None:
+    def _offer_pose(self, item: tuple[dict, str]) -> None:
         with self._lock:
-            if pose["robot"] in self._poses:
+            robot = item[0]["data"]["robot"]
+            if robot in self._poses:
                 self.coalesced_poses += 1
-            self._poses[pose["robot"]] = pose
+            self._poses[robot] = item
         self._wake()
 
-    def _offer_event(self, message: dict) -> None:
+    def _offer_event(self, item: tuple[dict, str]) -> None:
         with self._lock:
             if len(self._events) == self._events.maxlen:
                 self.dropped_events += 1
-            self._events.append(message)
+            self._events.append(item)
         self._wake()
 
     def _wake(self) -> None:
@@ -54,22 +65,29 @@ class Subscription:
         with self._lock:
             return len(self._poses) + len(self._events)
 
-    def drain(self) -> list[dict]:
-        """Everything pending, events first, then the latest pose of each robot."""
+    def _take(self) -> list[tuple[dict, str]]:
         with self._lock:
-            out = list(self._events) + [{"type": "pose", "data": p} for p in self._poses.values()]
+            out = list(self._events) + list(self._poses.values())
             self._events.clear()
             self._poses.clear()
             self._sync_ready.clear()
         return out
+
+    def drain(self) -> list[dict]:
+        """Everything pending, events first, then the latest pose of each robot."""
+        return [m for m, _ in self._take()]
+
+    def drain_text(self) -> list[str]:
+        """The same, already serialised as JSON (for WebSocket clients)."""
+        return [t for _, t in self._take()]
 
     def wait(self, timeout: float | None = None) -> list[dict]:
         """Block (a thread) until something is pending or `timeout`; returns the drained batch."""
         self._sync_ready.wait(timeout)
         return self.drain()
 
-    async def next_batch(self) -> list[dict]:
-        """Await (asyncio) the next non-empty batch."""
+    async def next_batch(self, text: bool = False) -> list:
+        """Await (asyncio) the next non-empty batch (of JSON strings with `text`)."""
         loop = asyncio.get_running_loop()
         ready = asyncio.Event()
 
@@ -82,7 +100,7 @@ class Subscription:
         self._wakers.append(waker)
         try:
             while True:
-                batch = self.drain()
+                batch = self.drain_text() if text else self.drain()
                 if batch:
                     return batch
                 await ready.wait()
@@ -100,6 +118,7 @@ class Bus:
     def __init__(self):
         self._lock = threading.Lock()
         self._latest: dict[str, dict] = {}
+        self._latest_items: dict[str, tuple[dict, str]] = {}
         self._subs: list[Subscription] = []
         self.rejected_poses = 0
 
@@ -116,19 +135,32 @@ class Bus:
             log.warning("bus: dropped a malformed pose (%s)", exc)
             return
         pose = dict(pose, robot=robot, frame=pose.get("frame", "map"))
+        message = {"type": "pose", "data": pose}
+        try:
+            item = (message, _to_json(message))
+        except (TypeError, ValueError) as exc:
+            self.rejected_poses += 1
+            log.warning("bus: dropped a pose that is not JSON (%s)", exc)
+            return
         with self._lock:
             self._latest[robot] = pose
+            self._latest_items[robot] = item
             subs = list(self._subs)
         for s in subs:
-            s._offer_pose(pose)
+            s._offer_pose(item)
 
     def publish_event(self, kind: str, data: dict) -> None:
         """`{"type": kind, **data}`, e.g. ("map", {"version": 3}) or ("device", {"robot", "device", "status", "message"})."""
         message = {"type": kind, **data}
+        try:
+            item = (message, _to_json(message))
+        except (TypeError, ValueError) as exc:
+            log.warning("bus: dropped a %s event that is not JSON (%s)", kind, exc)
+            return
         with self._lock:
             subs = list(self._subs)
         for s in subs:
-            s._offer_event(message)
+            s._offer_event(item)
 
     def latest_pose(self, robot: str) -> dict | None:
         with self._lock:
@@ -142,9 +174,9 @@ class Bus:
         sub = Subscription(self, max_events=max_events)
         with self._lock:
             self._subs.append(sub)
-            latest = list(self._latest.values()) if replay_latest else []
-        for p in latest:
-            sub._offer_pose(p)
+            latest = list(self._latest_items.values()) if replay_latest else []
+        for item in latest:
+            sub._offer_pose(item)
         return sub
 
     def _unsubscribe(self, sub: Subscription) -> None:

@@ -6,7 +6,7 @@ import logging
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from backend.api.deps import jsonable, websocket_allowed
+from backend.api.deps import websocket_allowed
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["stream"])
@@ -24,14 +24,14 @@ async def stream(ws: WebSocket) -> None:
     reader = asyncio.ensure_future(_drain_incoming(ws))
     try:
         while True:
-            batch = asyncio.ensure_future(sub.next_batch())
+            batch = asyncio.ensure_future(sub.next_batch(text=True))
             done, _ = await asyncio.wait({batch, reader}, return_when=asyncio.FIRST_COMPLETED)
             if reader in done:
                 batch.cancel()
                 break
-            for message in batch.result():
+            for text in batch.result():
                 # Sending awaits the client: while it is slow, newer poses replace older ones in `sub`.
-                await ws.send_json(jsonable(message))
+                await ws.send_text(text)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

@@ -77,3 +77,19 @@ def test_async_subscriber_wakes_on_publish_from_threads():
     stamps = [m["data"]["stamp"] for m in got if m["type"] == "pose"]
     assert stamps == sorted(stamps) and stamps[-1] == 199.0 and len(stamps) <= 200
     assert {"type": "map", "version": 9} in got
+
+
+def test_messages_are_serialised_once_and_numpy_values_are_json():
+    import json
+
+    import numpy as np
+
+    bus = Bus()
+    a, b = bus.subscribe(), bus.subscribe()
+    bus.publish_pose({**make_pose(), "cov": list(np.eye(3, dtype=np.float32).reshape(-1)), "x": np.float32(1.5)})
+    ta, tb = a.drain_text(), b.drain_text()
+    assert ta[0] is tb[0]                                   # one string shared by every client
+    assert json.loads(ta[0])["data"]["x"] == 1.5 and json.loads(ta[0])["data"]["cov"][0] == 1.0
+    bus.publish_event("localization", {"residual": object()})   # str() fallback, still JSON
+    bus.publish_event("localization", {"residual": float("nan")})  # not JSON: dropped
+    assert [json.loads(t)["type"] for t in a.drain_text()] == ["localization"]
