@@ -48,3 +48,24 @@ def test_evaluate_scores_the_generated_log(short_log, tmp_path, capsys, artifact
     assert run["error_m"]["p95"] < 0.25
     assert 0.5 <= run["consistency"]["inside_95"] <= 1.0
     assert plot.is_file() and plot.stat().st_size > 1000
+
+
+def test_pooled_vision_gives_the_same_poses_as_one_process(short_log):
+    from backend.evaluation import replay
+    one = replay(short_log, workers=1)
+    two = replay(short_log, workers=2)
+    assert one.frames == two.frames > 0
+    assert one.poses == two.poses
+
+
+def test_missing_frame_is_a_fault_not_the_end(short_log, tmp_path):
+    import shutil
+    from backend.evaluation import replay
+    broken = tmp_path / "broken"
+    shutil.copytree(short_log, broken)
+    frames = sorted((broken / "frames").iterdir())
+    frames[3].unlink()
+    (broken / "frames" / frames[5].name).write_bytes(b"not an image")
+    res = replay(broken, workers=1)
+    assert res.diagnostics["counters"]["faults"] >= 2
+    assert res.poses
