@@ -140,7 +140,7 @@ class BNO055Gyro(PolledSerialDevice):
     device = "bno055"
 
     def __init__(self, url: str, emit: Callable[[object], None], *, mode: int = MODE_IMU,
-                 rate_hz: float = 50.0, reply_timeout: float = 0.05, retries: int = 3, **kw):
+                 rate_hz: float = 50.0, reply_timeout: float = 0.1, retries: int = 3, **kw):
         super().__init__(url, emit, name=kw.pop("name", "gyro"), rate_hz=rate_hz, **kw)
         self.mode = mode
         self.reply_timeout = reply_timeout

@@ -167,7 +167,7 @@ class DynamixelHead(PolledSerialDevice):
 
     def __init__(self, url: str, emit: Callable[[object], None], *, pan_id: int = 1, tilt_id: int = 2,
                  pan_sign: float = 1.0, tilt_sign: float = 1.0, pan_offset: float = 0.0,
-                 tilt_offset: float = 0.0, rate_hz: float = 30.0, reply_timeout: float = 0.05,
+                 tilt_offset: float = 0.0, rate_hz: float = 30.0, reply_timeout: float = 0.1,
                  baudrate: int | None = None, **kw):
         super().__init__(url, emit, name=kw.pop("name", "head"), rate_hz=rate_hz, **kw)
         if baudrate:

@@ -153,13 +153,14 @@ def read_robot_file(logdir: str | os.PathLike) -> dict | None:
 class LogWriter:
     """Write events to a sensor-log directory; stereo pairs become PNG files under frames/.
 
-    Events from concurrent devices arrive slightly out of order, so lines are held in a
-    reorder buffer `reorder_s` long and written sorted by `t`. Non-loggable events
+    Events from concurrent devices arrive out of order (a stereo pair is stamped at exposure
+    but arrives after decoding or rendering), so lines are held in a reorder buffer
+    `reorder_s` long and written sorted by `t`. Non-loggable events
     (DeviceFault, TagRejected) are counted, not written: the format has no line for them.
     """
 
     def __init__(self, logdir: str | os.PathLike, robot_file: dict | None = None,
-                 files: dict[str, bytes | str] | None = None, reorder_s: float = 0.5,
+                 files: dict[str, bytes | str] | None = None, reorder_s: float = 2.0,
                  image_ext: str = ".png"):
         self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)

@@ -262,7 +262,7 @@ class PN532Client:
     queue, so an ACK and its reply arriving in the same read are both seen.
     """
 
-    def __init__(self, port: serial.SerialBase, ack_timeout: float = 0.05, reply_timeout: float = 0.15):
+    def __init__(self, port: serial.SerialBase, ack_timeout: float = 0.1, reply_timeout: float = 0.15):
         self.port = port
         self.codec = PN532Codec()
         self.queue: list = []
@@ -362,7 +362,7 @@ class PN532Reader(PolledSerialDevice):
 
     def __init__(self, url: str, emit: Callable[[object], None], *, reader: str = "middle",
                  map_id: int | None = None, map_bounds: tuple[float, float, float, float] | None = None,
-                 rate_hz: float = 25.0, ack_timeout: float = 0.05, reply_timeout: float = 0.15, **kw):
+                 rate_hz: float = 25.0, ack_timeout: float = 0.1, reply_timeout: float = 0.15, **kw):
         super().__init__(url, emit, name=kw.pop("name", f"rfid_{reader}"), rate_hz=rate_hz, **kw)
         self.reader = reader
         self.map_id = map_id

@@ -229,7 +229,7 @@ class RoboClawWheels(PolledSerialDevice):
 
     def __init__(self, url: str, emit: Callable[[object], None], *, address: int = DEFAULT_ADDRESS,
                  left: str = "m1", invert_left: bool = False, invert_right: bool = False,
-                 max_ticks_per_s: float = 50_000.0, reply_timeout: float = 0.05,
+                 max_ticks_per_s: float = 50_000.0, reply_timeout: float = 0.1,
                  rate_hz: float = 50.0, baudrate: int | None = None, **kw):
         super().__init__(url, emit, name=kw.pop("name", "wheels"), rate_hz=rate_hz, **kw)
         if left not in ("m1", "m2"):

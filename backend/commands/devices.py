@@ -22,8 +22,14 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tag_write)
 
-    p = subparsers.add_parser("record", help="record a device set to a sensor log")
-    p.add_argument("--config", required=True, help="device config JSON (see drivers.devices)")
+    p = subparsers.add_parser("record", help="record a device set (real or simulated) to a sensor log")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--config", help="device config JSON (see drivers.devices)")
+    source.add_argument("--sim", action="store_true",
+                        help="record one robot of the simulated restaurant through its emulated devices "
+                             "(with truth lines, map.json and calib.yaml)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (with --sim)")
+    p.add_argument("--no-camera", action="store_true", help="with --sim: serial devices only (no rendering)")
     p.add_argument("--out", required=True, help="log directory to create")
     p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
     p.add_argument("--robot", default=None, help="robot.json to store with the log")
@@ -96,8 +102,16 @@ def cmd_tag_write(args) -> int:
 
 
 def cmd_record(args) -> int:
-    from drivers.devices import DeviceSet, record
-    from drivers.log import LOG_NAME, LogWriter
+    from drivers.log import LOG_NAME
+
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        raise CliError("--duration must be a positive number of seconds")
+    out = Path(args.out)
+    if (out / LOG_NAME).exists():
+        raise CliError(f"{out} already holds a log; choose a new directory")
+    if args.sim:
+        return _record_sim(args, out)
+    from drivers.devices import DeviceSet
 
     try:
         config = json.loads(Path(args.config).read_text(encoding="utf-8"))
@@ -111,24 +125,59 @@ def cmd_record(args) -> int:
             robot = json.loads(Path(args.robot).read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             raise CliError(f"cannot read robot file {args.robot}: {exc}") from None
-    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
-        raise CliError("--duration must be a positive number of seconds")
-    out = Path(args.out)
-    if (out / LOG_NAME).exists():
-        raise CliError(f"{out} already holds a log; choose a new directory")
     try:
         devices = DeviceSet.from_config(config)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if not devices.drivers:
         raise CliError(f"{args.config} configures no devices")
+    return _run_recording(args, out, devices, robot)
+
+
+def _record_sim(args, out: Path) -> int:
+    from drivers.events import Truth, WheelTicks
+    from drivers.sim.demo import demo_map, demo_robot, write_calibration
+    from drivers.sim.restaurant import SimRestaurant
+
+    map_file = demo_map()
+    robot = demo_robot("robot-1")
+    sim = SimRestaurant(map_file, robots=["robot-1"], seed=args.seed)
+    sim.start()
+    try:
+        if args.no_camera:
+            from drivers.devices import DeviceSet
+
+            devices = DeviceSet.from_config(sim.device_config("robot-1"))
+        else:
+            devices = sim.robot("robot-1").devices
+
+        def truth(event, writer):
+            # A simulated log carries the truth (DESIGN.md), stamped on the device clock.
+            if isinstance(event, WheelTicks):
+                x, y, yaw = sim.truth_at("robot-1", event.t)
+                writer.write(Truth(event.t, x, y, yaw))
+
+        files = {"map.json": json.dumps(map_file, indent=2)}
+        code = _run_recording(args, out, devices, robot, files=files, tap=truth)
+        write_calibration(out / robot.get("calibration", "calib.yaml"))
+        return code
+    finally:
+        sim.close()
+
+
+def _run_recording(args, out: Path, devices, robot, files=None, tap=None) -> int:
+    from drivers.devices import record
+    from drivers.log import LogWriter
+
     stop = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if threading.current_thread() is threading.main_thread() else None
-    writer = LogWriter(out, robot_file=robot)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if in_main else None
+    writer = LogWriter(out, robot_file=robot, files=files)
     started = time.monotonic()
     try:
         devices.start()
-        counts = record(devices, writer, duration=args.duration, stop=stop)
+        on_event = (lambda event: tap(event, writer)) if tap else None
+        counts = record(devices, writer, duration=args.duration, stop=stop, on_event=on_event)
         health = devices.health()
     finally:
         devices.close()

@@ -80,3 +80,23 @@ def test_record_bad_config(tmp_path, capsys, content, needle):
     assert main(["record", "--config", str(config), "--out", str(tmp_path / "log"), "--duration", "0.1"]) == 2
     assert needle in capsys.readouterr().err
     assert not (tmp_path / "log" / "log.jsonl").exists()
+
+
+def test_record_sim_writes_a_complete_simulated_log(tmp_path, capsys):
+    pytest.importorskip("drivers.sim.restaurant")
+    out = tmp_path / "simlog"
+    assert main(["record", "--sim", "--no-camera", "--seed", "3", "--out", str(out), "--duration", "1.5", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {"robot.json", "map.json", "calib.yaml", "log.jsonl"} <= {p.name for p in out.iterdir()}
+    events = list(read_log(out))
+    kinds = {type(e).__name__ for e in events}
+    assert {"WheelTicks", "GyroYaw", "HeadAngles", "Truth"} <= kinds
+    assert summary["lines"]["truth"] == summary["lines"]["wheels"]
+    assert all(a.t <= b.t for a, b in zip(events, events[1:]))
+
+
+def test_record_needs_exactly_one_source(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["record", "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit):
+        main(["record", "--sim", "--config", "c.json", "--out", str(tmp_path / "x")])
