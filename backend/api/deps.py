@@ -8,6 +8,7 @@ import math
 from typing import Annotated, Any, Callable
 
 from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from backend.bus import Bus
@@ -56,23 +57,23 @@ def jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-def get_runtime(request: Request):
+async def get_runtime(request: Request):
     return request.app.state.runtime
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.runtime.db
 
 
-def get_bus(request: Request) -> Bus:
+async def get_bus(request: Request) -> Bus:
     return request.app.state.runtime.bus
 
 
-def get_fleet(request: Request):
+async def get_fleet(request: Request):
     """The running pipelines: an object with `.pipelines: dict[name, RobotPipeline]`, or None."""
     return request.app.state.runtime.fleet
 
@@ -99,8 +100,12 @@ def _principal_from(db: Database, authorization: str | None, session: str | None
     return None
 
 
-def get_principal(request: Request, db: DbDep) -> dict | None:
-    return _principal_from(db, request.headers.get("authorization"), request.cookies.get(SESSION_COOKIE))
+async def get_principal(request: Request, db: DbDep) -> dict | None:
+    # Cheap deps are async (no thread hop per request); only a credential check touches the store.
+    authorization, session = request.headers.get("authorization"), request.cookies.get(SESSION_COOKIE)
+    if not authorization and not session:
+        return None
+    return await run_in_threadpool(_principal_from, db, authorization, session)
 
 
 PrincipalDep = Annotated[dict | None, Depends(get_principal)]
@@ -109,7 +114,7 @@ PrincipalDep = Annotated[dict | None, Depends(get_principal)]
 def require_role(role: str) -> Callable:
     need = user_repo.ROLE_RANK[role]
 
-    def dependency(principal: PrincipalDep) -> dict:
+    async def dependency(principal: PrincipalDep) -> dict:
         if principal is None:
             raise ApiError(401, f"log in or send 'Authorization: Bearer <token>' of a user with role {role} or higher")
         if user_repo.ROLE_RANK[principal["role"]] < need:
@@ -119,7 +124,7 @@ def require_role(role: str) -> Callable:
     return dependency
 
 
-def read_access(principal: PrincipalDep, settings: SettingsDep) -> dict | None:
+async def read_access(principal: PrincipalDep, settings: SettingsDep) -> dict | None:
     if settings.require_login_for_reads and principal is None:
         raise ApiError(401, "this service requires a login for reads; log in or send a Bearer token")
     return principal

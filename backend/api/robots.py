@@ -112,10 +112,10 @@ def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: F
 
 
 @router.get("/{robot_id}/pose", response_model=Pose)
-def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
-    pose = bus.latest_pose(robot_id)
+async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
+    pose = bus.latest_pose(robot_id)          # the hot path: a dict under a lock, no thread hop
     if pose is None:
-        _require(robot_id, db, fleet, bus)
+        await run_in_threadpool(_require, robot_id, db, fleet, bus)
         raise ApiError(503, f"robot {robot_id} is not localized yet: it needs a sign in view, the pantry tags, or "
                             f"POST /api/robots/{robot_id}/set-pose")
     return pose
