@@ -51,9 +51,10 @@ class DriveTruth:
 
     @classmethod
     def perturbed(cls, wheel_radius: float, wheel_base: float, rng: np.random.Generator,
-                  rel_sigma: float = 0.01) -> "DriveTruth":
-        """Each dimension off its nominal value by N(0, rel_sigma) relative (clipped to 3 sigma)."""
-        e = np.clip(rng.normal(0.0, rel_sigma, 3), -3 * rel_sigma, 3 * rel_sigma)
+                  rel_sigma: float = 0.005) -> "DriveTruth":
+        """Each dimension off its nominal value by N(0, rel_sigma) relative, clipped to
+        2 sigma: within +-1 % by default, like tyres worn or inflated unevenly."""
+        e = np.clip(rng.normal(0.0, rel_sigma, 3), -2 * rel_sigma, 2 * rel_sigma)
         return cls(wheel_radius * (1 + e[0]), wheel_radius * (1 + e[1]), wheel_base * (1 + e[2]))
 
 
