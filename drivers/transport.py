@@ -79,6 +79,7 @@ class PolledSerialDevice:
         self.reinit_after = reinit_after
         self.reopen_after = reopen_after
         self.fault_interval = fault_interval
+        self.stale_after = 1.0  # s without a good frame before health() says "not responding"
         self.port: serial.SerialBase | None = None
         self.counters: dict[str, int] = {"frames": 0, "errors": 0, "reconnects": 0, "reinits": 0}
         self.last_seen: float | None = None
@@ -227,7 +228,7 @@ class PolledSerialDevice:
             "url": self.url,
             "connected": self.port is not None and self._initialized,
             # Port open but no good frame for a second: silent device or broken cable.
-            "responding": self.last_seen is not None and self.clock() - self.last_seen < 1.0,
+            "responding": self.last_seen is not None and self.clock() - self.last_seen < self.stale_after,
             "frames": self.counters["frames"],
             "errors": self.counters["errors"],
             "last_seen": self.last_seen,

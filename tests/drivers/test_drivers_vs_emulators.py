@@ -91,7 +91,8 @@ def test_driver_reads_its_emulator(rig):
 def test_silent_device_shows_as_not_responding(rig, wait_until):
     name, world, emu, drv, good, events = rig
     events.wait_for(good)
-    emu.inject("silence", duration=1.6)
+    drv.stale_after = 0.3
+    emu.inject("silence", duration=0.8)
     assert wait_until(lambda: not drv.health()["responding"], timeout=3.0)
     events.drain()
     events.wait_for(good, timeout=5.0)
