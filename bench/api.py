@@ -42,7 +42,7 @@ def serve_tableside(port: int, db_dir: str, ready) -> None:
     app = create_app(Settings(db_path=Path(db_dir) / "bench.db", sim=False, viz_enabled=False, seed_demo=False))
     runtime = app.state.runtime
 
-    def publisher():   # two robots at 50 Hz, what a running fleet publishes
+    def publisher():   # two robots at 50 Hz: 2.5 times the pipelines' 20 Hz, a margin over a real fleet
         while runtime.db is None:
             time.sleep(0.01)
         t0 = time.time()
@@ -152,6 +152,8 @@ def main() -> None:
                 p.start()
             _wait_http(f"http://127.0.0.1:{ours_port}/api/robots/r1/pose")
             _wait_http(f"http://127.0.0.1:{peer_port}/pose")
+            quiet = measure(f"http://127.0.0.1:{ours_port}/api/robots/r1/pose", args.requests, args.seconds,
+                            args.concurrency)
             counts = ctx.Array("l", args.ws_clients)
             ws = ctx.Process(target=websocket_clients, args=(ours_port, args.ws_clients, counts), daemon=True)
             ws.start()
@@ -172,11 +174,15 @@ def main() -> None:
           f"{ws_msgs} pose messages pushed to them during the run)")
     print(f"  p50 {ours['p50_ms']:.2f} ms   p99 {ours['p99_ms']:.2f} ms   {ours['rps']:.0f} req/s "
           f"({args.concurrency} concurrent)")
+    print("GET /api/robots/r1/pose  (tableside, same server before the WebSocket clients connected)")
+    print(f"  p50 {quiet['p50_ms']:.2f} ms   p99 {quiet['p99_ms']:.2f} ms   {quiet['rps']:.0f} req/s")
     print("GET /pose  (peer: minimal FastAPI endpoint returning a constant, no WebSocket load)")
     print(f"  p50 {peer['p50_ms']:.2f} ms   p99 {peer['p99_ms']:.2f} ms   {peer['rps']:.0f} req/s")
     print(f"ratio tableside/peer: p50 x{ours['p50_ms'] / peer['p50_ms']:.2f}, p99 x{ours['p99_ms'] / peer['p99_ms']:.2f}, "
           f"throughput x{ours['rps'] / peer['rps']:.2f}")
-    print(json.dumps({"tableside": ours, "peer": peer, "ws_clients_live": live, "ws_messages": ws_msgs}))
+    print(f"ratio tableside without WebSocket clients/peer: p50 x{quiet['p50_ms'] / peer['p50_ms']:.2f}, "
+          f"throughput x{quiet['rps'] / peer['rps']:.2f}")
+    print(json.dumps({"tableside": ours, "tableside_no_ws": quiet, "peer": peer, "ws_clients_live": live, "ws_messages": ws_msgs}))
 
 
 if __name__ == "__main__":
