@@ -42,7 +42,7 @@ def serve_tableside(port: int, db_dir: str, ready) -> None:
     app = create_app(Settings(db_path=Path(db_dir) / "bench.db", sim=False, viz_enabled=False, seed_demo=False))
     runtime = app.state.runtime
 
-    def publisher():   # two robots at 50 Hz: 2.5 times the pipelines' 20 Hz, a margin over a real fleet
+    def publisher():   # two robots at 50 Hz, about what the pipelines publish (a 62.5 Hz schedule)
         while runtime.db is None:
             time.sleep(0.01)
         t0 = time.time()
