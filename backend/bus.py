@@ -35,6 +35,7 @@ class Subscription:
         self._events: deque[tuple[dict, str]] = deque(maxlen=max_events)
         self._wakers: list[Callable[[], None]] = []
         self._sync_ready = threading.Event()
+        self._woken = False
         self.coalesced_poses = 0
         self.dropped_events = 0
         self.closed = False
@@ -56,6 +57,12 @@ class Subscription:
         self._wake()
 
     def _wake(self) -> None:
+        # Wake each waiter once per batch: while a batch is pending and undrained, further
+        # publishes only update it (no cross-thread wake-up per pose).
+        with self._lock:
+            if self._woken:
+                return
+            self._woken = True
         self._sync_ready.set()
         for w in list(self._wakers):
             w()
@@ -71,6 +78,7 @@ class Subscription:
             self._events.clear()
             self._poses.clear()
             self._sync_ready.clear()
+            self._woken = False
         return out
 
     def drain(self) -> list[dict]:
@@ -111,6 +119,8 @@ class Subscription:
     def close(self) -> None:
         self.closed = True
         self._bus._unsubscribe(self)
+        with self._lock:
+            self._woken = False
         self._wake()
 
 
