@@ -49,7 +49,7 @@ class SimBody:
                                     DriveTruth.perturbed(r, b, rng), rng)
         self.gyro = Gyroscope.random(rng)
         self.head = HeadServo.random(rng)
-        self.sweep = HeadSweep(phase=float(rng.uniform(0, 2 * math.pi)))
+        self.sweep = HeadSweep(phase=float(rng.uniform(0, 1)))
         self.rfid = RfidField(map_file, robot_file)
         self.t = 0.0
         self.arrivals: list[Arrival] = []

@@ -341,14 +341,22 @@ class RouteFollower:
 
 @dataclass
 class HeadSweep:
-    """Where the head should look: a sinusoidal pan sweep (to find signs) at a tilt that
-    looks slightly up at sign height; `command(pan, tilt)` overrides it for `hold` seconds."""
+    """Where the head should look to find signs: step and stare. The pan visits `stops`
+    angles across +-`amplitude` and back (ping-pong), holding each for `dwell` seconds so most
+    frames are sharp (the servos' rate limit makes the moves in between blur a little), at a
+    tilt that looks slightly up at sign height. `phase` (0..1) is where in the cycle it starts.
+    `command(pan, tilt, t)` overrides the sweep for `hold` seconds (the pipeline's request)."""
     amplitude: float = math.radians(100)
-    period: float = 9.0
+    stops: int = 5
+    dwell: float = 1.2
     tilt: float = math.radians(-4)
     phase: float = 0.0
     hold: float = 3.0
     _override: tuple[float, float, float] | None = None    # (pan, tilt, until_t)
+
+    @property
+    def period(self) -> float:
+        return 2 * (self.stops - 1) * self.dwell
 
     def command(self, pan: float, tilt: float, t: float) -> None:
         self._override = (float(pan), float(tilt), t + self.hold)
@@ -359,4 +367,9 @@ class HeadSweep:
             if t < until:
                 return pan, tilt
             self._override = None
-        return self.amplitude * math.sin(2 * math.pi * t / self.period + self.phase), self.tilt
+        if self.stops < 2:
+            return 0.0, self.tilt
+        n = self.stops - 1
+        k = int(math.floor(t / self.dwell + self.phase * 2 * n)) % (2 * n)
+        index = k if k <= n else 2 * n - k
+        return -self.amplitude + 2 * self.amplitude * index / n, self.tilt

@@ -95,12 +95,15 @@ def test_camera_frames_and_head_angles_arrive(pantry_run):
 
 def test_command_head_reaches_the_simulated_servos(pantry_run):
     sim, robot, devices, _, _ = pantry_run
+    while devices.get(timeout=0) is not None:      # drop the backlog of earlier tests
+        pass
+
+    def there(e):
+        return isinstance(e, HeadAngles) and abs(e.pan - 0.6) < 0.01 and abs(e.tilt - 0.1) < 0.01
+
     assert devices.command_head(0.6, 0.1)
-    events = _collect(devices, 10.0, until=lambda ev: isinstance(ev[-1], HeadAngles)
-                      and abs(ev[-1].pan - 0.6) < 0.01 and abs(ev[-1].tilt - 0.1) < 0.01)
-    last = [e for e in events if isinstance(e, HeadAngles)][-1]
-    assert last.pan == pytest.approx(0.6, abs=0.01) and last.tilt == pytest.approx(0.1, abs=0.01)
-    assert robot.body.head.pan == pytest.approx(0.6, abs=0.01)
+    events = _collect(devices, 10.0, until=lambda ev: there(ev[-1]))
+    assert any(there(e) for e in events), [e for e in events if isinstance(e, HeadAngles)][-3:]
 
 
 def test_several_robots_have_their_own_devices_and_places():

@@ -95,10 +95,13 @@ def test_a_walled_in_goal_is_unreachable():
         plan_service_route(m, np.random.default_rng(0), start=(1.0, 0.6, 0.0), n_tables=0)
 
 
-def test_head_sweeps_and_holds_a_command():
-    head = HeadSweep(amplitude=1.0, period=4.0)
-    pans = [head.target(t)[0] for t in np.linspace(0, 4, 41)]
-    assert max(pans) == pytest.approx(1.0, abs=1e-6) and min(pans) == pytest.approx(-1.0, abs=1e-6)
+def test_head_steps_and_stares_and_holds_a_command():
+    head = HeadSweep(amplitude=1.0, stops=5, dwell=1.0)
+    pans = [head.target(t)[0] for t in np.arange(0, head.period, 0.1)]
+    # Visits -1, -0.5, 0, 0.5, 1 and back, holding each stop for a whole dwell.
+    assert sorted(set(np.round(pans, 6))) == [-1.0, -0.5, 0.0, 0.5, 1.0]
+    assert pans[:10] == [pans[0]] * 10 and pans[10] != pans[0]
+    assert head.target(0.5) == head.target(0.5 + head.period)
     head.command(0.3, 0.1, t=10.0)
     assert head.target(11.0) == (0.3, 0.1)
     assert head.target(10.0 + head.hold + 0.1) != (0.3, 0.1)
