@@ -346,23 +346,12 @@ def public(run: dict) -> dict:
 
 
 # ---------------------------------------------------------------------- plot
-def plot(path, map_file: dict | None, truth: np.ndarray, poses: list[dict], fixes: list[dict] | None = None,
-         px_per_m: float = 80.0) -> Path:
-    """A PNG of the map with truth (green), estimate (blue) and fixes (red: signs, magenta: RFID)."""
+_TRUTH, _EST, _SIGN, _TAG = (120, 200, 120), (200, 80, 20), (30, 30, 220), (200, 0, 200)
+
+
+def _render(lo, hi, px_per_m, map_file, truth, poses, fixes, grid=1.0):
     import cv2
 
-    pts = [truth[:, 1:3]] if truth.size else []
-    if poses:
-        pts.append(np.array([[p["x"], p["y"]] for p in poses]))
-    tables = (map_file or {}).get("tables", [])
-    if tables:
-        pts.append(np.array([[tb["x"], tb["y"]] for tb in tables]))
-    tags = (map_file or {}).get("tags", [])
-    if tags:
-        pts.append(np.array([[tg["x"], tg["y"]] for tg in tags]))
-    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
-    lo = allp.min(axis=0) - 0.7
-    hi = allp.max(axis=0) + 0.7
     W = int(math.ceil((hi[0] - lo[0]) * px_per_m))
     H = int(math.ceil((hi[1] - lo[1]) * px_per_m))
     img = np.full((H, W, 3), 255, np.uint8)
@@ -370,39 +359,71 @@ def plot(path, map_file: dict | None, truth: np.ndarray, poses: list[dict], fixe
     def px(x, y):
         return int(round((x - lo[0]) * px_per_m)), int(round((hi[1] - y) * px_per_m))  # y up
 
-    for gx in np.arange(math.floor(lo[0]), hi[0] + 1e-9, 1.0):
+    for gx in np.arange(math.floor(lo[0] / grid) * grid, hi[0] + 1e-9, grid):
         cv2.line(img, px(gx, lo[1]), px(gx, hi[1]), (235, 235, 235), 1)
-    for gy in np.arange(math.floor(lo[1]), hi[1] + 1e-9, 1.0):
+    for gy in np.arange(math.floor(lo[1] / grid) * grid, hi[1] + 1e-9, grid):
         cv2.line(img, px(lo[0], gy), px(hi[0], gy), (235, 235, 235), 1)
-    for tb in tables:
+    for tb in (map_file or {}).get("tables", []):
         c = px(tb["x"], tb["y"])
-        cv2.circle(img, c, max(2, int(tb.get("radius", 0.4) * px_per_m)), (200, 200, 200), -1)
+        cv2.circle(img, c, max(2, int(tb.get("radius", 0.4) * px_per_m)), (205, 205, 205), -1)
         cv2.putText(img, str(tb["number"]), (c[0] - 8, c[1] + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (60, 60, 60), 1,
                     cv2.LINE_AA)
     pantry = (map_file or {}).get("pantry")
     if pantry:
-        c, s, yaw = (pantry["x"], pantry["y"]), (pantry.get("width", 1.0), pantry.get("depth", 0.6)), pantry.get("yaw", 0.0)
-        box = cv2.boxPoints(((0, 0), s, 0.0))
+        size = (pantry.get("width", 1.0), pantry.get("depth", 0.6))
+        box = cv2.boxPoints(((0, 0), size, 0.0))
+        yaw = pantry.get("yaw", 0.0)
         R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-        box = box @ R.T + np.asarray(c)
+        box = box @ R.T + np.array([pantry["x"], pantry["y"]])
         cv2.polylines(img, [np.array([px(*b) for b in box], np.int32)], True, (120, 120, 120), 2)
-    for tg in tags:
-        cv2.circle(img, px(tg["x"], tg["y"]), 1, (180, 180, 180), -1)
+    for tg in (map_file or {}).get("tags", []):
+        cv2.circle(img, px(tg["x"], tg["y"]), max(1, int(0.004 * px_per_m)), (170, 170, 170), -1)
     if truth.size:
-        cv2.polylines(img, [np.array([px(x, y) for x, y in truth[:, 1:3]], np.int32)], False, (40, 160, 40), 2,
+        cv2.polylines(img, [np.array([px(x, y) for x, y in truth[:, 1:3]], np.int32)], False, _TRUTH, 3,
                       cv2.LINE_AA)
     if poses:
-        cv2.polylines(img, [np.array([px(p["x"], p["y"]) for p in poses], np.int32)], False, (200, 80, 20), 1,
+        cv2.polylines(img, [np.array([px(p["x"], p["y"]) for p in poses], np.int32)], False, _EST, 1,
                       cv2.LINE_AA)
-        cv2.circle(img, px(poses[0]["x"], poses[0]["y"]), 5, (200, 80, 20), 2)
+        cv2.circle(img, px(poses[0]["x"], poses[0]["y"]), 5, _EST, 2)
     for f in fixes or []:
         if "x" in f and "y" in f:
-            colour = (200, 0, 200) if f["source"] == "rfid" else (30, 30, 220)
-            cv2.circle(img, px(f["x"], f["y"]), 3, colour, -1)
-    legend = [("truth", (40, 160, 40)), ("estimate", (200, 80, 20)), ("sign fix", (30, 30, 220)),
-              ("RFID tag", (200, 0, 200))]
+            cv2.circle(img, px(f["x"], f["y"]), 3, _TAG if f["source"] == "rfid" else _SIGN, -1)
+    return img
+
+
+def plot(path, map_file: dict | None, truth: np.ndarray, poses: list[dict], fixes: list[dict] | None = None,
+         px_per_m: float = 80.0) -> Path:
+    """A PNG of the map with truth (green), estimate (blue), sign fixes (red), RFID tags read
+    (magenta), and an inset 10× around the pantry's tag grid where millimetres matter."""
+    import cv2
+
+    pts = [truth[:, 1:3]] if truth.size else []
+    if poses:
+        pts.append(np.array([[p["x"], p["y"]] for p in poses]))
+    for key in ("tables", "tags"):
+        items = (map_file or {}).get(key, [])
+        if items:
+            pts.append(np.array([[it["x"], it["y"]] for it in items]))
+    allp = np.concatenate(pts) if pts else np.zeros((1, 2))
+    lo, hi = allp.min(axis=0) - 0.7, allp.max(axis=0) + 0.7
+    img = _render(lo, hi, px_per_m, map_file, truth, poses, fixes)
+    zone = pantry_zone(map_file)
+    if zone is not None:
+        zlo, zhi = np.array(zone[:2]) - 0.1, np.array(zone[2:]) + 0.1
+        inset = _render(zlo, zhi, 10 * px_per_m, map_file, truth, poses, fixes, grid=0.05)
+        scale = min(1.0, 0.45 * img.shape[0] / inset.shape[0], 0.45 * img.shape[1] / inset.shape[1])
+        inset = cv2.resize(inset, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        h, w = inset.shape[:2]
+        y0, x0 = img.shape[0] - h - 8, img.shape[1] - w - 8
+        img[y0:y0 + h, x0:x0 + w] = inset
+        cv2.rectangle(img, (x0 - 1, y0 - 1), (x0 + w, y0 + h), (80, 80, 80), 1)
+        cv2.putText(img, "tag grid, 10x", (x0 + 4, y0 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (60, 60, 60), 1,
+                    cv2.LINE_AA)
+    legend = [("truth", _TRUTH), ("estimate", _EST), ("sign fix", _SIGN), ("RFID tag read", _TAG)]
+    cv2.rectangle(img, (4, 4), (150, 12 + 18 * len(legend)), (255, 255, 255), -1)
+    cv2.rectangle(img, (4, 4), (150, 12 + 18 * len(legend)), (160, 160, 160), 1)
     for i, (label, colour) in enumerate(legend):
-        y = 18 + 18 * i
+        y = 20 + 18 * i
         cv2.line(img, (10, y - 4), (30, y - 4), colour, 3)
         cv2.putText(img, label, (36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA)
     path = Path(path)

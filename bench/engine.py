@@ -52,9 +52,73 @@ def generate(args_tuple) -> dict:
     return info
 
 
-def evaluate_one(logdir: str, workers: int = 1) -> dict:
+class OracleSign:
+    """A sign as a vision meeting its noise spec would report it (oracle mode only)."""
+
+    def __init__(self, number, position, cov):
+        self.number, self.position, self.cov = number, position, cov
+        self.center_px = self.radius_px = self.score = None
+
+
+def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0.25, max_range: float = 6.0):
+    """DIAGNOSTIC, not the experiment: replay with the stereo frames replaced by the truth's signs
+    projected through the calibration, pixel and disparity noise added (backproject's own model).
+    Shows what the estimator does with sim physics (odometry, gyro, RFID) and a vision at spec."""
+    import numpy as np
+    from backend.evaluation import ReplayResult, load_log_files, truth_at
+    from backend.localization.frames import SE2, T_base_camera, T_map_base
+    from backend.localization.stereo import backproject, project
+    from backend.pipeline import Localizer
+    from drivers.log import read_log
+
+    robot, map_file, calib = load_log_files(Path(logdir))
+    events = list(read_log(logdir, load_images=False))
+    truth = np.array([(e.t, e.x, e.y, e.yaw) for e in events if type(e).__name__ == "Truth"])
+    loc = Localizer(robot, map_file, calib=calib, locate=None)
+    rng = np.random.default_rng(abs(hash(Path(logdir).name)) % 2 ** 32)
+    fx, fy, cx, cy, b = calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline
+    W, H = calib.image_width, calib.image_height
+    poses = []
+    t0 = time.perf_counter()
+    for ev in events:
+        name = type(ev).__name__
+        if name == "Truth":
+            continue
+        if name == "StereoFrame":
+            tr = truth_at(truth, np.array([ev.t]))[0]
+            head = loc.head_at(ev.t) or (0.0, 0.0)
+            T_cam_map = (T_map_base(SE2(*tr)) @ T_base_camera(head[0], head[1], loc.geometry.head)).inverse()
+            signs = []
+            for tb in map_file["tables"]:
+                p = T_cam_map.apply(np.array([tb["x"], tb["y"], tb["sign_height"]]))
+                if not (0.3 < p[2] < max_range):
+                    continue
+                u, v, d = project(p, fx, fy, cx, cy, b)
+                if not (10 <= u < W - 10 and 10 <= v < H - 10):
+                    continue
+                u, v = u + rng.normal(0, sigma_px), v + rng.normal(0, sigma_px)
+                d = d + rng.normal(0, sigma_disparity)
+                if d <= 0.5:
+                    continue
+                xyz, cov = backproject(u, v, d, fx, fy, cx, cy, b, sigma_px, sigma_disparity)
+                signs.append(OracleSign(tb["number"], xyz, cov))
+            loc.counters["frames"] += 1
+            loc.observe(ev.t, signs)
+            continue
+        loc.handle(ev)
+        if name == "WheelTicks" and loc.pose() is not None:
+            pose = dict(loc.pose())
+            pose["t"] = ev.t
+            poses.append(pose)
+    loc.flush()
+    return ReplayResult(Path(logdir), poses, truth, list(loc.estimator.fixes), loc.diagnostics(), map_file,
+                        events[-1].t - events[0].t, time.perf_counter() - t0, frames=loc.counters["frames"],
+                        start_t=events[0].t)
+
+
+def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
     from backend.evaluation import public, replay, score
-    res = replay(logdir, workers=workers)
+    res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers)
     run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)
     run["replay_wall_s"] = res.wall_time
     run["log_duration_s"] = res.log_duration
@@ -88,6 +152,8 @@ def main() -> int:
     ap.add_argument("--tables", type=int, default=1)
     ap.add_argument("--image-ext", default=".jpg", help="as a camera's MJPEG stream gives it")
     ap.add_argument("--generate-only", action="store_true")
+    ap.add_argument("--oracle-vision", action="store_true",
+                    help="DIAGNOSTIC: replace vision by the truth's signs with spec noise (not the experiment)")
     ap.add_argument("--logs", type=Path, default=None, help="default var/bench-engine/fr<rate>-t<tables>")
     ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
@@ -112,7 +178,7 @@ def main() -> int:
     # One log at a time, its stereo pairs spread over `jobs` processes.
     runs = []
     for i, d in enumerate(dirs):
-        runs.append(evaluate_one(d, workers=args.jobs))
+        runs.append(evaluate_one(d, workers=args.jobs, oracle=args.oracle_vision))
         r = runs[-1]
         print(f"{Path(d).name}: first fix {r.get('time_to_first_fix_s')}, "
               f"p95 {r.get('error_m', {}).get('p95')}, replay {r['replay_wall_s']:.1f} s "
@@ -123,6 +189,8 @@ def main() -> int:
         import backend.vision.locate  # noqa: F401
         vision_ok = True
     except ImportError:
+        vision_ok = False
+    if args.oracle_vision:
         vision_ok = False
 
     # Figures against the targets.
@@ -158,7 +226,7 @@ def main() -> int:
         f"Seeds {seeds[0]}…{seeds[-1]} (`drivers.sim.generate.generate_log(outdir, seed)`): each a random, unknown "
         f"start, {args.tables} tables served, then straight over the pantry's tag grid at the paper's 0.12 m/s.",
         f"Stereo pairs located: {sum(r['frames'] for r in runs)} "
-        f"({'VISION locate()' if vision_ok else 'NONE: backend.vision.locate is missing, so no run can localize'}).",
+        f"({'VISION locate()' if vision_ok else ('ORACLE: truth signs + spec noise, a diagnostic of the estimator, NOT the real vision' if args.oracle_vision else 'NONE: backend.vision.locate is missing, so no run can localize')}).",
         f"Machine: {os.cpu_count()} cores shared with other work; generation took {gen_wall:.0f} s, "
         f"replay + scoring {eval_wall:.0f} s with {args.jobs} process(es).",
         "",
@@ -203,7 +271,7 @@ def main() -> int:
             f"{100 * r['consistency']['inside_95']:.0f} % | {r['fix_rate_hz']:.2f} | {ev} |")
     args.report.parent.mkdir(parents=True, exist_ok=True)
     args.report.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    res0 = replay(dirs[0])
+    res0 = replay_oracle(dirs[0]) if args.oracle_vision else replay(dirs[0], workers=args.jobs)
     plot(args.plot, res0.map_file, res0.truth, res0.poses, res0.fixes)
     print("\n".join(lines[:20 + len(checks)]))
     print(f"report → {args.report}; plot → {args.plot}")

@@ -80,7 +80,7 @@ def test_figures_match_the_known_errors(tmp_path, capsys, artifacts_dir):
     img = cv2.imread(str(plot))
     assert img is not None and img.shape[0] > 50 and img.shape[1] > 300
     # The truth line (green) is drawn where the path is.
-    assert np.any(np.all(img == (40, 160, 40), axis=2))
+    assert np.any(np.all(img == (120, 200, 120), axis=2))
 
 
 def test_score_rejects_a_log_without_truth(tmp_path):
