@@ -159,6 +159,9 @@ def start_editing(page, service, who="ed"):
 
 
 def save_and_wait(page) -> str:
+    # Forget the previous message so an old "Saved" is not mistaken for this save's answer.
+    page.evaluate("() => { document.querySelector('#banner-title').textContent = ''; }")
+    assert page.is_enabled("#save"), "nothing to save: the edit did not reach the draft"
     page.click("#save")
     page.wait_for_function("() => /Saved as version|Not saved/.test(document.querySelector('#banner-title').textContent)",
                            timeout=15000)
@@ -215,6 +218,21 @@ def test_add_renumber_turn_then_delete_with_undo(page, service):
     assert status == 200, t
     assert t["sign_yaw"] == pytest.approx(math.pi / 2, abs=1e-3) and t["sign_height"] == pytest.approx(1.3)
     assert t["x"] == pytest.approx(spot[0], abs=0.05) and t["y"] == pytest.approx(spot[1], abs=0.05)
+
+    # Turn it by dragging its round handle to the south-east of the table: the sign faces -45°.
+    page.click(f"#map .table[data-number='{number}'] .table-top")
+    handle = element_centre(page, f"#map .turn-handle[data-number='{number}']")
+    drag(page, handle, world_to_client(page, t["x"] + 0.6, t["y"] - 0.6), steps=15)
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    assert service.request("GET", f"/api/tables/{number}")[2]["sign_yaw"] == pytest.approx(-math.pi / 4, abs=0.03)
+
+    # Renumbering onto a table that exists is refused with a reason, and changes nothing.
+    page.click(f"#map .table[data-number='{number}'] .table-top")
+    taken = m["tables"][0]["number"]
+    page.locator("#selection-form input[name=number]").fill(str(taken))
+    page.locator("#selection-form button[type=submit]").click()
+    assert f"Table {taken} already exists" in page.text_content("#banner-title")
+    assert page.locator(f"#map .table[data-number='{number}']").count() == 1
 
     # Select it, delete it, undo: it is back; delete again and save: gone from the server.
     page.click(f"#map .table[data-number='{number}'] .table-top")
@@ -417,11 +435,16 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
         return float(page.get_attribute(sel, "data-x")), float(page.get_attribute(sel, "data-y"))
 
     p0 = pos()
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) < 0.05:
+    yaw0 = float(page.get_attribute(sel, "data-yaw"))
+
+    def moved():  # driving, or turning on the spot at a table
+        return (math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) >= 0.05
+                or abs(math.remainder(float(page.get_attribute(sel, "data-yaw")) - yaw0, 2 * math.pi)) >= 0.1)
+
+    deadline = time.monotonic() + 45
+    while time.monotonic() < deadline and not moved():
         page.wait_for_timeout(250)
-    p1 = pos()
-    assert math.hypot(p1[0] - p0[0], p1[1] - p0[1]) >= 0.05, "the robot marker should move"
+    assert moved(), "the robot marker should move"
     # The marker is where the service says the robot is (it keeps moving: allow a little travel).
     status, _, rest = service.request("GET", f"/api/robots/{rid}/pose")
     assert status == 200 and math.hypot(rest["x"] - pos()[0], rest["y"] - pos()[1]) < 1.0
