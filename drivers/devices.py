@@ -49,6 +49,12 @@ def _options(section: str, cfg: Any, allowed: set[str], required: set[str] = fro
     missing = required - set(cfg)
     if missing:
         raise ValueError(f"device config {section!r}: missing {sorted(missing)}")
+    rate = cfg.get("rate_hz")
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= 1000):
+        raise ValueError(f"device config {section!r}: rate_hz must be a number in (0, 1000], got {rate!r}")
+    for key in ("url",):
+        if key in cfg and (not isinstance(cfg[key], str) or not cfg[key]):
+            raise ValueError(f"device config {section!r}: {key} must be a non-empty string, got {cfg[key]!r}")
     return dict(cfg)
 
 
@@ -85,6 +91,10 @@ class DeviceSet:
         emit = devices._put
         if "rfid" in config:
             rfid = _options("rfid", config["rfid"], set(READERS) | {"map_id", "map_bounds", "rate_hz"})
+            map_id = rfid.get("map_id")
+            if map_id is not None and (isinstance(map_id, bool) or not isinstance(map_id, int)
+                                       or not 0 <= map_id <= 0xFFFF):
+                raise ValueError(f"rfid.map_id must be an integer 0..65535, got {map_id!r}")
             bounds = rfid.get("map_bounds")
             if bounds is not None and (len(bounds) != 4 or bounds[0] >= bounds[2] or bounds[1] >= bounds[3]):
                 raise ValueError(f"rfid.map_bounds must be [x_min, y_min, x_max, y_max], got {bounds!r}")

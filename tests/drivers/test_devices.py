@@ -97,6 +97,9 @@ def test_a_missing_device_is_reported_not_fatal(robot, tmp_path):
     ({"gyro": "x"}, "must be an object"),
     ({"rfid": {"left": "x", "map_bounds": [5, 0, 1, 1]}}, "map_bounds"),
     ([], "JSON object"),
+    ({"rfid": {"left": "x", "map_id": "demo"}}, "map_id"),
+    ({"gyro": {"url": "x", "rate_hz": 0}}, "rate_hz"),
+    ({"gyro": {"url": 5}}, "non-empty string"),
 ])
 def test_bad_config_is_a_clear_error(config, needle):
     with pytest.raises(ValueError) as info:

@@ -235,7 +235,8 @@ def test_bno055_bus_over_runs_are_retried(collector):
 
 
 def test_head_follows_commands(collector):
-    emu = HeadEmulator(speed=20.0).start()
+    goals = []
+    emu = HeadEmulator(speed=20.0, on_goal=lambda pan, tilt: goals.append((pan, tilt))).start()
     drv = DynamixelHead(emu.port, collector, rate_hz=40)
     with emu, drv:
         for pan, tilt in [(0.5, 0.1), (-1.0, 0.3)]:
@@ -243,5 +244,6 @@ def test_head_follows_commands(collector):
             collector.wait_for(lambda e: isinstance(e, HeadAngles) and abs(e.pan - pan) < 2e-3
                                and abs(e.tilt - tilt) < 2e-3)
             assert emu.angles() == pytest.approx((pan, tilt), abs=2e-3)
+            assert emu.goals() == pytest.approx((pan, tilt), abs=2e-3) == goals[-1]
         with pytest.raises(ValueError):
             drv.command(math.nan, 0.0)

@@ -104,4 +104,7 @@ def test_any_frame_round_trips_through_any_split(command, data, tfi, junk, split
     codec = p.PN532Codec()
     split = min(split, len(wire))
     events = codec.feed(wire[:split]) + codec.feed(wire[split:])
-    assert events == [p.Frame(tfi, command, data, extended=len(data) + 2 > 255)]
+    # Junk after the postamble 0x00 may begin with FF and so look like a start code: that is
+    # reported as a checksum error, and never hides or alters the real frame.
+    frames = [e for e in events if not isinstance(e, p.ChecksumError)]
+    assert frames == [p.Frame(tfi, command, data, extended=len(data) + 2 > 255)]

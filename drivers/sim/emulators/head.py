@@ -23,8 +23,10 @@ class HeadEmulator(PtyEmulator):
 
     def __init__(self, *, pan_id: int = 1, tilt_id: int = 2, speed: float = 3.0,
                  initial: tuple[float, float] = (0.0, 0.0),
-                 angles_override: Callable[[], tuple[float, float]] | None = None, **kw):
+                 angles_override: Callable[[], tuple[float, float]] | None = None,
+                 on_goal: Callable[[float, float], None] | None = None, **kw):
         super().__init__(**kw)
+        self._goal_listener = on_goal  # told each (pan, tilt) goal the host writes (a simulated head)
         self.ids = (pan_id, tilt_id)
         self.speed = speed
         self.override = angles_override
@@ -53,6 +55,10 @@ class HeadEmulator(PtyEmulator):
         with self._lock:
             self._advance()
             return self._angle[0], self._angle[1]
+
+    def goals(self) -> tuple[float, float]:
+        """The (pan, tilt) goal positions last written by the host, radians."""
+        return self._goal[0], self._goal[1]
 
     def corrupt_checksum(self, reply: bytes) -> bytes:
         return reply[:-2] + bytes([reply[-2] ^ 0xA5, reply[-1]])
@@ -92,6 +98,8 @@ class HeadEmulator(PtyEmulator):
                     return dx.encode_status(sid, 4)  # data range error
                 self._advance()
                 self._goal[index] = (pos - dx.CENTER) * 2 * math.pi / dx.COUNTS_PER_REV
+                if self._goal_listener is not None:
+                    self._goal_listener(self._goal[0], self._goal[1])
                 return dx.encode_status(sid, 0)
             return dx.encode_status(sid, 7)
         return dx.encode_status(sid, 2)  # instruction error
