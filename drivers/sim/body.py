@@ -61,6 +61,8 @@ class SimBody:
         if self.follower.done and self.loop:
             _, legs = plan_service_route(self.map, self.rng, start=self.pose(),
                                          n_tables=self.n_tables)
+            if not legs:            # nothing to serve in this map: stand still for good
+                self.loop = False
             self.planned.extend(legs)
             self.follower = RouteFollower(legs)
             self._n_events = 0

@@ -66,9 +66,11 @@ class FreeSpace:
         xs = [c for w in walls for c in (w[0], w[2])]
         ys = [c for w in walls for c in (w[1], w[3])]
         if not xs:   # no walls: a box around the tables and the pantry
-            pts = [(t["x"], t["y"]) for t in map_file["tables"]]
+            pts = [(t["x"], t["y"]) for t in map_file.get("tables") or []]
             if map_file.get("pantry"):
                 pts.append((map_file["pantry"]["x"], map_file["pantry"]["y"]))
+            if not pts:
+                raise RouteError("the map has no walls, tables or pantry to drive around")
             xs = [p[0] for p in pts] + [min(p[0] for p in pts) - 2, max(p[0] for p in pts) + 2]
             ys = [p[1] for p in pts] + [min(p[1] for p in pts) - 2, max(p[1] for p in pts) + 2]
         self.x0, self.y0 = min(xs), min(ys)
@@ -76,7 +78,7 @@ class FreeSpace:
         self.ny = int(math.ceil((max(ys) - self.y0) / res)) + 1
         # Obstacle mask: 255 free, 0 occupied; cv2.distanceTransform gives metres to an obstacle.
         img = np.full((self.ny, self.nx), 255, np.uint8)
-        for t in map_file["tables"]:
+        for t in map_file.get("tables") or []:
             c = self._cell(t["x"], t["y"])
             cv2.circle(img, c, max(1, int(round(t["radius"] / res))), 0, -1)
         if map_file.get("pantry"):
@@ -229,6 +231,8 @@ def plan_service_route(map_file: dict, rng: np.random.Generator, start=None,
     """Start (x, y, yaw) and the legs: `n_tables` random tables, then the pantry.
 
     `start` is (x, y, yaw) or None for a random free pose (seeded by `rng`)."""
+    if n_tables < 0:
+        raise ValueError(f"n_tables must be 0 or more, got {n_tables}")
     space = FreeSpace(map_file)
     if start is None:
         xy = space.random_free_point(rng)
@@ -236,7 +240,7 @@ def plan_service_route(map_file: dict, rng: np.random.Generator, start=None,
     start = np.asarray(start, float)
     legs: list[Leg] = []
     here = start[:2]
-    tables = list(map_file["tables"])
+    tables = list(map_file.get("tables") or [])
     order = rng.permutation(len(tables))[: min(n_tables, len(tables))]
     for idx in order:
         table = tables[int(idx)]

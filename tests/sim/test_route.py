@@ -105,3 +105,18 @@ def test_head_steps_and_stares_and_holds_a_command():
     head.command(0.3, 0.1, t=10.0)
     assert head.target(11.0) == (0.3, 0.1)
     assert head.target(10.0 + head.hold + 0.1) != (0.3, 0.1)
+
+
+def test_maps_with_nothing_to_serve_or_drive_around():
+    from drivers.sim.body import SimBody
+    from drivers.sim.demo import demo_robot
+    empty = {"name": "empty", "tables": [], "tags": [], "pantry": None,
+             "walls": [[0, 0, 4, 0], [4, 0, 4, 3], [4, 3, 0, 3], [0, 3, 0, 0]]}
+    body = SimBody(empty, demo_robot(), np.random.default_rng(0), loop=True)
+    for _ in range(50):
+        body.step(0.01)          # no legs: the robot idles instead of replanning every step
+    assert not body.loop and body.drive.v == 0.0
+    with pytest.raises(RouteError, match="nothing|no walls"):
+        plan_service_route({"tables": [], "pantry": None}, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="n_tables"):
+        plan_service_route(demo_map(), np.random.default_rng(0), n_tables=-1)
