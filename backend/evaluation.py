@@ -276,6 +276,7 @@ def score(poses: list[dict], truth: np.ndarray, map_file: dict | None, fixes: li
     for p in poses:
         modes[p["mode"]] = modes.get(p["mode"], 0) + 1
     final = {"dx": float(e_xy[-1, 0]), "dy": float(e_xy[-1, 1]), "error": float(err[-1]),
+             "yaw_error": float(e_yaw[-1]),
              "mode": poses[-1]["mode"], "at_pantry": bool(at_pantry[-1]),
              "sigma_x": float(math.sqrt(cov[-1, 0, 0])), "sigma_y": float(math.sqrt(cov[-1, 1, 1]))}
     out.update({
@@ -329,6 +330,9 @@ def aggregate(runs: list[dict]) -> dict:
             "repeatability_y_m": float(np.std(dy)) if len(finals) else None,
             "max_abs_dx_m": float(np.max(np.abs(dx))) if len(finals) else None,
             "max_abs_dy_m": float(np.max(np.abs(dy))) if len(finals) else None,
+            # Table 3's "orientation accuracy" (±0.6° for the paper's gyroscope).
+            "yaw_error_max_rad": float(max(f["yaw_error"] for f in finals)) if finals else None,
+            "yaw_error_p95_rad": _pct([f["yaw_error"] for f in finals], 95) if finals else None,
         },
         "mean_velocity_mps": float(np.mean([r["mean_velocity_mps"] for r in localized])) if localized else None,
         "mean_velocity_at_pantry_mps": (float(np.mean([r["mean_velocity_at_pantry_mps"] for r in localized

@@ -243,7 +243,9 @@ def main() -> int:
         f"- runs that ended at the pantry: {fp['runs']} of {len(runs)}",
         f"- repeatability (std of the stop error): x {fmt_mm(fp['repeatability_x_m'])}, "
         f"y {fmt_mm(fp['repeatability_y_m'])}; largest |dx| {fmt_mm(fp['max_abs_dx_m'])}, |dy| {fmt_mm(fp['max_abs_dy_m'])}"
-        " (the paper reports ±20 mm)",
+        " (the paper reports ±20 mm in x and in y)",
+        f"- orientation at the stop: p95 {math.degrees(fp['yaw_error_p95_rad'] or float('nan')):.2f}°, "
+        f"max {math.degrees(fp['yaw_error_max_rad'] or float('nan')):.2f}° (the paper's gyroscope: ±0.6°)",
         f"- mean velocity: {summary['mean_velocity_mps'] or float('nan'):.3f} m/s over the route, "
         f"{summary['mean_velocity_at_pantry_mps'] or float('nan'):.3f} m/s over the tag grid",
         f"- time to first fix: mean {summary['time_to_first_fix_s']['mean'] or float('nan'):.1f} s, "
