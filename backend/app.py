@@ -29,6 +29,7 @@ from backend.store.db import Database
 log = logging.getLogger(__name__)
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
 VERSION = "0.1.0"
+NO_MAP = "there is no map yet; the robots start when one is imported (PUT /api/map with If-Match: *)"
 
 
 class PoseRecorder:
@@ -107,6 +108,7 @@ class Runtime:
         self.seed()
         self.recorder = PoseRecorder(self.db, self.bus, s.pose_log_rate_hz, s.pose_log_retention_s)
         self.recorder.start()
+        self.bus.on_event("map", self._map_changed)
         self.start_fleet()
         if s.viz_enabled:
             self.start_viz()
@@ -132,7 +134,7 @@ class Runtime:
                 map_repo.save_version(conn, doc, author="import", message=f"imported {Path(s.map_file).name}")
             log.info("imported the map %s", s.map_file)
             return
-        if not s.seed_demo:
+        if not s.seed_demo or (s.robots and not s.sim):   # never put the demo tables under real robots
             return
         demo = _optional("drivers.sim.demo")
         if demo is None:
@@ -154,16 +156,23 @@ class Runtime:
         else:
             self.bus.publish_event(kind, jsonable(data))
 
+    def _map_changed(self, message: dict) -> None:
+        """The first map of an empty database starts the robots that were waiting for it."""
+        if self.fleet is None and self.fleet_error == NO_MAP:
+            self.fleet_error = "starting the robots on the new map"
+            threading.Thread(target=self.start_fleet, name="fleet-start", daemon=True).start()
+
     def start_fleet(self) -> None:
         s = self.settings
         map_file = self.active_map()
+        self.fleet_error = None
         pipeline_mod = _optional("backend.pipeline")
         if pipeline_mod is None:
             self.fleet_error = "backend.pipeline is not installed in this build"
             log.warning("no robots: %s", self.fleet_error)
             return
         if map_file is None:
-            self.fleet_error = "there is no map; import one (PUT /api/map) and restart"
+            self.fleet_error = NO_MAP
             log.warning("no robots: %s", self.fleet_error)
             return
         try:

@@ -129,6 +129,7 @@ class Bus:
         self._lock = threading.Lock()
         self._latest: dict[str, dict] = {}
         self._latest_items: dict[str, tuple[dict, str]] = {}
+        self._listeners: dict[str, list[Callable[[dict], None]]] = {}
         self._subs: list[Subscription] = []
         self.rejected_poses = 0
 
@@ -169,8 +170,19 @@ class Bus:
             return
         with self._lock:
             subs = list(self._subs)
+            listeners = list(self._listeners.get(kind, ()))
         for s in subs:
             s._offer_event(item)
+        for fn in listeners:
+            try:
+                fn(message)
+            except Exception:  # a listener's failure is its own, never the publisher's
+                log.exception("bus: a %s listener failed", kind)
+
+    def on_event(self, kind: str, fn: Callable[[dict], None]) -> None:
+        """Call `fn(message)` (on the publisher's thread, so keep it short) for every `kind` event."""
+        with self._lock:
+            self._listeners.setdefault(kind, []).append(fn)
 
     def latest_pose(self, robot: str) -> dict | None:
         with self._lock:

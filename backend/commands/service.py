@@ -54,6 +54,8 @@ def _serve(args) -> int:
                                  db_path=args.db, sim=True if args.sim else (False if args.config else None))
     except SettingsError as exc:
         raise CliError(str(exc)) from None
+    if settings.map_file is not None and not Path(settings.map_file).is_file():
+        raise CliError(f"the configuration's map file {settings.map_file} does not exist")
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
     return 0
 

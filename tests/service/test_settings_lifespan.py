@@ -106,3 +106,37 @@ def test_hardware_robot_with_a_dead_device_is_a_warning_not_a_crash(tmp_path):
         assert h["status"] == "degraded" and gyro.get("connected") is False
         assert any("w2" in p for p in h["problems"])               # the robot that could not start is named
         assert c.get("/api/robots/w1").json()["geometry"]["wheel_base"] == 0.3
+
+
+def test_robots_waiting_for_a_map_start_when_one_is_imported(tmp_path, monkeypatch):
+    """A hardware install starts with no map; the first import starts its robots, no restart."""
+    import sys
+    import types
+
+    from backend.store import users as user_repo
+    from backend.store.db import Database
+    from conftest import FakeFleet
+
+    started = []
+
+    def start_sim_fleet(map_file, publish, on_event=None, robots=2, seed=0):
+        started.append(map_file["version"])
+        return FakeFleet()
+
+    monkeypatch.setitem(sys.modules, "backend.pipeline", types.SimpleNamespace(start_sim_fleet=start_sim_fleet))
+    db = Database(tmp_path / "w.db")
+    db.migrate()
+    with db.write() as conn:
+        token = user_repo.add_user(conn, "ed", "editor")
+    db.close()
+    app = create_app(Settings(db_path=tmp_path / "w.db", sim=True, viz_enabled=False, seed_demo=False))
+    with TestClient(app) as c:
+        h = c.get("/api/health").json()
+        assert h["status"] == "degraded" and "no map yet" in h["problems"][-1] and not started
+        r = c.put("/api/map", json=room_map(), headers={"Authorization": f"Bearer {token}", "If-Match": "*"})
+        assert r.status_code == 200, r.text
+        deadline = time.time() + 5
+        while time.time() < deadline and not c.get("/api/health").json()["robots"]:
+            time.sleep(0.05)
+        assert started == [r.json()["version"]]
+        assert set(c.get("/api/health").json()["robots"]) == {"r1", "r2"}
