@@ -168,7 +168,6 @@ class BNO055Gyro(PolledSerialDevice):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise DeviceTimeout("BNO055 reply missing or short")
-            port.timeout = min(remaining, 0.02)
             chunk = port.read(max(1, port.in_waiting))
             if chunk:
                 events = self.codec.feed(chunk)

@@ -190,7 +190,6 @@ class DynamixelHead(PolledSerialDevice):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise DeviceTimeout(f"servo {servo_id} did not answer")
-            port.timeout = min(remaining, 0.02)
             chunk = port.read(max(1, port.in_waiting))
             for event in self.codec.feed(chunk) if chunk else ():
                 if isinstance(event, CrcError):

@@ -254,7 +254,6 @@ class RoboClawWheels(PolledSerialDevice):
             if remaining <= 0:
                 self.codec.clear()
                 raise DeviceTimeout("RoboClaw reply missing or short (dropped packet)")
-            port.timeout = min(remaining, 0.02)
             chunk = port.read(max(1, port.in_waiting))
             for event in self.codec.feed(chunk) if chunk else ():
                 if isinstance(event, CrcMismatch):

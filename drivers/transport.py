@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 
 # What a vanished device raises from pyserial calls: termios.error is no OSError subclass,
 # and read() raises TypeError when its fd is pulled away mid-call.
+READ_TIMEOUT_S = 0.01
 LINK_ERRORS = (serial.SerialException, OSError, termios.error, TypeError)
 
 
@@ -55,7 +56,6 @@ def read_until(port: serial.SerialBase, codec, want: Callable[[object], bool], t
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             raise DeviceTimeout(f"no reply within {timeout * 1000:.0f} ms")
-        port.timeout = min(remaining, 0.02)
         waiting = port.in_waiting
         chunk = port.read(max(1, waiting))
         if chunk:
@@ -121,8 +121,10 @@ class PolledSerialDevice:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open_port(self) -> serial.SerialBase:
+        # A fixed short read timeout: reads return at the first byte, and callers loop to
+        # their own deadline (setting pyserial's timeout per read re-runs tcsetattr each time).
         port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N",
-                                     stopbits=1, timeout=0.02, write_timeout=0.5)
+                                     stopbits=1, timeout=READ_TIMEOUT_S, write_timeout=0.5)
         port.reset_input_buffer()
         return port
 

@@ -67,7 +67,7 @@ def cmd_tag_write(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     try:
-        port = serial.serial_for_url(args.port, baudrate=115200, timeout=0.05)
+        port = serial.serial_for_url(args.port, baudrate=115200, timeout=0.01)
     except (serial.SerialException, OSError, ValueError) as exc:
         raise CliError(f"cannot open {args.port}: {exc}") from None
     try:
