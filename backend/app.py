@@ -25,6 +25,7 @@ from backend.settings import Settings
 from backend.store import maps as map_repo
 from backend.store import robots as robot_repo
 from backend.store.db import Database
+from backend.store.validation import validate_map
 
 log = logging.getLogger(__name__)
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
@@ -126,10 +127,8 @@ class Runtime:
             return
         s = self.settings
         if s.map_file is not None:
-            try:
-                doc = json.loads(Path(s.map_file).read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise RuntimeError(f"cannot import the map file {s.map_file}: {exc}") from None
+            doc, warnings = check_map_file(s.map_file)
+            self.problems.extend(warnings)
             with self.db.write() as conn:
                 map_repo.save_version(conn, doc, author="import", message=f"imported {Path(s.map_file).name}")
             log.info("imported the map %s", s.map_file)
@@ -251,6 +250,25 @@ class Runtime:
                 stop()
             except Exception:
                 log.exception("stopping the %s failed", what)
+
+
+HARD_PROBLEMS = {"invalid", "duplicate_table", "duplicate_tag"}
+
+
+def check_map_file(path: str | Path) -> tuple[dict, list[str]]:
+    """Read and validate a map file for import: hard problems (it cannot be stored) raise
+    ValueError naming them; the others come back as warnings to show in /api/health."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read the map file {path}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"the map file {path} is not JSON: {exc}") from None
+    problems = validate_map(doc)
+    hard = [p["message"] for p in problems if p["kind"] in HARD_PROBLEMS]
+    if hard:
+        raise ValueError(f"the map file {path} cannot be imported: " + "; ".join(hard[:5]))
+    return doc, [f"map file {Path(path).name}: {p['message']}" for p in problems]
 
 
 def _optional(module: str) -> Any:

@@ -54,8 +54,13 @@ def _serve(args) -> int:
                                  db_path=args.db, sim=True if args.sim else (False if args.config else None))
     except SettingsError as exc:
         raise CliError(str(exc)) from None
-    if settings.map_file is not None and not Path(settings.map_file).is_file():
-        raise CliError(f"the configuration's map file {settings.map_file} does not exist")
+    if settings.map_file is not None:
+        from backend.app import check_map_file
+
+        try:
+            check_map_file(settings.map_file)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
     return 0
 

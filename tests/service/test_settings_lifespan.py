@@ -140,3 +140,21 @@ def test_robots_waiting_for_a_map_start_when_one_is_imported(tmp_path, monkeypat
             time.sleep(0.05)
         assert started == [r.json()["version"]]
         assert set(c.get("/api/health").json()["robots"]) == {"r1", "r2"}
+
+
+def test_serve_refuses_a_broken_map_file_before_starting(tmp_path):
+    import subprocess
+    import sys
+
+    bad = room_map()
+    bad["tables"].append(dict(bad["tables"][0]))           # duplicate number
+    (tmp_path / "map.json").write_text(json.dumps(bad))
+    (tmp_path / "c.yaml").write_text(f"service:\n  db: t.db\nmap: map.json\n")
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--config", str(tmp_path / "c.yaml")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "table number 1 is used twice" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "map.json").write_text("{ not json")
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--config", str(tmp_path / "c.yaml")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "not JSON" in r.stderr
+    assert not (tmp_path / "t.db").exists()                 # nothing was created
