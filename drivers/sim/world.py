@@ -254,12 +254,24 @@ class RoomRenderer:
         kind = np.where(t_best == tz, np.where(d[:, 2] < 0, 0, 1), np.where(t_best == tx, 2, 3))
         # Clutter: tables (cylinder side + top) and the pantry (box).
         obj = np.full(n, -1)
-        bearing = np.arctan2(d[:, 1], d[:, 0])
+        # Ray bearings relative to the camera's heading, summarised per image column: an
+        # object's angular extent then selects whole columns, not a scan of every ray.
+        forward = R[:, 2]
+        heading = math.atan2(forward[1], forward[0])
+        rel_bearing = ((np.arctan2(d[:, 1], d[:, 0]) - heading + math.pi) % (2 * math.pi)
+                       - math.pi).reshape(self._bh, self._bw)
+        col_lo, col_hi = rel_bearing.min(axis=0), rel_bearing.max(axis=0)
+        rows = np.arange(self._bh)[:, None] * self._bw
+
+        def rays_towards(centre: float, half: float) -> np.ndarray:
+            c = (centre - heading + math.pi) % (2 * math.pi) - math.pi
+            cols = np.nonzero((col_hi >= c - half) & (col_lo <= c + half))[0]
+            return (rows + cols[None, :]).ravel()
+
         cylinders = [(k, t["x"], t["y"], t["radius"], TABLE_HEIGHT)
                      for k, t in enumerate(self.map["tables"])]
         cylinders += [(-2, t["x"], t["y"], POST_WIDTH / 2, t["sign_height"])
                       for t in self._sign_tables]
-        forward = R[:, 2]
         for k, cx, cy, radius, height in cylinders:
             # Only the rays whose bearing falls within the cylinder's angular extent, and only
             # cylinders not wholly behind the camera.
@@ -271,7 +283,7 @@ class RoomRenderer:
             else:
                 half = math.asin(min(1.0, radius / dist)) + 1e-3
                 centre = math.atan2(cy - o[1], cx - o[0])
-                idx = np.nonzero(np.abs((bearing - centre + math.pi) % (2 * math.pi) - math.pi) <= half)[0]
+                idx = rays_towards(centre, half)
             if not len(idx):
                 continue
             th = self._cylinder_hit(o, d[idx], cx, cy, radius, height)
@@ -287,8 +299,7 @@ class RoomRenderer:
             if bool(np.all(lo[:2] <= o[:2]) and np.all(o[:2] <= hi[:2])):
                 idx = np.arange(n)
             else:
-                idx = np.nonzero(np.abs((bearing - centre + math.pi) % (2 * math.pi) - math.pi)
-                                 <= spread + 1e-3)[0]
+                idx = rays_towards(centre, spread + 1e-3)
             if len(idx):
                 th = _box_hit(o, d[idx], lo, hi)
                 closer = th < t_best[idx]
