@@ -316,3 +316,29 @@ def test_signs_render_or_say_why(svc):
     assert svc.client.get("/api/signs/sheet.png?tables=1,77").status_code == 404
     assert svc.client.get("/api/signs/sheet.png?tables=a,b").status_code == 422
     assert svc.client.get("/api/signs/0.png").status_code == 422
+
+
+def test_simultaneous_editors_exactly_one_wins(svc):
+    """Eight editors send the same If-Match at once: one edit lands, seven get 409; none is lost silently."""
+    import threading
+
+    v = svc.version()
+    results = []
+    barrier = threading.Barrier(8)
+
+    def edit(i):
+        barrier.wait()
+        r = svc.client.patch("/api/tables/3", json={"x": 6.0 + 0.01 * i},
+                             headers={**svc.auth("editor"), "If-Match": f'"{v}"'})
+        results.append((r.status_code, i))
+
+    threads = [threading.Thread(target=edit, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    codes = sorted(c for c, _ in results)
+    assert codes == [200] + [409] * 7
+    winner = next(i for c, i in results if c == 200)
+    assert svc.version() == v + 1
+    assert svc.client.get("/api/tables/3").json()["x"] == pytest.approx(6.0 + 0.01 * winner)
