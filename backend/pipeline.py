@@ -324,7 +324,6 @@ class RobotPipeline:
         self._frame_ready = threading.Condition()
         self._pending_frame = None
         self._threads: list[threading.Thread] = []
-        self._last_publish = 0.0
         self._published = 0
         self._events_seen = 0
         self._n_events_reported = 0

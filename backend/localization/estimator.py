@@ -103,7 +103,6 @@ class EstimatorConfig:
     gyro_drift_rw: float = 2e-5               # rad/s/√s random walk of its drift rate
     gyro_drift_sigma0: float = np.deg2rad(1.0) / 60.0   # prior on drift: 1°/min
     map_sigma: float = 0.005                  # sign centres as surveyed
-    gate_probability: str = "0.99"
     history_s: float = 3.0                    # how late a fix may be and still be applied
     lost_window_s: float = 3.0                # views combined for a global start
     relocalize_after: int = 3                 # K consecutive gated-out fixes that agree
