@@ -53,3 +53,30 @@ def test_tag_outside_verdict_matches_the_walls(x, y):
     assert bool(outside) == (not (0 <= x <= 10 and 0 <= y <= 10))
     if outside:
         assert outside[0]["tag"] == "ab"
+
+
+def test_random_table_writes_never_500_and_refusals_store_nothing(service_factory):
+    """Arbitrary JSON bodies at the table routes: every answer is 2xx or a 4xx with a message, and a
+    refused write leaves the database exactly as it was."""
+    from hypothesis import HealthCheck
+
+    svc = service_factory()
+    field_values = st.one_of(st.none(), st.booleans(), st.integers(-2000, 2000), st.text(max_size=4),
+                             st.floats(allow_nan=False, allow_infinity=False, width=32), st.lists(st.integers(), max_size=2))
+    bodies = st.dictionaries(st.sampled_from(["number", "x", "y", "radius", "sign_height", "sign_yaw",
+                                              "sign_diameter", "sign_colour", "extra"]), field_values, max_size=7)
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(st.sampled_from(["post", "patch"]), st.integers(0, 14), bodies)
+    def run(method, number, body):
+        before = svc.snapshot()
+        path = "/api/tables" if method == "post" else f"/api/tables/{number}"
+        r = getattr(svc.client, method)(path, json=body, headers=svc.auth("editor"))
+        assert r.status_code < 500, r.text
+        if r.status_code >= 400:
+            assert isinstance(r.json()["detail"], str) and r.json()["detail"]
+            assert svc.snapshot() == before
+        else:
+            assert svc.client.post("/api/map/validate", json=svc.client.get("/api/map").json()).json()["ok"]
+
+    run()
