@@ -5,7 +5,7 @@ Camera: the left camera's pose follows DESIGN.md's robot file (translate `base_t
 about z, tilt about y, translate `pan_to_camera`, optical axes z = head x, x = head -y,
 y = head -z); it is written out here independently of `backend.localization.frames` so a
 test can check the two agree. `RoomRenderer` ray-casts a textured room (two-colour carpet
-tiles, walls with a wainscot, posters and red/orange/green distractors, the tables and the
+tiles, walls with a wainscot, posters - red, orange, green and the signs' own violet - the tables and the
 pantry as clutter, each eye from its own viewpoint so the background has true disparity) and
 hands it, with every sign in view, to
 `backend.vision.synth.render_stereo_pair`, which composites far to near (a nearer sign
@@ -189,9 +189,13 @@ class RoomRenderer:
                 colour = palette[int(rng.integers(len(palette)))]
                 c0, c1 = int(u / TEXEL), int((u + pw) / TEXEL)
                 r0, r1 = int(pz / TEXEL), int((pz + ph) / TEXEL)
-                if rng.random() < 0.35:
+                shape = rng.random()
+                if shape < 0.35:
                     cv2.circle(img, ((c0 + c1) // 2, (r0 + r1) // 2), min(c1 - c0, r1 - r0) // 2,
                                colour, -1)
+                elif shape < 0.5:
+                    # A violet poster: the signs' own hue, but no ring - only shape tells them apart.
+                    img[r0:r1, c0:c1] = (200, 30, 140)
                 else:
                     img[r0:r1, c0:c1] = colour
                 u += pw + rng.uniform(0.5, 1.6)

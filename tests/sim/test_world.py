@@ -222,6 +222,6 @@ def test_the_detector_finds_every_clear_sign_and_nothing_else(renderer):
         assert clear, "pose chosen badly: no clear sign in view"
         for v in clear:
             assert any(np.linalg.norm(f - v.pixel) < 3.0 for f in found), (k, v.number, v.pixel, found)
-        # Posters, carpets and tables are not signs: every detection is some sign's image.
+        # Posters (violet ones too), carpets and tables are not signs: each detection is a sign.
         for f in found:
             assert any(np.linalg.norm(f - v.pixel) < max(4.0, v.radius_px) for v in views), (k, f)
