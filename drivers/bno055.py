@@ -14,6 +14,8 @@ Heading: EUL_Heading (0x1A LSB, 0x1B MSB), signed 16-bit, 1/16 degree in the def
 selection, 0..360° increasing *clockwise* seen from above. REP 103 yaw is counter-clockwise,
 so yaw = wrap(-heading). In IMU fusion mode (no magnetometer, right indoors near motors) the
 zero is wherever the robot pointed at power-on: an arbitrary zero, as the log format says.
+A chip reset (brown-out) is detected by checking OPR_MODE every `mode_check_s`; the driver
+re-initializes and emits a DeviceFault whose message says the heading zero changed.
 """
 from __future__ import annotations
 
@@ -140,9 +142,12 @@ class BNO055Gyro(PolledSerialDevice):
     device = "bno055"
 
     def __init__(self, url: str, emit: Callable[[object], None], *, mode: int = MODE_IMU,
-                 rate_hz: float = 50.0, reply_timeout: float = 0.1, retries: int = 3, **kw):
+                 rate_hz: float = 50.0, reply_timeout: float = 0.1, retries: int = 3,
+                 mode_check_s: float = 0.5, **kw):
         super().__init__(url, emit, name=kw.pop("name", "gyro"), rate_hz=rate_hz, **kw)
         self.mode = mode
+        self.mode_check_s = mode_check_s
+        self._next_mode_check = 0.0
         self.reply_timeout = reply_timeout
         self.retries = retries
         self.codec = BNO055Codec()
@@ -195,9 +200,26 @@ class BNO055Gyro(PolledSerialDevice):
         self.write(port, REG_OPR_MODE, bytes([self.mode]))
         time.sleep(0.007)  # 7 ms from CONFIG to a fusion mode
 
+    def _chip_was_reset(self, port: serial.SerialBase) -> bool:
+        """A brown-out leaves the chip in CONFIG mode, where the heading reads 0 for ever:
+        check the mode, and if it changed re-initialize and say the heading zero moved."""
+        self._next_mode_check = time.monotonic() + self.mode_check_s
+        mode = self.read(port, REG_OPR_MODE, 1)[0] & 0x0F
+        if mode == self.mode:
+            return False
+        self.count("resets")
+        self.fault(f"BNO055 reset (found mode 0x{mode:02X}): re-initialized; heading zero changed", force=True)
+        self.initialize(port)
+        return True
+
     def poll(self, port: serial.SerialBase) -> None:
+        now = time.monotonic()
+        if now >= self._next_mode_check and self._chip_was_reset(port):
+            return
         data = self.read(port, REG_EUL_HEADING, 2)
         raw = int.from_bytes(data, "little", signed=True)
+        if raw == 0 and self._chip_was_reset(port):
+            return  # CONFIG mode reads 0: never publish that as a heading
         if not 0 <= raw < 360 * 16:
             raise ProtocolError(f"heading {raw / 16:.2f} deg out of range: corrupted reply")
         t = self.seen()

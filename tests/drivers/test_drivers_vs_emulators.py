@@ -234,6 +234,22 @@ def test_bno055_bus_over_runs_are_retried(collector):
         assert drv.health()["counters"]["over_runs"] > 0
 
 
+def test_bno055_chip_reset_is_detected_and_the_heading_resumes(collector):
+    world = {"cw": 40.0}
+    emu = BNO055Emulator(lambda: world["cw"]).start()
+    drv = BNO055Gyro(emu.port, collector, rate_hz=50, mode_check_s=0.1)
+    with emu, drv:
+        collector.wait_for(lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.radians(40.0)))
+        emu.inject("reset")  # back in CONFIG mode, heading re-zeroed at 40 deg
+        fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "reset" in e.message)
+        assert "heading zero changed" in fault.message
+        # Nothing the CONFIG-mode chip said (heading 0) was published as a heading.
+        assert not [e for e in collector.seen if isinstance(e, GyroYaw) and e.yaw == 0.0]
+        world["cw"] = 70.0
+        collector.wait_for(lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.radians(30.0)))
+        assert drv.health()["counters"]["resets"] == 1
+
+
 def test_head_follows_commands(collector):
     goals = []
     emu = HeadEmulator(speed=20.0, on_goal=lambda pan, tilt: goals.append((pan, tilt))).start()

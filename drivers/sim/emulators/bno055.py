@@ -5,7 +5,8 @@ emulator wraps it to 0..360 and quantizes to 1/16°). Euler registers read zero 
 selects a fusion mode, like the chip. `overrun_rate` answers that fraction of requests with
 EE 07 (BUS_OVER_RUN) as a real part does under load; the `over_run` fault forces it.
 The protocol has no checksum: the `bad_checksum` fault corrupts the reply's length byte,
-which is the only thing a host can check.
+which is the only thing a host can check. The `reset` fault is a brown-out: the chip comes
+back in CONFIG mode (Euler registers read zero) and its heading zero moves.
 """
 from __future__ import annotations
 
@@ -17,13 +18,21 @@ from drivers.sim.emulators.base import PtyEmulator
 
 class BNO055Emulator(PtyEmulator):
     name = "bno055"
-    extra_faults = ("over_run",)
+    extra_faults = ("over_run", "reset")
 
     def __init__(self, heading_cw_deg: Callable[[], float] = lambda: 0.0, *, overrun_rate: float = 0.0, **kw):
         super().__init__(**kw)
         self.heading_cw_deg = heading_cw_deg
         self.overrun_rate = overrun_rate
+        self.heading_offset = 0.0  # heading at the last chip reset: fusion restarts from zero
         self.on_plug()
+
+    def apply_fault(self, fault: str, count: int) -> None:
+        if fault == "reset":  # brown-out: power-on registers (CONFIG mode), heading re-zeroed
+            self.heading_offset = float(self.heading_cw_deg())
+            self.on_plug()
+        else:
+            super().apply_fault(fault, count)
 
     def on_plug(self) -> None:
         self.registers = bytearray(0x80)
@@ -41,7 +50,7 @@ class BNO055Emulator(PtyEmulator):
 
     def _refresh(self) -> None:
         if self.registers[b.REG_OPR_MODE] >= b.MODE_IMU:
-            raw = int(round((self.heading_cw_deg() % 360.0) * 16)) % 5760
+            raw = int(round(((self.heading_cw_deg() - self.heading_offset) % 360.0) * 16)) % 5760
             self.registers[0x1A:0x1C] = raw.to_bytes(2, "little")
         else:
             self.registers[0x1A:0x20] = bytes(6)
