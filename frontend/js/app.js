@@ -631,7 +631,15 @@ function buildRobotCard(r) {
     const img = $(`img.${cls}`, c);
     const msg = img.parentElement.querySelector('.img-msg');
     img.addEventListener('load', () => { img.hidden = false; msg.textContent = ''; img.dataset.loaded = String(Number(img.dataset.loaded || 0) + 1); });
-    img.addEventListener('error', () => { img.hidden = true; msg.textContent = 'No picture yet (camera starting or not connected).'; });
+    img.addEventListener('error', async () => {
+      img.hidden = true;
+      if (!msg.textContent) msg.textContent = 'No picture yet (camera starting or not connected).';
+      // An <img> does not say why it failed; ask once in a while for the service's reason.
+      const now = Date.now();
+      if (now - Number(img.dataset.askedAt || 0) < 10000) return;
+      img.dataset.askedAt = String(now);
+      try { await api.get(img.dataset.src); } catch (err) { if (err.message) msg.textContent = `No picture: ${err.message}.`; }
+    });
     img.dataset.src = `/api/robots/${encodeURIComponent(r.id)}/${file}`;
   }
   return c;

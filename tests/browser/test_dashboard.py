@@ -435,16 +435,11 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
         return float(page.get_attribute(sel, "data-x")), float(page.get_attribute(sel, "data-y"))
 
     p0 = pos()
-    yaw0 = float(page.get_attribute(sel, "data-yaw"))
-
-    def moved():  # driving, or turning on the spot at a table
-        return (math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) >= 0.05
-                or abs(math.remainder(float(page.get_attribute(sel, "data-yaw")) - yaw0, 2 * math.pi)) >= 0.1)
-
-    deadline = time.monotonic() + 45
-    while time.monotonic() < deadline and not moved():
+    # It may be turning on the spot or waiting at a table (a few seconds): allow for a whole stop.
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) < 0.05:
         page.wait_for_timeout(250)
-    assert moved(), "the robot marker should move"
+    assert math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) >= 0.05, "the robot marker should move"
     # The marker is where the service says the robot is (it keeps moving: allow a little travel).
     status, _, rest = service.request("GET", f"/api/robots/{rid}/pose")
     assert status == 200 and math.hypot(rest["x"] - pos()[0], rest["y"] - pos()[1]) < 1.0
