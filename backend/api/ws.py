@@ -32,8 +32,10 @@ async def stream(ws: WebSocket) -> None:
             for text in batch.result():
                 # Sending awaits the client: while it is slow, newer poses replace older ones in `sub`.
                 await ws.send_text(text)
-    except (WebSocketDisconnect, RuntimeError):
-        pass
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass   # the client went away mid-send
+    except Exception as exc:  # e.g. the server's websocket library's own "connection closed"
+        log.debug("websocket closed: %r", exc)
     finally:
         reader.cancel()
         sub.close()
