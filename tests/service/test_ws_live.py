@@ -84,3 +84,21 @@ def test_the_edit_map_example_moves_a_table_and_names_refusals(live_server, tmp_
     assert moved["x"] == pytest.approx(6.45)
     with pytest.raises(SystemExit, match="overlap"):
         edit_map.move_table(base, token, 7, 1.5, 0.0)     # onto table 8
+
+
+def test_clients_that_come_and_go_leave_no_subscriptions_behind(live_server):
+    from websockets.sync.client import connect
+
+    app, port = live_server
+    bus = app.state.runtime.bus
+    baseline = bus.subscriber_count
+    for i in range(30):
+        ws = connect(f"ws://127.0.0.1:{port}/api/ws")
+        bus.publish_pose(make_pose("r1", stamp=float(i)))
+        if i % 2:
+            assert json.loads(ws.recv(timeout=5))["type"] == "pose"
+        ws.close()
+    deadline = time.time() + 5
+    while bus.subscriber_count != baseline and time.time() < deadline:
+        time.sleep(0.02)
+    assert bus.subscriber_count == baseline
