@@ -26,7 +26,7 @@ import serial
 
 from drivers import tag_format
 from drivers.events import TagRead, TagRejected
-from drivers.transport import DeviceTimeout, PolledSerialDevice, ProtocolError, read_until
+from drivers.transport import PolledSerialDevice, ProtocolError, read_until
 
 HOST_TO_PN532 = 0xD4
 PN532_TO_HOST = 0xD5

@@ -1,7 +1,6 @@
 """Sensor logs: write → read round trip, malformed lines named by number, replay as a device set."""
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
