@@ -263,3 +263,45 @@ def test_head_follows_commands(collector):
             assert emu.goals() == pytest.approx((pan, tilt), abs=2e-3) == goals[-1]
         with pytest.raises(ValueError):
             drv.command(math.nan, 0.0)
+
+
+def test_driver_over_a_network_serial_bridge(collector):
+    """`socket://host:port` (a ser2net-style bridge) works like a local port."""
+    import os
+    import select
+    import socket
+    import threading
+
+    emu = BNO055Emulator(lambda: 135.0).start()
+    server = socket.create_server(("127.0.0.1", 0))
+    port_number = server.getsockname()[1]
+    stop = threading.Event()
+
+    def bridge():
+        conn, _ = server.accept()
+        fd = os.open(emu.port, os.O_RDWR | os.O_NOCTTY)
+        try:
+            while not stop.is_set():
+                ready, _, _ = select.select([conn, fd], [], [], 0.05)
+                if conn in ready:
+                    data = conn.recv(4096)
+                    if not data:
+                        break
+                    os.write(fd, data)
+                if fd in ready:
+                    conn.sendall(os.read(fd, 4096))
+        finally:
+            os.close(fd)
+            conn.close()
+
+    thread = threading.Thread(target=bridge, daemon=True)
+    thread.start()
+    drv = BNO055Gyro(f"socket://127.0.0.1:{port_number}", collector, rate_hz=50)
+    try:
+        with drv:
+            collector.wait_for(lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.radians(135.0)))
+    finally:
+        stop.set()
+        thread.join(timeout=2)
+        server.close()
+        emu.close()
