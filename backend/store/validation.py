@@ -31,6 +31,56 @@ def _bounds(walls: list[list[float]]) -> tuple[float, float, float, float] | Non
     return min(xs), min(ys), max(xs), max(ys)
 
 
+def _is_closed(walls: list[list[float]]) -> bool:
+    """True when the segments form closed outlines (every endpoint shared by an even number of
+    segments): then inside/outside is the even-odd rule, so an L-shaped room's notch is outside."""
+    if len(walls) < 3:
+        return False
+    degree: dict[tuple, int] = {}
+    for w in walls:
+        for p in ((w[0], w[1]), (w[2], w[3])):
+            key = (round(p[0], 6), round(p[1], 6))
+            degree[key] = degree.get(key, 0) + 1
+    return all(d % 2 == 0 for d in degree.values())
+
+
+def _even_odd(pt, walls) -> bool:
+    inside = False
+    px, py = pt
+    for x0, y0, x1, y1 in walls:
+        if (y0 > py) != (y1 > py):
+            if px < x0 + (py - y0) * (x1 - x0) / (y1 - y0):
+                inside = not inside
+    return inside
+
+
+class _Room:
+    """Where things may stand: inside the walls' outline when they close, else their bounding box."""
+
+    def __init__(self, walls: list[list[float]]):
+        self.walls = walls
+        self.bounds = _bounds(walls)
+        self.closed = _is_closed(walls)
+
+    def contains(self, pt, margin: float = 0.0) -> bool:
+        if self.bounds is None:
+            return True
+        b = self.bounds
+        if not (b[0] + margin - 1e-9 <= pt[0] <= b[2] - margin + 1e-9 and b[1] + margin - 1e-9 <= pt[1] <= b[3] - margin + 1e-9):
+            return False
+        if self.closed:
+            if not _even_odd(pt, self.walls):
+                return False
+            if margin > 0 and any(_wall_distance(pt, w) < margin - 1e-9 for w in self.walls):
+                return False
+        return True
+
+    def describe(self) -> str:
+        b = self.bounds
+        shape = "the walls' outline" if self.closed else "the walls"
+        return f"{shape} (x {b[0]:.2f}..{b[2]:.2f}, y {b[1]:.2f}..{b[3]:.2f} m)"
+
+
 def _segments_cross(p, q, a, b) -> bool:
     def orient(o, s, t):
         return (s[0] - o[0]) * (t[1] - o[1]) - (s[1] - o[1]) * (t[0] - o[0])
@@ -70,7 +120,8 @@ def validate_map(map_file: Any) -> list[dict]:
     except ValueError as exc:
         problems.append(_problem("invalid", str(exc)))
         walls = []
-    bounds = _bounds(walls)
+    room = _Room(walls)
+    bounds = room.bounds
 
     sd = map_file.get("sign_diameter", 0.30)
     if sd is not None and (_num(sd) is None or _num(sd) <= 0):
@@ -126,17 +177,15 @@ def validate_map(map_file: Any) -> list[dict]:
                 c, s = math.cos(pv["yaw"]), math.sin(pv["yaw"])
                 corners = [(pv["x"] + c * a - s * b, pv["y"] + s * a + c * b)
                            for a in (-pv["width"] / 2, pv["width"] / 2) for b in (-pv["depth"] / 2, pv["depth"] / 2)]
-                if any(not (bounds[0] - 1e-9 <= cx <= bounds[2] + 1e-9 and bounds[1] - 1e-9 <= cy <= bounds[3] + 1e-9)
-                       for cx, cy in corners):
+                if any(not room.contains((cx, cy)) for cx, cy in corners):
                     problems.append(_problem("pantry_outside", "the pantry reaches outside the walls"))
 
     # -- tables against walls and each other
     for t in tables:
-        if bounds and not (bounds[0] + t["radius"] - 1e-9 <= t["x"] <= bounds[2] - t["radius"] + 1e-9
-                           and bounds[1] + t["radius"] - 1e-9 <= t["y"] <= bounds[3] - t["radius"] + 1e-9):
+        if bounds and not room.contains((t["x"], t["y"]), margin=t["radius"]):
             problems.append(_problem("table_outside",
-                                     f"table {t['number']} at ({t['x']:.2f}, {t['y']:.2f}) m is not inside the walls "
-                                     f"x {bounds[0]:.2f}..{bounds[2]:.2f}, y {bounds[1]:.2f}..{bounds[3]:.2f}",
+                                     f"table {t['number']} at ({t['x']:.2f}, {t['y']:.2f}) m is not inside the walls: "
+                                     f"its {t['radius']:.2f} m radius must fit within {room.describe()}",
                                      table=t["number"]))
         if pantry and _in_pantry((t["x"], t["y"]), pantry, margin=t["radius"]):
             problems.append(_problem("table_overlap", f"table {t['number']} overlaps the pantry", table=t["number"]))
@@ -151,8 +200,7 @@ def validate_map(map_file: Any) -> list[dict]:
     # -- signs an aisle can see
     def free(pt) -> bool:
         if bounds:
-            if not (bounds[0] + ROBOT_RADIUS <= pt[0] <= bounds[2] - ROBOT_RADIUS
-                    and bounds[1] + ROBOT_RADIUS <= pt[1] <= bounds[3] - ROBOT_RADIUS):
+            if not room.contains(pt, margin=ROBOT_RADIUS):
                 return False
             if any(_wall_distance(pt, w) < ROBOT_RADIUS for w in walls):
                 return False
@@ -200,6 +248,7 @@ def validate_map(map_file: Any) -> list[dict]:
             problems.append(_problem("duplicate_tag", f"tag uid {uid} is used twice; uids must be unique", tag=uid))
             continue
         seen_tags.add(uid.lower())
-        if bounds and not (bounds[0] <= x <= bounds[2] and bounds[1] <= y <= bounds[3]):
-            problems.append(_problem("tag_outside", f"tag {uid} at ({x:.2f}, {y:.2f}) m is outside the map", tag=uid))
+        if bounds and not room.contains((x, y)):
+            problems.append(_problem("tag_outside", f"tag {uid} at ({x:.2f}, {y:.2f}) m is outside the map: "
+                                     f"it must lie within {room.describe()}", tag=uid))
     return problems

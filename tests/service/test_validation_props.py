@@ -80,3 +80,16 @@ def test_random_table_writes_never_500_and_refusals_store_nothing(service_factor
             assert svc.client.post("/api/map/validate", json=svc.client.get("/api/map").json()).json()["ok"]
 
     run()
+
+
+def test_an_l_shaped_room_keeps_its_notch_outside():
+    # 10 × 8 m with the north-east 4 × 3 m corner cut away, given as a closed outline
+    outline = [[0, 0], [10, 0], [10, 5], [6, 5], [6, 8], [0, 8]]
+    def check(tags=(), tables=()):
+        return {p["kind"] for p in validate_map({"walls": outline, "tags": list(tags), "tables": list(tables)})}
+    assert check(tags=[{"uid": "a1", "x": 8.0, "y": 6.5}]) == {"tag_outside"}          # in the notch
+    assert check(tags=[{"uid": "a1", "x": 8.0, "y": 4.5}, {"uid": "a2", "x": 3.0, "y": 7.5}]) == set()
+    table = {"number": 1, "radius": 0.4, "sign_height": 1.3, "sign_yaw": 0.0}
+    assert "table_outside" in check(tables=[{**table, "x": 8.0, "y": 6.5}])
+    assert "table_outside" in check(tables=[{**table, "x": 6.2, "y": 4.8}])            # pokes through the corner
+    assert check(tables=[{**table, "x": 5.0, "y": 3.0}]) == set()
