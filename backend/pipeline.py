@@ -53,7 +53,9 @@ class LocalizerConfig:
     """Sensor noise that is not in the measurements themselves."""
 
     gyro_sigma: float = math.radians(0.25)
-    tag_sigma: float = 0.008            # m per axis: where in the reader's field the tag was
+    # m per axis: where under the antenna the tag was. A 2.2 cm antenna reads a 2.8 cm tag
+    # once half its area overlaps (paper §4.1): a ±14 mm, diamond-like zone, σ ≈ 6 mm.
+    tag_sigma: float = 0.006
     min_stereo_sigma: float = 0.005     # m floor on the stereo point's standard deviation
     head_sigma: float = math.radians(0.3)
 
