@@ -253,7 +253,7 @@ class RoboClawWheels(PolledSerialDevice):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.codec.clear()
-                raise DeviceTimeout("RoboClaw reply missing or short (dropped packet)")
+                raise DeviceTimeout("RoboClaw reply missing or short (dropped packet)", "dropped_packets")
             chunk = port.read(max(1, port.in_waiting))
             for event in self.codec.feed(chunk) if chunk else ():
                 if isinstance(event, CrcMismatch):
@@ -296,4 +296,6 @@ class RoboClawWheels(PolledSerialDevice):
     def health(self) -> dict:
         h = super().health()
         h["firmware"] = self.version
+        # Bytes beyond a complete reply: noise on the line or replies overrunning each other.
+        h["counters"]["stray_bytes"] = self.codec.stray
         return h

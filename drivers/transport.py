@@ -37,8 +37,8 @@ class ProtocolError(Exception):
 
 
 class DeviceTimeout(ProtocolError):
-    def __init__(self, message: str):
-        super().__init__(message, "timeouts")
+    def __init__(self, message: str, counter: str = "timeouts"):
+        super().__init__(message, counter)
 
 
 def read_until(port: serial.SerialBase, codec, want: Callable[[object], bool], timeout: float,

@@ -111,6 +111,9 @@ def test_fault_is_survived(rig, fault, wait_until):
     if fault != "garbage":  # garbage before a frame is skipped by design; the rest must be noticed
         assert wait_until(lambda: drv.health()["errors"] > errors_before)
         events.wait_for(lambda e: isinstance(e, DeviceFault) and e.device == drv.name)
+        if name == "roboclaw":  # counted under what happened
+            counter = {"truncate": "dropped_packets", "silence": "dropped_packets", "bad_checksum": "crc_errors"}
+            assert drv.health()["counters"].get(counter[fault], 0) > 0
     events.drain()
     events.wait_for(good, timeout=4.0)  # recovered by itself, values right again
     assert drv.health()["connected"]
