@@ -588,8 +588,8 @@ function buildRobotCard(r) {
     <p class="pose"></p>
     <p class="tech muted mono"></p>
     <div class="views">
-      <figure><img class="camera" alt="Camera view with the signs it found"><figcaption>Camera, with signs found</figcaption><p class="img-msg muted"></p></figure>
-      <figure><img class="depth" alt="Depth view"><figcaption>Depth (near = warm)</figcaption><p class="img-msg muted"></p></figure>
+      <figure><div class="frame"><img class="camera" alt="Camera view with the signs it found" hidden><p class="img-msg">Waiting for a picture…</p></div><figcaption>Camera, with the signs it found</figcaption></figure>
+      <figure><div class="frame"><img class="depth" alt="Depth view" hidden><p class="img-msg">Waiting for a picture…</p></div><figcaption>Depth (near = warm colours)</figcaption></figure>
     </div>
     <details class="why" open><summary>Why it thinks so — last fixes</summary><div class="diag"></div></details>
     <details class="devs" open><summary>Devices</summary><ul class="devices"></ul></details>
@@ -630,10 +630,11 @@ function buildRobotCard(r) {
   for (const [cls, file] of [['camera', 'camera.jpg'], ['depth', 'depth.png']]) {
     const img = $(`img.${cls}`, c);
     const msg = img.parentElement.querySelector('.img-msg');
-    img.addEventListener('load', () => { img.hidden = false; msg.textContent = ''; img.dataset.loaded = String(Number(img.dataset.loaded || 0) + 1); });
+    img.addEventListener('load', () => { img.hidden = false; msg.hidden = true; msg.textContent = ''; img.dataset.loaded = String(Number(img.dataset.loaded || 0) + 1); });
     img.addEventListener('error', async () => {
       img.hidden = true;
-      if (!msg.textContent) msg.textContent = 'No picture yet (camera starting or not connected).';
+      msg.hidden = false;
+      if (!msg.textContent || msg.textContent.startsWith('Waiting')) msg.textContent = 'No picture yet (camera starting or not connected).';
       // An <img> does not say why it failed; ask once in a while for the service's reason.
       const now = Date.now();
       if (now - Number(img.dataset.askedAt || 0) < 10000) return;
@@ -743,7 +744,8 @@ function renderDiagnostics(box, d, now) {
   const rej = list('recent_rejections', 'rejections');
   add('Refused — and why', rej.slice(-6).reverse().map((r) => describeRejection(r, now)), 'rejected');
   const counts = [];
-  if (d.accepted && typeof d.accepted === 'object') { used.add('accepted'); counts.push('used: ' + Object.entries(d.accepted).map(([k, n]) => `${sourceWords(k)} ${n}`).join(', ')); }
+  if (d.accepted && typeof d.accepted === 'object') used.add('accepted');
+  if (d.accepted && typeof d.accepted === 'object' && Object.keys(d.accepted).length) { counts.push('used: ' + Object.entries(d.accepted).map(([k, n]) => `${sourceWords(k)} ${n}`).join(', ')); }
   if (d.rejected && typeof d.rejected === 'object' && !Array.isArray(d.rejected)) {
     used.add('rejected');
     const r = Object.entries(d.rejected);
@@ -958,6 +960,12 @@ $('#activate').addEventListener('click', async () => {
 async function health() {
   try {
     const { data } = await api.get('/api/health');
+    // Why the service is degraded, where the staff look: top of the side panel.
+    const problems = Array.isArray(data.problems) ? data.problems : [];
+    const box = $('#health-problems');
+    box.hidden = problems.length === 0;
+    $('ul', box).replaceChildren(...problems.map((p) => Object.assign(document.createElement('li'), { textContent: String(p) })));
+    $('#connection').title = problems.join('\n');
     if (state.ws?.readyState !== 1) setConnection(data.status === 'ok' ? 'polling' : 'degraded', data.status === 'ok' ? 'Connected' : 'Degraded');
     else if (data.status !== 'ok') setConnection('degraded', 'Live · degraded');
     else setConnection('live', 'Live');

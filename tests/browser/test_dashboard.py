@@ -456,8 +456,10 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
         page.wait_for_function("rid => Number(document.querySelector(`.robot-card[data-robot='${rid}'] img.camera`).dataset.loaded || 0) > 0",
                                arg=rid, timeout=20000)
     else:
-        page.wait_for_function("rid => document.querySelector(`.robot-card[data-robot='${rid}'] .img-msg`).textContent.length > 0",
+        page.wait_for_function("rid => /No picture: .+/.test(document.querySelector(`.robot-card[data-robot='${rid}'] .img-msg`).textContent)",
                                arg=rid, timeout=20000)
+    page.click("#banner-close")
+    page.evaluate("() => { document.querySelector('.side').scrollTop = 0; }")
     page.screenshot(path=str(artifacts_dir / "dashboard-robots.png"))
 
 
