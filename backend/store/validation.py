@@ -9,6 +9,8 @@ from typing import Any
 
 from backend.store.maps import normalize_walls
 
+MAX_TABLES, MAX_TAGS, MAX_WALLS = 999, 20000, 2000   # bounds that keep a validation cheap
+
 # A service robot's footprint radius (m): an aisle is floor at least this far from tables and walls.
 ROBOT_RADIUS = 0.25
 # Where a robot can read a sign from: distances (m) and angles off the sign's normal (rad).
@@ -114,6 +116,9 @@ def validate_map(map_file: Any) -> list[dict]:
     """Every problem found in `map_file`, each `{"kind", "message", "table"|"tag"?}`; [] when fine."""
     if not isinstance(map_file, dict):
         return [_problem("invalid", "a map must be a JSON object with name, tables, tags and pantry")]
+    for key, most in (("tables", MAX_TABLES), ("tags", MAX_TAGS), ("walls", MAX_WALLS)):
+        if isinstance(map_file.get(key), list) and len(map_file[key]) > most:
+            return [_problem("invalid", f"{len(map_file[key])} {key} is more than a restaurant map holds (at most {most})")]
     problems: list[dict] = []
     try:
         walls = normalize_walls(map_file.get("walls"))

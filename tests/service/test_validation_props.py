@@ -93,3 +93,9 @@ def test_an_l_shaped_room_keeps_its_notch_outside():
     assert "table_outside" in check(tables=[{**table, "x": 8.0, "y": 6.5}])
     assert "table_outside" in check(tables=[{**table, "x": 6.2, "y": 4.8}])            # pokes through the corner
     assert check(tables=[{**table, "x": 5.0, "y": 3.0}]) == set()
+
+
+def test_absurdly_large_maps_are_refused_before_the_quadratic_checks():
+    problems = validate_map({"tables": [{"number": i, "x": 0, "y": 0, "radius": 1, "sign_height": 1, "sign_yaw": 0}
+                                        for i in range(1, 5001)]})
+    assert len(problems) == 1 and problems[0]["kind"] == "invalid" and "at most 999" in problems[0]["message"]
