@@ -10,11 +10,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.sim.kinematics import DiffDriveRobot, DriveTruth, Gyroscope, HeadServo
+from drivers.sim.kinematics import DiffDriveRobot, DriveTruth, Gyroscope, HeadServo, SlipModel
 from drivers.sim.route import HeadSweep, Leg, RouteFollower, plan_service_route
 from drivers.sim.world import RfidField, T_map_camera
 
 EXPOSURE_S = 0.008        # camera exposure: what turns head or body motion into blur
+DIFFICULTIES = ("normal", "hard")
 
 
 @dataclass
@@ -34,7 +35,7 @@ class SimBody:
     """
 
     def __init__(self, map_file: dict, robot_file: dict, rng: np.random.Generator,
-                 start=None, n_tables: int = 2, loop: bool = False):
+                 start=None, n_tables: int = 2, loop: bool = False, difficulty: str = "normal"):
         self.map = map_file
         self.robot_file = robot_file
         self.rng = rng
@@ -51,6 +52,14 @@ class SimBody:
         self.head = HeadServo.random(rng)
         self.sweep = HeadSweep(phase=float(rng.uniform(0, 1)))
         self.rfid = RfidField(map_file, robot_file)
+        if difficulty not in DIFFICULTIES:
+            raise ValueError(f"difficulty must be one of {DIFFICULTIES}, got {difficulty!r}")
+        self.difficulty = difficulty
+        if difficulty == "hard":
+            # Slippery floor with bursts, a worse gyroscope; camera handicaps below.
+            self.drive.slip = SlipModel(sigma=0.02, turn_skid=0.02, burst_rate=1 / 15)
+            self.gyro.bias *= 3.0
+            self.gyro.bias_walk *= 3.0
         self.t = 0.0
         self.arrivals: list[Arrival] = []
         self._n_events = 0
@@ -104,5 +113,11 @@ class SimBody:
         blur_px = rate * EXPOSURE_S * focal_px
         x, y, _ = self.pose()
         gain = 1.0 + 0.12 * math.sin(0.7 * x + 0.3) * math.cos(0.5 * y)
+        if self.difficulty == "hard":
+            # Dim corners and glare, a noisy sensor, MJPEG compression, more blur.
+            return {"gain": (1.0 + 2.5 * (gain - 1.0)) * float(rng.uniform(0.85, 1.15)),
+                    "noise_sigma": 3.5, "blur_sigma": min(4.0, 0.5 + 0.75 * blur_px),
+                    "jpeg_quality": 70,
+                    "white_balance": tuple(float(v) for v in rng.uniform(0.85, 1.15, 3))}
         return {"gain": gain * float(rng.uniform(0.97, 1.03)), "noise_sigma": 1.5,
                 "blur_sigma": min(3.0, 0.3 + blur_px / 2.0)}

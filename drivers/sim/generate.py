@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.events import GyroYaw, HeadAngles, StereoFrame, TagRead, Truth, WheelTicks
 from drivers.log import LOG_NAME, LogWriter
-from drivers.sim.body import SimBody
+from drivers.sim.body import DIFFICULTIES, SimBody
 from drivers.sim.demo import demo_map, demo_robot, ideal_calibration, write_calibration
 from drivers.sim.world import RoomRenderer
 
@@ -44,15 +44,26 @@ def generate_log(outdir: str | os.PathLike, seed: int, duration: float | None = 
                  map_file: dict | None = None, robot_name: str = "robot-1",
                  n_tables: int = 2, start=None, frame_rate: float = 5.0,
                  wheel_rate: float = 50.0, gyro_rate: float = 50.0, head_rate: float = 20.0,
-                 rfid_rate: float = 20.0, rfid_miss: float = 0.05, image_ext: str = ".png",
-                 max_duration: float = 600.0, overwrite: bool = False) -> dict:
+                 rfid_rate: float = 20.0, rfid_miss: float | None = None, image_ext: str = ".png",
+                 max_duration: float = 600.0, overwrite: bool = False,
+                 difficulty: str = "normal") -> dict:
     """Write a simulated sensor log to `outdir`; returns a summary (also in sim.json).
 
     `duration`: seconds of robot time; None runs until the route's pantry stop is over
     (capped by `max_duration`); a duration longer than the route plans the next one.
     `start`: (x, y, yaw) or None for a random free start drawn from `seed`.
-    `rfid_miss`: chance that a poll misses a tag that is in the field (collisions, detuning).
+    `rfid_miss`: chance that a poll misses a tag that is in the field (collisions, detuning);
+    default 0.05, or 0.2 when hard.
+    `difficulty`: "normal", or "hard" for conditions past the easy case: a slippery floor with
+    slip bursts, three times the gyro drift, noisy, badly lit, JPEG-compressed frames with more
+    motion blur, and readers that miss a fifth of their polls.
     """
+    if difficulty not in DIFFICULTIES:
+        raise ValueError(f"difficulty must be one of {DIFFICULTIES}, got {difficulty!r}")
+    if rfid_miss is None:
+        rfid_miss = 0.2 if difficulty == "hard" else 0.05
+    if not 0.0 <= rfid_miss <= 1.0:
+        raise ValueError(f"rfid_miss must be a probability, got {rfid_miss!r}")
     outdir = Path(outdir)
     if (outdir / LOG_NAME).exists():
         if not overwrite:
@@ -70,7 +81,7 @@ def generate_log(outdir: str | os.PathLike, seed: int, duration: float | None = 
         raise RuntimeError("backend.vision.calibration is needed to render the camera")
     rng = np.random.default_rng(seed)
     body = SimBody(map_file, robot, rng, start=start, n_tables=n_tables,
-                   loop=duration is not None)
+                   loop=duration is not None, difficulty=difficulty)
     renderer = RoomRenderer(map_file, calib, seed=seed)
     sensor_rng = np.random.default_rng([seed, 1])
     dt = 1.0 / PHYSICS_HZ
@@ -120,6 +131,8 @@ def generate_log(outdir: str | os.PathLike, seed: int, duration: float | None = 
     summary = {
         "seed": seed,
         "robot": robot_name,
+        "difficulty": difficulty,
+        "slip_bursts": body.drive.bursts,
         "duration": round(body.t, 6),
         "start": {"x": body.start_pose[0], "y": body.start_pose[1], "yaw": body.start_pose[2]},
         "route": [asdict(a) for a in body.arrivals],

@@ -61,10 +61,14 @@ class DriveTruth:
 @dataclass
 class SlipModel:
     """Ground slip of each wheel: an Ornstein-Uhlenbeck relative error (a patch of carpet
-    lasts a while) plus extra skid proportional to the turn rate."""
+    lasts a while) plus extra skid proportional to the turn rate, and optionally rare bursts
+    (a wet patch, a cable): for `burst_duration` s one wheel loses `burst_slip` of its travel."""
     sigma: float = 0.01          # stationary std of relative slip
     tau: float = 0.5             # s, correlation time
     turn_skid: float = 0.01      # relative slip per rad/s of turn rate (scrubbing wheels)
+    burst_rate: float = 0.0      # bursts per second (0: none, and no random draws for them)
+    burst_duration: float = 0.4  # s
+    burst_slip: float = 0.35     # fraction of the wheel's travel lost during a burst
 
 
 @dataclass
@@ -92,6 +96,8 @@ class DiffDriveRobot:
     t: float = 0.0
     _target: tuple[float, float] = (0.0, 0.0)
     _slip_state: tuple[float, float] = (0.0, 0.0)
+    _burst: tuple[float, int] = (0.0, 0)     # (seconds left, wheel 0 left / 1 right)
+    bursts: int = 0                          # slip bursts so far
     v: float = 0.0                     # true body velocities of the last step
     w: float = 0.0
 
@@ -118,6 +124,16 @@ class DiffDriveRobot:
         skid = self.slip.turn_skid * turn
         d_l = self.truth.wheel_radius_left * dphi_l * (1.0 + sl + skid * float(noise[2]))
         d_r = self.truth.wheel_radius_right * dphi_r * (1.0 + sr + skid * float(noise[3]))
+        if self.slip.burst_rate > 0.0:
+            if self._burst[0] <= 0.0 and self.rng.random() < self.slip.burst_rate * dt:
+                self._burst = (self.slip.burst_duration, int(self.rng.integers(2)))
+                self.bursts += 1
+            if self._burst[0] > 0.0:
+                if self._burst[1] == 0:
+                    d_l *= 1.0 - self.slip.burst_slip
+                else:
+                    d_r *= 1.0 - self.slip.burst_slip
+                self._burst = (self._burst[0] - dt, self._burst[1])
         x0, y0, yaw0 = self.x, self.y, self.yaw
         self.x, self.y, self.yaw = arc_step(x0, y0, yaw0, d_l, d_r, self.truth.wheel_base)
         self.v = 0.5 * (d_l + d_r) / dt

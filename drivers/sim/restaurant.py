@@ -94,7 +94,7 @@ class SimRobot:
 
     def __init__(self, name: str, map_file: dict, seed: int, start=None, n_tables: int = 2,
                  calibration=None, frame_rate: float = 5.0, rfid_miss: float = 0.05,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, difficulty: str = "normal"):
         self.name = name
         self.map_file = map_file
         self.seed = seed
@@ -104,7 +104,8 @@ class SimRobot:
         if self.calibration is None:
             raise RuntimeError("backend.vision.calibration is needed to render the camera")
         rng = np.random.default_rng(seed)
-        self.body = SimBody(map_file, self.robot_file, rng, start=start, n_tables=n_tables, loop=True)
+        self.body = SimBody(map_file, self.robot_file, rng, start=start, n_tables=n_tables, loop=True,
+                            difficulty=difficulty)
         self.renderer = RoomRenderer(map_file, self.calibration, seed=seed)
         self.map_id = map_id_for(map_file.get("name", ""))
         self.rfid_miss = rfid_miss

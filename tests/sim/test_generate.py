@@ -122,3 +122,14 @@ def test_refuses_to_append_to_an_existing_log(tmp_path):
     assert (tmp_path / "log.jsonl").read_bytes() == before
     with pytest.raises(ValueError, match="duration"):
         generate_log(tmp_path / "x", seed=1, duration=-1.0)
+
+
+def test_hard_conditions_are_harder(tmp_path):
+    normal = generate_log(tmp_path / "n", seed=8, duration=30.0, frame_rate=0.2)
+    hard = generate_log(tmp_path / "h", seed=8, duration=30.0, frame_rate=0.2, difficulty="hard")
+    assert (normal["difficulty"], hard["difficulty"]) == ("normal", "hard")
+    assert normal["slip_bursts"] == 0 and hard["slip_bursts"] >= 1
+    with pytest.raises(ValueError, match="difficulty"):
+        generate_log(tmp_path / "x", seed=8, duration=1.0, difficulty="nightmare")
+    with pytest.raises(ValueError, match="probability"):
+        generate_log(tmp_path / "y", seed=8, duration=1.0, rfid_miss=1.5)

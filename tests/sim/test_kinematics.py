@@ -125,3 +125,26 @@ def test_head_servo_is_rate_limited_and_reaches_its_target():
     head.command(math.radians(500), math.radians(-80))    # beyond the limits: clipped
     assert head.target_pan == pytest.approx(head.pan_limits[1])
     assert head.target_tilt == pytest.approx(head.tilt_limits[0])
+
+
+def test_slip_bursts_cost_one_wheel_its_travel():
+    def run(rate):
+        rng = np.random.default_rng(9)
+        robot = DiffDriveRobot(0, 0, 0, 0.05, 0.30, 4096, DriveTruth(0.05, 0.05, 0.30), rng,
+                               slip=SlipModel(sigma=0.0, turn_skid=0.0, burst_rate=rate),
+                               max_wheel_accel=1e9)
+        robot.command(0.3, 0.0)
+        worst = 0.0
+        for _ in range(2000):
+            robot.step(0.01)
+            worst = max(worst, abs(robot.yaw))
+        return robot, worst
+    (calm, calm_worst), (bursty, bursty_worst) = run(0.0), run(0.5)
+    assert calm.bursts == 0 and calm_worst == pytest.approx(0.0, abs=1e-12)
+    assert bursty.bursts >= 3
+    # A burst loses 35 % of one wheel's travel for 0.4 s: the robot swings towards that wheel
+    # by that lost travel over the wheel base (bursts on either side may later cancel).
+    lost = 0.35 * 0.3 * 0.4
+    assert bursty_worst >= 0.99 * lost / 0.30
+    assert abs(bursty.y) > 0.01
+    assert math.hypot(bursty.x, bursty.y) < math.hypot(calm.x, calm.y)
