@@ -22,9 +22,13 @@ def _load(db, version: int | None = None) -> dict:
         raise ApiError(404, str(exc)) from None
 
 
-@router.get("", response_model=MapPublic, summary="The active map (map-file format); ETag is its version")
-def get_map(db: DbDep, response: Response, _: Reader) -> dict:
+@router.get("", response_model=MapPublic, summary="The active map (map-file format); ETag is its version",
+            responses={304: {"description": "If-None-Match names the active version: nothing changed"}})
+def get_map(db: DbDep, response: Response, _: Reader,
+            if_none_match: Annotated[str | None, Header()] = None) -> Any:
     m = _load(db)
+    if if_none_match and if_none_match.strip() in (f'"{m["version"]}"', f'W/"{m["version"]}"'):
+        return Response(status_code=304, headers={"ETag": f'"{m["version"]}"'})
     set_etag(response, m["version"])
     return m
 

@@ -342,3 +342,12 @@ def test_simultaneous_editors_exactly_one_wins(svc):
     winner = next(i for c, i in results if c == 200)
     assert svc.version() == v + 1
     assert svc.client.get("/api/tables/3").json()["x"] == pytest.approx(6.0 + 0.01 * winner)
+
+
+def test_get_map_answers_304_while_the_version_is_unchanged(svc):
+    etag = svc.client.get("/api/map").headers["etag"]
+    r = svc.client.get("/api/map", headers={"If-None-Match": etag})
+    assert r.status_code == 304 and r.content == b""
+    svc.client.patch("/api/tables/1", json={"sign_yaw": 0.1}, headers=svc.auth("editor"))
+    r = svc.client.get("/api/map", headers={"If-None-Match": etag})
+    assert r.status_code == 200 and r.headers["etag"] != etag
