@@ -25,12 +25,14 @@ OPEN_WRITES = {("post", "/api/auth/login"), ("post", "/api/auth/logout")}
 # POSTs that only compute an answer; open like reads, and checked below to store nothing.
 READ_ONLY_POSTS = {("post", "/api/map/validate")}
 # The role each write needs. A write route missing here fails the test: decide its role first.
-NEEDS = {"/api/users": "admin", "/api/users/{name}": "admin"}
+NEEDS = {"/api/users": "admin", "/api/users/{name}": "admin", "/api/robots/{robot_id}": "admin"}
 DEFAULT_NEED = "editor"
 
 
 def _request_for(svc, method: str, template: str) -> tuple[str, dict, object]:
     """A well-formed request for a write route of the demo restaurant (path, headers, json body)."""
+    from drivers.sim.demo import demo_robot
+
     m = svc.client.get("/api/map").json()
     table, tag = m["tables"][0]["number"], m["tags"][0]["uid"]
     params = {"number": table, "uid": tag, "version": 1, "robot_id": "r1", "name": "victim"}
@@ -47,6 +49,7 @@ def _request_for(svc, method: str, template: str) -> tuple[str, dict, object]:
         ("post", "/api/tags/grid"): {"x0": 1.0, "y0": 1.0, "x1": 1.2, "y1": 1.2, "spacing": 0.1},
         ("put", "/api/pantry"): dict(m["pantry"]),
         ("post", "/api/robots/{robot_id}/set-pose"): {"x": 1.0, "y": 1.0, "yaw": 0.0},
+        ("put", "/api/robots/{robot_id}"): {"geometry": demo_robot("r1"), "devices": {}},
     }
     return path, headers, bodies.get((method, template))
 
