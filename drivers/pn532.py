@@ -268,6 +268,8 @@ class PN532Client:
         self.queue: list = []
         self.ack_timeout = ack_timeout
         self.reply_timeout = reply_timeout
+        self.nack_retries = 1
+        self.nacks = 0
 
     def wake(self) -> None:
         self.port.write(WAKEUP)
@@ -287,9 +289,19 @@ class PN532Client:
             raise ProtocolError(f"{first.field} mismatch instead of ACK", "checksum_errors")
         if not isinstance(first, Ack):
             raise ProtocolError(f"expected ACK for command 0x{command:02X}, got {first}")
-        reply = read_until(self.port, self.codec,
-                           lambda e: isinstance(e, (Frame, ErrorFrame, ChecksumError, Nack, Ack)),
-                           reply_timeout or self.reply_timeout, self.queue)
+        for attempt in range(1 + self.nack_retries):
+            reply = read_until(self.port, self.codec,
+                               lambda e: isinstance(e, (Frame, ErrorFrame, ChecksumError, Nack, Ack)),
+                               reply_timeout or self.reply_timeout, self.queue)
+            if not isinstance(reply, ChecksumError) or attempt == self.nack_retries:
+                break
+            # A corrupted reply: NACK asks the chip to send the same reply again (UM0701-02
+            # §6.2.1.3), cheaper and safer than re-running the command (a WRITE, say).
+            self.nacks += 1
+            self.codec.clear()
+            self.queue.clear()
+            self.port.write(NACK_FRAME)
+            self.port.flush()
         if isinstance(reply, ChecksumError):
             raise ProtocolError(f"{reply.field} mismatch in reply to 0x{command:02X}", "checksum_errors")
         if isinstance(reply, ErrorFrame):
@@ -407,5 +419,7 @@ class PN532Reader(PolledSerialDevice):
     def health(self) -> dict:
         h = super().health()
         h["reader"] = self.reader
+        if self.client is not None:
+            h["counters"]["nacks"] = self.client.nacks
         h["firmware"] = list(self.firmware) if self.firmware else None
         return h

@@ -174,6 +174,24 @@ def _wait(predicate, timeout=3.0):
     return predicate()
 
 
+def test_pn532_recovers_one_corrupted_reply_with_a_nack(collector):
+    world = World()
+    emu, drv, good = rig_pn532(world, collector)
+    with emu, drv:
+        collector.wait_for(good)
+        emu.inject("bad_checksum", count=1)
+        assert _wait(lambda: drv.health()["counters"].get("nacks", 0) == 1)
+        collector.drain()
+        collector.wait_for(good)
+        h = drv.health()
+    assert h["errors"] == 0  # the NACK fetched a good copy: nothing was lost
+    assert p_nack_seen(emu)
+
+
+def p_nack_seen(emu) -> bool:
+    return emu.nacks_received >= 1
+
+
 def test_pn532_without_max_retries_never_answers_a_poll(tag_memory):
     """Why the driver sets RFConfiguration MaxRetries: the power-on chip waits for a tag forever."""
     import serial

@@ -48,6 +48,7 @@ class PN532Emulator(PtyEmulator):
         self.tag_in_field = tag_in_field
         self.written: dict[bytes, dict[int, bytes]] = {}
         self.commands: list[int] = []  # command codes received, for tests and the bench
+        self.nacks_received = 0
         self.on_plug()
 
     def on_plug(self) -> None:
@@ -101,6 +102,7 @@ class PN532Emulator(PtyEmulator):
         out: list[bytes] = []
         for event in self.codec.feed(data):
             if isinstance(event, p.Nack):
+                self.nacks_received += 1
                 if self.last_reply:
                     out.append(self.last_reply)
             elif isinstance(event, p.Frame) and event.tfi == p.HOST_TO_PN532:
