@@ -57,6 +57,7 @@ export class MapView {
     // Labels keep a readable minimum size on screen (≈18 px) however far one zooms out.
     this.svg.style.setProperty('--label-size', `${Math.max(0.42, 18 / scale)}px`);
     this.svg.style.setProperty('--small-label-size', `${Math.max(0.22, 13 / scale)}px`);
+    this.svg.style.setProperty('--tag-hit', `${Math.min(0.12, Math.max(0.025, 9 / scale))}px`);
     this.svg.style.setProperty('--robot-scale', `${Math.max(1, 12 / (scale * ROBOT_RADIUS))}`);
     this.svg.dataset.scale = scale.toFixed(3);
     for (const r of this.robots.values()) this.placeRobot(r);
@@ -99,6 +100,7 @@ export class MapView {
     for (const tag of map.tags || []) {
       const g = el('g', { class: 'tag item', 'data-kind': 'tag', 'data-uid': tag.uid, transform: `translate(${tag.x} ${tag.y})` }, this.layers.tags);
       if (selected?.kind === 'tag' && selected.id === tag.uid) g.classList.add('selected');
+      el('circle', { class: 'hit', r: 0.05 }, g); // a finger-sized target around a 2.8 cm tag (CSS grows it)
       el('rect', { x: -0.014, y: -0.014, width: 0.028, height: 0.028 }, g); // 2.8 cm tags
       el('title', {}, g).textContent = `RFID tag ${tag.uid} at (${tag.x.toFixed(2)}, ${tag.y.toFixed(2)}) m`;
     }

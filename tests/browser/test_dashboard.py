@@ -317,6 +317,13 @@ def test_tags_one_by_one_and_the_pantry_grid(page, service):
     assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
     status, _, tag = service.request("GET", "/api/tags/0ABC1234")
     assert status == 200 and tag["x"] == pytest.approx(spot[0], abs=0.05)
+    # A tag can be dragged like a table (its target is finger-sized though the tag is 2.8 cm).
+    target = (tag["x"] + 0.3, tag["y"] - 0.2)
+    page.click("button[data-tool='select']")  # "Add tag" stays on to place many; "Move" drags
+    drag(page, element_centre(page, "#map .tag[data-uid='0ABC1234'] rect"), world_to_client(page, *target))
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    moved = service.request("GET", "/api/tags/0ABC1234")[2]
+    assert moved["x"] == pytest.approx(target[0], abs=0.05) and moved["y"] == pytest.approx(target[1], abs=0.05)
 
     # The grid: a 3 x 2 patch at 5 cm in a free corner of the floor, as one new version.
     before = active_map(service)
