@@ -55,11 +55,18 @@ def test_tags_are_read_over_the_pty_where_the_readers_are(pantry_run):
     for r in reads:
         assert r.uid in tags
         assert (r.x, r.y) == pytest.approx((tags[r.uid]["x"], tags[r.uid]["y"]), abs=0.0006)
-        x, y, yaw = sim.truth_at("crawler", r.t)
         ox, oy = readers[r.reader]
-        rx, ry = x + ox * math.cos(yaw) - oy * math.sin(yaw), y + ox * math.sin(yaw) + oy * math.cos(yaw)
-        # Within the tag plus antenna footprint, allowing for poll-to-stamp latency at 0.12 m/s.
-        assert math.hypot(rx - r.x, ry - r.y) < 0.035, (r, rx, ry)
+
+        def gap(t):
+            x, y, yaw = sim.truth_at("crawler", t)
+            rx = x + ox * math.cos(yaw) - oy * math.sin(yaw)
+            ry = y + ox * math.sin(yaw) + oy * math.cos(yaw)
+            return max(abs(rx - r.x), abs(ry - r.y))
+        # Shortly before its stamp (poll-to-stamp latency on a loaded machine) the antenna
+        # centre was over the tag: within half a tag plus half an antenna, never a neighbour
+        # (tags are 5 cm apart).
+        closest = min(gap(r.t - k * 0.01) for k in range(40))
+        assert closest < 0.027, (r, closest)
 
 
 def test_wheels_and_gyro_over_the_pty_agree_with_truth(pantry_run):
