@@ -31,6 +31,10 @@ FRAMES_DIR = "frames"
 READERS = ("left", "middle", "right")
 
 
+class LogExistsError(FileExistsError):
+    """The directory already holds a log; writing on would mix two runs."""
+
+
 class LogFormatError(ValueError):
     """A line of log.jsonl does not follow the format; `line` is 1-based."""
 
@@ -161,8 +165,12 @@ class LogWriter:
 
     def __init__(self, logdir: str | os.PathLike, robot_file: dict | None = None,
                  files: dict[str, bytes | str] | None = None, reorder_s: float = 2.0,
-                 image_ext: str = ".png"):
+                 image_ext: str = ".png", append: bool = False):
         self.logdir = Path(logdir)
+        existing = self.logdir / LOG_NAME
+        if not append and existing.exists() and existing.stat().st_size > 0:
+            raise LogExistsError(f"{self.logdir} already holds a sensor log; "
+                                 "choose a new directory (or append=True to continue it)")
         self.logdir.mkdir(parents=True, exist_ok=True)
         (self.logdir / FRAMES_DIR).mkdir(exist_ok=True)
         if robot_file is not None:
@@ -177,7 +185,8 @@ class LogWriter:
         self._fh = (self.logdir / LOG_NAME).open("a", encoding="utf-8")
         self._heap: list[tuple[float, int, dict]] = []
         self._seq = itertools.count()
-        self._frames = 0
+        # Continue frame numbering when appending, so no earlier image is overwritten.
+        self._frames = len(list((self.logdir / FRAMES_DIR).glob(f"*_left{image_ext}"))) if append else 0
         self._last_written = -math.inf
         self._newest = -math.inf
         self.reorder_s = reorder_s

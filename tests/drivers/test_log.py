@@ -8,7 +8,7 @@ import pytest
 from drivers.devices import LogDeviceSet
 from drivers.events import (DeviceFault, GyroYaw, HeadAngles, StereoFrame, TagRead, TagRejected, Truth,
                             WheelTicks)
-from drivers.log import LogFormatError, LogWriter, read_log, read_robot_file
+from drivers.log import LogExistsError, LogFormatError, LogWriter, read_log, read_robot_file
 
 
 def _pair(seed: int):
@@ -138,3 +138,16 @@ def test_log_device_set_realtime_keeps_the_pace(tmp_path):
     assert [e.t for e in got] == [10.0, 10.05, 10.1, 10.15]
     assert elapsed >= 0.14  # released no earlier than recorded (an ordering fact, not a speed test)
     assert devices.get(timeout=0.1) is None and devices.exhausted
+
+
+def test_writer_never_mixes_two_runs(tmp_path):
+    left, right = _pair(3)
+    with LogWriter(tmp_path) as writer:
+        writer.write(StereoFrame(0.0, left, right))
+    with pytest.raises(LogExistsError):
+        LogWriter(tmp_path)
+    with LogWriter(tmp_path, append=True) as writer:  # explicitly continuing: new frame names
+        writer.write(StereoFrame(1.0, right, left))
+    frames = list(read_log(tmp_path))
+    assert [f.t for f in frames] == [0.0, 1.0]
+    assert np.array_equal(frames[0].left, left) and np.array_equal(frames[1].left, right)
