@@ -176,6 +176,12 @@ class UvcStereoCamera(StereoCamera):
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
         if self.fps:
             cap.set(cv2.CAP_PROP_FPS, self.fps)
+        got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if self.width and self.height and got != (self.width, self.height) and got != (0, 0):
+            # The camera chose another mode (often: the size exists only in MJPG). Frames still
+            # flow; split_side_by_side refuses them if they are not double-width.
+            log.warning("camera %r gives %dx%d, not the requested %dx%d", self.source, *got,
+                        self.width, self.height)
         self.cap = cap
         self.opened = True
 
