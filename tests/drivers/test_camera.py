@@ -141,3 +141,14 @@ def test_function_camera_and_threaded_run():
 def test_bad_camera_config(config):
     with pytest.raises(ValueError):
         camera_from_config(config)
+
+
+def test_camera_refusing_the_requested_size_is_warned_about(tmp_path, caplog):
+    video = tmp_path / "sbs.avi"
+    _write_video(video, [_sbs_frame()] * 2)
+    camera = UvcStereoCamera(str(video), width=1280, height=480)
+    with caplog.at_level("WARNING", logger="drivers.camera"):
+        frames = [e for e in _step_events(camera, 1) if isinstance(e, StereoFrame)]
+    camera.release()
+    assert frames and frames[0].left.shape == (H, W, 3)  # it still delivers what it has
+    assert any("not the requested 1280x480" in r.getMessage() for r in caplog.records)
