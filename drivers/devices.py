@@ -62,8 +62,10 @@ class DeviceSet:
     """Live drivers of one robot. `get(timeout)` → next event or None."""
 
     def __init__(self, drivers: dict[str, Any] | None = None, camera: StereoCamera | Any | None = None,
-                 max_pending_frames: int = 4):
+                 max_pending_frames: int = 4, max_pending_events: int = 20_000):
         self._queue: queue.Queue = queue.Queue()
+        self.max_pending_events = max_pending_events
+        self.dropped_events = 0
         self.drivers: dict[str, Any] = {}
         self.max_pending_frames = max_pending_frames
         self._pending_frames = 0
@@ -127,6 +129,16 @@ class DeviceSet:
                     self.dropped_frames += 1  # the consumer is behind: drop images, never ticks
                     return
                 self._pending_frames += 1
+        if self._queue.qsize() >= self.max_pending_events:
+            # Nobody is reading (a stalled consumer): keep the newest, count what is lost.
+            try:
+                old = self._queue.get_nowait()
+                self.dropped_events += 1
+                if isinstance(old, StereoFrame):
+                    with self._frames_lock:
+                        self._pending_frames -= 1
+            except queue.Empty:
+                pass
         self._queue.put(event)
 
     def start(self) -> None:

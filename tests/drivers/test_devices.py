@@ -120,6 +120,16 @@ def test_slow_consumer_drops_images_not_ticks():
     assert sum(isinstance(e, StereoFrame) for e in got) == 2 and devices.dropped_frames == 3
 
 
+def test_stalled_consumer_keeps_the_newest_events():
+    devices = DeviceSet(max_pending_events=100)
+    for i in range(250):
+        devices._put(WheelTicks(float(i), i, i))
+    got = []
+    while (e := devices.get(timeout=0)) is not None:
+        got.append(e.left_ticks)
+    assert got == list(range(150, 250)) and devices.dropped_events == 150
+
+
 def test_record_emulated_robot_then_replay(robot, tmp_path):
     config, _ = robot
     with DeviceSet.from_config(config) as devices, LogWriter(tmp_path / "log") as writer:
