@@ -36,6 +36,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fastapi import FastAPI, WebSocket, WebSocketDisconnect  # noqa: E402  (the peer's annotations resolve here)
+
 PUBLISH_HZ = 62.5
 ROBOTS = ("r1", "r2")
 
@@ -93,7 +95,6 @@ def serve_tableside(port: int, db_dir: str, sim: bool, ready) -> None:
 def serve_peer(port: int, ready) -> None:
     """The named peer: minimal FastAPI, a constant pose over REST, a plain asyncio broadcast over WebSocket."""
     import uvicorn
-    from fastapi import FastAPI, WebSocket, WebSocketDisconnect
 
     app = FastAPI()
     constant = _pose("r1", 0, 0.0)
@@ -224,36 +225,59 @@ async def _rest_load(base: str, rate: float, stop: asyncio.Event, out: dict) -> 
     out.update(latencies=latencies, errors=errors, sent=i)
 
 
-async def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_interval: float) -> dict:
+def _ws_process(ws_url: str, clients: int, slow_interval: float, seconds: float, start_at: float, q) -> None:
+    """All WebSocket clients in one process (its own interpreter): stream from connect until the end."""
+    async def run():
+        stop = asyncio.Event()
+        results = [dict() for _ in range(clients)]
+        tasks = [asyncio.ensure_future(_ws_client(ws_url, stop, slow_interval if k == 0 else 0.0, results[k]))
+                 for k in range(clients)]
+        await asyncio.sleep(max(0.0, start_at + seconds - time.time()))
+        stop.set()
+        await asyncio.wait(tasks, timeout=15)
+        return results
+    q.put(("ws", asyncio.run(run())))
+
+
+def _rest_process(base: str, rate: float, seconds: float, start_at: float, q) -> None:
+    async def run():
+        await asyncio.sleep(max(0.0, start_at - time.time()))
+        stop = asyncio.Event()
+        out: dict = {}
+        asyncio.get_running_loop().call_later(seconds, stop.set)
+        await _rest_load(base, rate, stop, out)
+        return out
+    q.put(("rest", asyncio.run(run())))
+
+
+def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_interval: float) -> dict:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    warmup = 3.0                          # every client connected and streaming before the REST load begins
+    start_at = time.time() + warmup
     ws_url = base.replace("http://", "ws://") + "/api/ws"
-    stop = asyncio.Event()
-    results = [dict() for _ in range(clients)]
-    tasks = [asyncio.ensure_future(_ws_client(ws_url, stop, slow_interval if k == 0 else 0.0, results[k]))
-             for k in range(clients)]
-    deadline = time.monotonic() + 30
-    while sum(1 for r in results if r.get("connected")) < clients and time.monotonic() < deadline:
-        await asyncio.sleep(0.05)
-    await asyncio.sleep(1.0)            # warm-up: every client streaming before we measure
-    for r in results:
-        r["ages_skip"] = 0
+    procs = [ctx.Process(target=_ws_process, args=(ws_url, clients, slow_interval, seconds, start_at, q)),
+             ctx.Process(target=_rest_process, args=(base, rate, seconds, start_at, q))]
+    for p in procs:
+        p.start()
+    time.sleep(max(0.0, start_at - time.time()))
     rss = [rss_kb(pid)]
-    rest: dict = {}
-    rest_task = asyncio.ensure_future(_rest_load(base, rate, stop, rest))
     began = time.monotonic()
     while time.monotonic() - began < seconds:
-        await asyncio.sleep(min(1.0, seconds))
+        time.sleep(min(1.0, seconds))
         rss.append(rss_kb(pid))
-    stop.set()
-    await rest_task
-    await asyncio.wait(tasks, timeout=15)
+    got = dict(q.get(timeout=120) for _ in procs)
+    for p in procs:
+        p.join(10)
     rss.append(rss_kb(pid))
+    results, rest = got["ws"], got["rest"]
     normal = results[1:]
     ages = [a for r in normal for a in r.get("ages", [])]
-    expected = PUBLISH_HZ * len(ROBOTS) * (seconds + 1.0)
+    expected = PUBLISH_HZ * len(ROBOTS) * (seconds + warmup)
     return {
         "rest_p50": pct(rest["latencies"], 0.50), "rest_p99": pct(rest["latencies"], 0.99),
         "rest_max": max(rest["latencies"] or [float("nan")]), "rest_sent": rest["sent"], "rest_errors": rest["errors"],
-        "rest_rate": rest["sent"] / seconds,
+        "rest_rate": len(rest["latencies"]) / seconds,
         "ws_clients": sum(1 for r in results if r.get("connected")),
         "ws_errors": [r["error"] for r in results if "error" in r],
         "ws_age_p50": pct(ages, 0.50), "ws_age_p99": pct(ages, 0.99),
@@ -314,8 +338,7 @@ def main(argv=None) -> int:
         for name, target, extra in (("tableside", serve_tableside, (tmp, args.sim)), ("peer", serve_peer, ())):
             proc, base = _run_server(target, extra)
             try:
-                rows[name] = asyncio.run(_phase(base, proc.pid, args.seconds, args.clients, args.rate,
-                                                args.slow_interval))
+                rows[name] = _phase(base, proc.pid, args.seconds, args.clients, args.rate, args.slow_interval)
             finally:
                 _stop(proc)
 
