@@ -44,6 +44,8 @@ ERROR_BITS = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data
 
 
 def stuff(data: bytes) -> bytes:
+    if b"\xff\xff\xfd" not in data:
+        return bytes(data)  # the common case: nothing to stuff
     out = bytearray()
     for byte in data:
         out.append(byte)
@@ -53,6 +55,8 @@ def stuff(data: bytes) -> bytes:
 
 
 def unstuff(data: bytes) -> bytes:
+    if b"\xff\xff\xfd\xfd" not in data:
+        return bytes(data)
     out = bytearray()
     i = 0
     while i < len(data):
