@@ -89,6 +89,13 @@ def cmd_tag_write(args) -> int:
                     raise CliError(f"no tag on the reader within {args.wait:g} s; place the tag on the antenna")
                 time.sleep(0.05)
         try:
+            previous = tag_format.decode_record(client.read(tag_format.USER_PAGE))
+            previous_info = {"map_id": previous.map_id, "x": previous.x, "y": previous.y}
+        except tag_format.TagRecordError as exc:
+            previous_info = {"reason": exc.reason.value}  # blank or foreign: nothing of ours lost
+        except ProtocolError:
+            previous_info = None
+        try:
             client.write_block(tag_format.USER_PAGE, block, verify=True)
             record = tag_format.decode_record(client.read(tag_format.USER_PAGE))
         except (ProtocolError, tag_format.TagRecordError) as exc:
@@ -96,7 +103,7 @@ def cmd_tag_write(args) -> int:
     finally:
         port.close()
     result = {"uid": target.uid_hex, "map_id": record.map_id, "x": record.x, "y": record.y,
-              "pages": list(range(tag_format.USER_PAGE, tag_format.USER_PAGE + 4))}
+              "pages": list(range(tag_format.USER_PAGE, tag_format.USER_PAGE + 4)), "previous": previous_info}
     emit(result, args.json, f"tag {target.uid_hex}: map {record.map_id}, ({record.x:.3f}, {record.y:.3f}) m")
     return 0
 

@@ -21,8 +21,16 @@ def test_tag_write_programs_the_tag_on_the_reader(capsys):
         out = json.loads(capsys.readouterr().out)
         written = emu.tag_memory(UID)
     assert code == 0
-    assert out == {"uid": UID.hex().upper(), "map_id": 903, "x": 2.345, "y": -1.5, "pages": [4, 5, 6, 7]}
+    assert out == {"uid": UID.hex().upper(), "map_id": 903, "x": 2.345, "y": -1.5, "pages": [4, 5, 6, 7],
+                   "previous": {"reason": "not_ndef"}}
     assert tag_format.read_record(written[16:32], 903) == tag_format.TagRecord(903, 2.345, -1.5)
+
+
+def test_tag_write_reports_what_it_overwrote(capsys):
+    old = ntag213_memory(UID, tag_format.encode_record(5, 1.0, 2.0))
+    with PN532Emulator(lambda: old) as emu:
+        assert main(["tag-write", "--port", emu.port, "--map-id", "5", "--x", "1.5", "--y", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["previous"] == {"map_id": 5, "x": 1.0, "y": 2.0}
 
 
 def test_tag_write_accepts_a_map_name(capsys):
