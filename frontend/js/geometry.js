@@ -96,11 +96,13 @@ export function mapBounds(map) {
   return { minX: Math.min(...xs), minY: Math.min(...ys), maxX: Math.max(...xs), maxY: Math.max(...ys) };
 }
 
-export function fitView(bounds, width, height, marginPx = 24) {
+// `topPx` keeps room above the map for buttons floating over it.
+export function fitView(bounds, width, height, marginPx = 24, topPx = marginPx) {
   const w = Math.max(bounds.maxX - bounds.minX, 0.5), h = Math.max(bounds.maxY - bounds.minY, 0.5);
-  const scale = Math.max(1e-3, Math.min((width - 2 * marginPx) / w, (height - 2 * marginPx) / h));
+  const usableH = height - topPx - marginPx;
+  const scale = Math.max(1e-3, Math.min((width - 2 * marginPx) / w, usableH / h));
   const cx = (bounds.minX + bounds.maxX) / 2, cy = (bounds.minY + bounds.maxY) / 2;
-  return { scale, tx: width / 2 - scale * cx, ty: height / 2 + scale * cy };
+  return { scale, tx: width / 2 - scale * cx, ty: topPx + usableH / 2 + scale * cy };
 }
 
 // Axis-aligned tag grid points inside a rectangle, spacing in metres (mirrors POST /api/tags/grid

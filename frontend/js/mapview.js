@@ -66,7 +66,9 @@ export class MapView {
   fit() {
     if (!this.map) return;
     const [w, h] = this.size();
-    this.view = fitView(mapBounds(this.map), w, h, 30);
+    const overlay = this.svg.parentElement?.querySelector('.map-tools');
+    const top = overlay ? overlay.getBoundingClientRect().bottom - this.svg.getBoundingClientRect().top + 8 : 30;
+    this.view = fitView(mapBounds(this.map), w, h, 30, Math.max(30, top));
     this.userMovedView = false;
     this.applyView();
   }

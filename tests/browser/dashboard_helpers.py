@@ -71,3 +71,4 @@ def login(page, name: str, token: str) -> None:
     page.fill("#login-dialog input[name=token]", token)
     page.click("#login-dialog button[value=login]")
     page.wait_for_selector("#logout-button:not([hidden])", timeout=10000)
+    page.click("#banner-close")  # the welcome message would cover part of the panel for a few seconds
