@@ -107,7 +107,10 @@ export class MapView {
       el('title', {}, g).textContent = `RFID tag ${tag.uid} at (${tag.x.toFixed(2)}, ${tag.y.toFixed(2)}) m`;
     }
     const diameter = map.sign_diameter || 0.3;
-    for (const t of map.tables || []) {
+    // The selected table is drawn last, so one dragged over another stays visible on top.
+    const isSel = (t) => selected?.kind === 'table' && selected.id === t.number;
+    const tables = [...(map.tables || [])].sort((a, b) => isSel(a) - isSel(b));
+    for (const t of tables) {
       const g = el('g', { class: 'table item', 'data-kind': 'table', 'data-number': t.number, transform: `translate(${t.x} ${t.y})` }, this.layers.tables);
       if (selected?.kind === 'table' && selected.id === t.number) g.classList.add('selected');
       el('circle', { class: 'table-top', r: t.radius || 0.4 }, g);

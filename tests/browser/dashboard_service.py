@@ -46,6 +46,8 @@ class Service:
         try:
             with urllib.request.urlopen(req, timeout=10) as res:
                 raw = res.read()
+                if "json" not in (res.headers.get("Content-Type") or ""):
+                    return res.status, dict(res.headers), raw   # an image, say
                 return res.status, dict(res.headers), (json.loads(raw) if raw else None)
         except urllib.error.HTTPError as e:
             raw = e.read()
