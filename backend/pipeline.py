@@ -90,7 +90,7 @@ class Localizer:
         self._head: list[tuple[float, float, float]] = []     # (t, pan, tilt), recent
         self._tag_pass: dict[str, dict] = {}                    # reader -> current pass
         self.counters = {"frames": 0, "frames_dropped": 0, "signs_seen": 0, "signs_unknown": 0,
-                         "signs_unreadable": 0, "signs_wrong_height": 0, "signs_duplicated": 0,
+                         "signs_unreadable": 0, "signs_no_range": 0, "signs_wrong_height": 0, "signs_duplicated": 0,
                          "vision_errors": 0, "tag_reads": 0, "tag_unknown_reader": 0, "faults": 0}
         self.last_signs_in_view = 0
         self.last_observations: list[dict] = []
@@ -236,8 +236,15 @@ class Localizer:
             if table is None:
                 self.counters["signs_unknown"] += 1
                 continue
-            p_cam = np.asarray(s.position, dtype=float).reshape(3)
-            cov_cam = np.asarray(s.cov, dtype=float).reshape(3, 3)
+            if getattr(s, "position", None) is None or getattr(s, "cov", None) is None:
+                self.counters["signs_no_range"] += 1      # read but no disparity: no 3-D point
+                continue
+            p_cam = np.asarray(s.position, dtype=float).reshape(-1)
+            cov_cam = np.asarray(s.cov, dtype=float).reshape(-1)
+            if p_cam.size != 3 or cov_cam.size != 9:
+                self.counters["signs_unreadable"] += 1
+                continue
+            cov_cam = cov_cam.reshape(3, 3)
             if not (np.all(np.isfinite(p_cam)) and np.all(np.isfinite(cov_cam))) or p_cam[2] <= 0:
                 self.counters["signs_unreadable"] += 1
                 continue

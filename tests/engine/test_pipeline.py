@@ -221,3 +221,21 @@ def test_encoder_jump_is_ignored_with_a_fault():
     assert abs(loc.pose()["x"] - 1.0) < 1e-9
     loc.handle(GyroYaw(0.04, 0.3))
     assert loc.pose() is not None
+
+
+def test_vision_observations_without_range_or_number_are_counted_not_used():
+    from types import SimpleNamespace as NS
+    two = {"tables": [{"number": 1, "x": 1.0, "y": 1.0}, {"number": 2, "x": 2.0, "y": 1.0}]}
+    loc = Localizer(ROBOT, two)
+    signs = [NS(number=1, position=None, cov=None, center_px=(10.0, 20.0), radius_px=5.0, score=0.9),
+             NS(number=None, position=np.array([0.0, 0.0, 2.0]), cov=np.eye(3) * 1e-4, center_px=None,
+                radius_px=None, score=0.2),
+             NS(number=99, position=np.array([0.0, 0.0, 2.0]), cov=np.eye(3) * 1e-4, center_px=None,
+                radius_px=None, score=0.9),
+             NS(number=2, position=np.array([0.0, 0.0, float("nan")]), cov=np.eye(3), center_px=None,
+                radius_px=None, score=0.9)]
+    loc.observe(0.0, signs)
+    c = loc.counters
+    assert (c["signs_no_range"], c["signs_unreadable"], c["signs_unknown"]) == (1, 2, 1)
+    assert loc.estimator.mode == "LOST" and sum(loc.estimator.rejected.values()) == 0
+    assert len(loc.diagnostics()["observations"]) == 4
