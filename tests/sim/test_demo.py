@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.demo import (ANTENNA_SIZE, ROBOT_RADIUS, TAG_SIZE, demo_map, demo_robot,
+from drivers.sim.demo import (ANTENNA_SIZE, ROBOT_RADIUS, TAG_SIZE, demo_map,
                               map_bounds, wall_segments, write_demo_files)
 from drivers.sim.route import pantry_corners
 

@@ -99,9 +99,15 @@ def test_rendered_signs_read_back_with_number_and_position(renderer):
         left, right, views = renderer.render(T, rng=np.random.default_rng(number),
                                              conditions={"noise_sigma": 2.0})
         truth = next(v for v in views if v.number == number)
-        found = [o for o in locate(left, right, calib) if o.number == number]
+        observed = locate(left, right, calib, numbers=[t["number"] for t in m["tables"]])
+        found = [o for o in observed if o.number == number]
         assert found, f"sign {number} not read back at {dist} m"
-        assert np.linalg.norm(found[0].position - truth.position) < 0.05 * dist
+        assert np.linalg.norm(found[0].position - truth.position) < 0.01 + 0.01 * dist
+        # Whatever else is read within 4 m is a sign of that number where the world put it.
+        where = {v.number: v.position for v in views}
+        for o in observed:
+            if o.number is not None and o.position is not None and np.linalg.norm(o.position) < 4.0:
+                assert o.number in where and np.linalg.norm(o.position - where[o.number]) < 0.05, o
 
 
 def test_a_nearer_sign_occludes_a_farther_one(renderer):
@@ -192,7 +198,7 @@ def test_a_tables_own_sign_diameter_is_drawn(renderer):
 
 
 def test_a_bare_map_without_walls_tags_or_pantry_still_works():
-    from drivers.sim.route import RouteFollower, plan_service_route
+    from drivers.sim.route import plan_service_route
     m = {"name": "bare", "sign_diameter": 0.3, "tags": [], "pantry": None,
          "tables": [{"number": n, "x": x, "y": y, "radius": 0.4, "sign_height": 1.3, "sign_yaw": 0.0}
                     for n, (x, y) in enumerate([(0, 0), (3, 0), (0, 3), (3, 3)], start=1)]}
