@@ -234,8 +234,12 @@ def _ws_process(ws_url: str, clients: int, slow_interval: float, seconds: float,
                  for k in range(clients)]
         await asyncio.sleep(max(0.0, start_at + seconds - time.time()))
         stop.set()
+        late = time.time() - (start_at + seconds)
         await asyncio.wait(tasks, timeout=15)
-        return results
+        print(f"  websocket clients stopped {late:.1f} s late, done {time.time() - start_at - seconds:.1f} s after "
+              f"the end", file=sys.stderr)
+        # Only what the summary needs crosses the process boundary.
+        return [{k: v for k, v in r.items()} for r in results]
     q.put(("ws", asyncio.run(run())))
 
 
@@ -266,7 +270,7 @@ def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_
     while time.monotonic() - began < seconds:
         time.sleep(min(1.0, seconds))
         rss.append(rss_kb(pid))
-    got = dict(q.get(timeout=120) for _ in procs)
+    got = dict(q.get(timeout=seconds + 300) for _ in procs)
     for p in procs:
         p.join(10)
     rss.append(rss_kb(pid))

@@ -293,3 +293,28 @@ def test_backup_of_a_missing_database_is_a_clear_error(tmp_path):
     proc = run_cli("backup", "--db", str(tmp_path / "none.db"), "--out", str(tmp_path / "b.db"), check=False)
     assert proc.returncode != 0 and "does not exist" in proc.stderr
     assert not (tmp_path / "none.db").exists()     # a typo must not create an empty database
+
+
+def test_migrate_on_a_damaged_database_is_a_clear_error_and_touches_nothing(tmp_path):
+    damaged = tmp_path / "damaged.db"
+    damaged.write_bytes(os.urandom(8192))
+    before = damaged.read_bytes()
+    proc = run_cli("migrate", "--db", str(damaged), check=False)
+    assert proc.returncode != 0 and "not a database" in proc.stderr and "Traceback" not in proc.stderr
+    assert damaged.read_bytes() == before
+
+
+@pytest.mark.xfail(strict=True, reason="backend/commands/service.py _serve: a damaged database file is only opened "
+                   "in the app's lifespan, so `tableside serve --db DAMAGED` prints a Python traceback and uvicorn's "
+                   "'Application startup failed' instead of a one-line `tableside serve: error: ...` (open/check the "
+                   "database before uvicorn.run, as migrate does)")
+def test_serve_on_a_damaged_database_is_a_clear_error(tmp_path):
+    damaged = tmp_path / "damaged.db"
+    damaged.write_bytes(os.urandom(8192))
+    before = damaged.read_bytes()
+    env = {**os.environ, "TABLESIDE_SIM": "false", "TABLESIDE_VIZ_ENABLED": "false"}
+    proc = subprocess.run([*TABLESIDE, "serve", "--db", str(damaged), "--port", str(free_port())], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert damaged.read_bytes() == before
+    assert proc.returncode != 0
+    assert "tableside serve: error:" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-800:]
