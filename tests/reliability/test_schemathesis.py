@@ -1,7 +1,8 @@
 """Schemathesis against the service's own OpenAPI schema, over real HTTP (uvicorn on loopback).
 
-Every operation is fuzzed with valid and invalid requests (bounded: a few examples per operation
-and role, so CI stays within minutes), anonymously, as a viewer and as an admin. Properties:
+Every operation is fuzzed with valid and invalid requests (bounded: 8 examples per operation and role,
+20 under CI, TABLESIDE_FUZZ_EXAMPLES to change it
+so CI stays within minutes), anonymously, as a viewer (writes) and as an admin. Properties:
 no 5xx; every error is JSON with a `detail` message; a write (POST/PUT/PATCH/DELETE other than
 logging in/out and validating) never succeeds without a token or with the viewer role, and then
 the stored data is unchanged to the byte.
@@ -18,7 +19,7 @@ from schemathesis import GenerationMode
 
 from reliability_helpers import ThreadedServer, dump, seed_users
 
-EXAMPLES = int(os.environ.get("TABLESIDE_FUZZ_EXAMPLES", "8"))
+EXAMPLES = int(os.environ.get("TABLESIDE_FUZZ_EXAMPLES", "20" if os.environ.get("CI") else "8"))
 WRITES = {"POST", "PUT", "PATCH", "DELETE"}
 OPEN = {("POST", "/api/auth/login"), ("POST", "/api/auth/logout"), ("POST", "/api/map/validate")}
 # Images come back as images; everything else the API answers is JSON.
@@ -83,9 +84,12 @@ def _beyond_int64(case) -> bool:
     return any(isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**63 for v in values)
 
 
+# Reads are open by default, so a viewer reads what anyone reads: the viewer is fuzzed on writes only.
+CASES = [(m, p, who) for m, p in OPERATIONS for who in ((None, "viewer", "admin") if m in WRITES else (None, "admin"))]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("who", [None, "viewer", "admin"])
-@pytest.mark.parametrize("method,path", OPERATIONS)
+@pytest.mark.parametrize("method,path,who", CASES)
 def test_fuzz_operation(service, method, path, who):
     server, schema, tokens, db = service
     operation = schema[path][method]
