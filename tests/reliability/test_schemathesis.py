@@ -1,8 +1,8 @@
 """Schemathesis against the service's own OpenAPI schema, over real HTTP (uvicorn on loopback).
 
-Every operation is fuzzed with valid and invalid requests (bounded: 8 examples per operation and role,
-20 under CI, TABLESIDE_FUZZ_EXAMPLES to change it
-so CI stays within minutes), anonymously, as a viewer (writes) and as an admin. Properties:
+Every operation is fuzzed with valid and invalid requests, anonymously, as a viewer (writes) and as
+an admin; bounded so CI stays within minutes: 8 examples per operation and role, 20 under CI
+(TABLESIDE_FUZZ_EXAMPLES overrides). Properties:
 no 5xx; every error is JSON with a `detail` message; a write (POST/PUT/PATCH/DELETE other than
 logging in/out and validating) never succeeds without a token or with the viewer role, and then
 the stored data is unchanged to the byte.
