@@ -35,13 +35,15 @@ class SimBody:
     """
 
     def __init__(self, map_file: dict, robot_file: dict, rng: np.random.Generator,
-                 start=None, n_tables: int = 2, loop: bool = False, difficulty: str = "normal"):
+                 start=None, n_tables: int = 2, loop: bool = False, difficulty: str = "normal",
+                 route=None):
         self.map = map_file
         self.robot_file = robot_file
         self.rng = rng
         self.n_tables = n_tables
         self.loop = loop
-        start, legs = plan_service_route(map_file, rng, start=start, n_tables=n_tables)
+        start, legs = plan_service_route(map_file, rng, start=start, n_tables=n_tables,
+                                         table_numbers=route)
         self.start_pose = tuple(float(v) for v in start)
         self.planned: list[Leg] = list(legs)
         self.follower = RouteFollower(legs)

@@ -227,12 +227,20 @@ def table_stop(space: FreeSpace, table: dict, from_xy: np.ndarray) -> tuple[np.n
 
 def plan_service_route(map_file: dict, rng: np.random.Generator, start=None,
                        n_tables: int = 3, table_dwell: float = 2.0,
-                       pantry_dwell: float = 5.0) -> tuple[np.ndarray, list[Leg]]:
-    """Start (x, y, yaw) and the legs: `n_tables` random tables, then the pantry.
+                       pantry_dwell: float = 5.0,
+                       table_numbers=None) -> tuple[np.ndarray, list[Leg]]:
+    """Start (x, y, yaw) and the legs: `n_tables` random tables (or the tables
+    `table_numbers`, in that order), then the pantry.
 
     `start` is (x, y, yaw) or None for a random free pose (seeded by `rng`)."""
     if n_tables < 0:
         raise ValueError(f"n_tables must be 0 or more, got {n_tables}")
+    by_number = {t["number"]: t for t in map_file.get("tables") or []}
+    if table_numbers is not None:
+        unknown = [n for n in table_numbers if n not in by_number]
+        if unknown:
+            raise ValueError(f"the route names tables {unknown} the map does not have "
+                             f"(tables are {sorted(by_number)})")
     space = FreeSpace(map_file)
     if start is None:
         xy = space.random_free_point(rng)
@@ -241,9 +249,11 @@ def plan_service_route(map_file: dict, rng: np.random.Generator, start=None,
     legs: list[Leg] = []
     here = start[:2]
     tables = list(map_file.get("tables") or [])
-    order = rng.permutation(len(tables))[: min(n_tables, len(tables))]
-    for idx in order:
-        table = tables[int(idx)]
+    if table_numbers is not None:
+        chosen = [by_number[n] for n in table_numbers]
+    else:
+        chosen = [tables[int(i)] for i in rng.permutation(len(tables))[: min(n_tables, len(tables))]]
+    for table in chosen:
         goal, yaw = table_stop(space, table, here)
         legs.append(Leg(space.astar(here, goal), CRUISE_SPEED, yaw, table_dwell,
                         f"table {table['number']}"))

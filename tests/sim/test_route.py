@@ -120,3 +120,10 @@ def test_maps_with_nothing_to_serve_or_drive_around():
         plan_service_route({"tables": [], "pantry": None}, np.random.default_rng(0))
     with pytest.raises(ValueError, match="n_tables"):
         plan_service_route(demo_map(), np.random.default_rng(0), n_tables=-1)
+
+
+def test_a_named_route_serves_those_tables_in_order(demo):
+    start, legs = plan_service_route(demo, np.random.default_rng(2), table_numbers=[9, 3])
+    assert [l.label for l in legs] == ["table 9", "table 3", "pantry line-up", "pantry"]
+    with pytest.raises(ValueError, match=r"tables \[42\]"):
+        plan_service_route(demo, np.random.default_rng(2), table_numbers=[3, 42])
