@@ -3,7 +3,7 @@
 Design (what is printed is what is read: the reader's templates come from `render_sign`):
 
 * An RGBA square; the sign's outer circle touches the image edges; transparent outside it.
-* Outer ring, radius 1.0 → `RING_INNER_RATIO` (0.70) of the sign radius, in a saturated blue-violet,
+* Outer ring, radius 1.0 → `RING_INNER_RATIO` (0.76) of the sign radius, in a saturated blue-violet,
   RGB (170, 0, 255), hue 280° (OpenCV hue 140). Why this colour: a restaurant is full of wood and
   leather (orange-brown, hue 20–40°), skin (hue 0–30°), red food, sauces, wine and table cloths (hue
   330–20°), green plants (90–150°) and white/grey crockery (unsaturated). A 280° violet is ≥ 60° of
@@ -11,9 +11,10 @@ Design (what is printed is what is read: the reader's templates come from `rende
   channel is ~0, so its saturation stays near 1 under gain and gamma changes, and white-balance
   shifts of ±25 % move its hue by less than 15°. HSV segmentation therefore has a wide margin.
 * A white inner disk with the number 1–999 in bold black Hershey Duplex strokes (OpenCV's built-in
-  vector font: every machine with the pinned OpenCV draws exactly the same glyphs). The layout
+  vector font: every machine with the pinned OpenCV draws exactly the same glyphs), except the
+  zero, drawn as a plain oval because Hershey's slashed zero reads as an 8 from a few metres. The layout
   depends only on the number of digits (Hershey digits are monospaced), so a digit count fixes the
-  text box: it is scaled to fit inside 0.88 of the inner disk.
+  text box: it is scaled to fit inside 0.95 of the inner disk.
 * Double-sided: the back face is printed as a second, unmirrored copy glued back to back with the
   same "up", so a camera behind the sign reads the number directly (never mirrored). `synth`
   renders the back face that way.
@@ -29,9 +30,9 @@ import numpy as np
 RING_RGB = (170, 0, 255)
 RING_HUE_OPENCV = 140
 #: Radius of the white inner disk as a fraction of the sign's outer radius.
-RING_INNER_RATIO = 0.70
+RING_INNER_RATIO = 0.76
 #: The text box is kept inside this fraction of the inner disk radius.
-TEXT_RADIUS_RATIO = 0.88
+TEXT_RADIUS_RATIO = 0.95
 DEFAULT_DIAMETER_M = 0.30
 MIN_NUMBER, MAX_NUMBER = 1, 999
 
@@ -52,13 +53,41 @@ def check_number(number) -> int:
     return n
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=16)
+def _glyph(ch: str) -> np.ndarray:
+    """One digit drawn at the large scale in a cell of one advance width (white ink on black)."""
+    (adv, h), _ = cv2.getTextSize("8", _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    pad = _FONT_THICKNESS // 2 + 2
+    cell = np.zeros((h + 2 * pad, adv + 2 * pad), np.uint8)
+    if ch == "0":
+        # Hershey's zero is slashed, and at a distance a slashed 0 reads as an 8: draw a plain oval
+        # in the box the font's own zero occupies.
+        probe = np.zeros_like(cell)
+        cv2.putText(probe, "0", (pad, h + pad), _FONT, _FONT_SCALE, 255, _FONT_THICKNESS, cv2.LINE_AA)
+        ys, xs = np.nonzero(probe > 127)
+        half = _FONT_THICKNESS / 2.0
+        centre = ((xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0)
+        axes = ((xs.max() - xs.min()) / 2.0 - half + 0.5, (ys.max() - ys.min()) / 2.0 - half + 0.5)
+        sh = 4
+        cv2.ellipse(cell, (int(round(centre[0] * 16)), int(round(centre[1] * 16))),
+                    (int(round(axes[0] * 16)), int(round(axes[1] * 16))), 0, 0, 360, 255,
+                    _FONT_THICKNESS, cv2.LINE_AA, sh)
+    else:
+        cv2.putText(cell, ch, (pad, h + pad), _FONT, _FONT_SCALE, 255, _FONT_THICKNESS, cv2.LINE_AA)
+    return cell
+
+
+@lru_cache(maxsize=64)
 def _text_canvas(text: str) -> np.ndarray:
-    """The number drawn once at a large scale (white ink on black, uint8), box by advance widths."""
-    (w, h), _baseline = cv2.getTextSize(text, _FONT, _FONT_SCALE, _FONT_THICKNESS)
-    pad = _FONT_THICKNESS
-    canvas = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)
-    cv2.putText(canvas, text, (pad, h + pad), _FONT, _FONT_SCALE, 255, _FONT_THICKNESS, cv2.LINE_AA)
+    """The number drawn once at a large scale (white ink on black, uint8); its box is the digits'
+    advance widths (Hershey digits are monospaced), so the layout depends only on the digit count."""
+    (adv, h), _ = cv2.getTextSize("8", _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    pad = _FONT_THICKNESS // 2 + 2  # just enough to hold the stroke's half-width
+    canvas = np.zeros((h + 2 * pad, len(text) * adv + 2 * pad), np.uint8)
+    for j, ch in enumerate(text):
+        g = _glyph(ch)
+        region = canvas[:, j * adv:j * adv + g.shape[1]]
+        np.maximum(region, g, out=region)
     return canvas
 
 

@@ -64,14 +64,25 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def facing_camera(position, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+def facing_camera(position, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0,
+                  aim: bool = False) -> np.ndarray:
     """T_camera_patch of a patch at `position` (camera frame) facing the camera, then turned.
 
     yaw turns the patch about its vertical axis (camera −y), pitch about its horizontal axis, roll
-    in its plane. With all zero the patch's +z points at the camera (−z of the camera), its x along
-    the camera's x and its y up (camera −y).
+    in its plane. With all zero the patch's +z points along the camera's −z (or, with `aim`, at the
+    camera's centre, so yaw is the angle between the sign's normal and the line of sight), its y up
+    (towards camera −y) and x completing a right-handed frame.
     """
-    R0 = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # patch x→cam x, y→−y (up), z→−z
+    if aim:
+        z = -np.asarray(position, dtype=np.float64)
+        z /= np.linalg.norm(z)
+        up = np.array([0.0, -1.0, 0.0])
+        y = up - (up @ z) * z
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        R0 = np.column_stack([x, y, z])
+    else:
+        R0 = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # patch x→cam x, y→−y (up), z→−z
     R = R0 @ rot_y(yaw) @ rot_x(pitch) @ rot_z(roll)
     return pose_matrix(R, position)
 
@@ -84,7 +95,7 @@ class Patch:
     width_m: float
     height_m: float
     double_sided: bool = True
-    depth_hint: float | None = None
+    antialias_sigma: float = 0.0  # texture-pixel blur before warping: the camera pixel's footprint
 
 
 @dataclass
@@ -112,16 +123,21 @@ class Conditions:
         raise TypeError("conditions must be a Conditions, a dict or None")
 
 
-def sign_patch(number: int, T_camera_sign, diameter_m: float, texture_px: int = 256) -> Patch:
+def sign_patch(number: int, T_camera_sign, diameter_m: float, texture_px: int = 256,
+               antialias_sigma: float = 0.0) -> Patch:
     rgba = render_sign(number, texture_px)
     bgra = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA)
-    return Patch(bgra, T_camera_sign, diameter_m, diameter_m, double_sided=True)
+    return Patch(bgra, T_camera_sign, diameter_m, diameter_m, double_sided=True, antialias_sigma=antialias_sigma)
 
 
-def _texture_px_for(patch_size_m: float, depth_m: float, fx: float) -> int:
-    """A texture resolution about twice the projected size, clamped (poor man's mip-mapping)."""
+def texture_px_for(patch_size_m: float, depth_m: float, fx: float) -> tuple[int, float]:
+    """(texture size, anti-alias sigma): about two texels per image pixel, pre-blurred so that bilinear
+    warping integrates over the camera pixel's footprint instead of aliasing (poor man's mip-map)."""
     projected = fx * patch_size_m / max(depth_m, 0.05)
-    return int(np.clip(2 ** np.ceil(np.log2(max(2.0 * projected, 32))), 32, 1024))
+    tex = int(np.clip(np.ceil(2.0 * projected), 32, 1024))
+    texels_per_px = tex / max(projected, 1.0)
+    sigma = 0.5 * texels_per_px if texels_per_px > 1.0 else 0.0
+    return tex, float(sigma)
 
 
 def _patch_homography(patch: Patch, P: np.ndarray, R_rect: np.ndarray, front: bool) -> np.ndarray | None:
@@ -189,6 +205,8 @@ def _background_pair(background, h: int, w: int, rng) -> tuple[np.ndarray, np.nd
 
 def _composite(image_f: np.ndarray, patch: Patch, H: np.ndarray, size: tuple[int, int]) -> None:
     tex = patch.texture
+    if patch.antialias_sigma > 0.3:
+        tex = cv2.GaussianBlur(tex, (0, 0), patch.antialias_sigma)
     if tex.ndim == 2:
         tex = cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR)
     if tex.shape[2] == 3:
@@ -300,8 +318,8 @@ def render_stereo_pair(calib: StereoCalibration, signs, background=None, rng: np
         number, T, diameter = item
         M = as_matrix4(T)
         depth = max(float(M[2, 3]), 0.05)
-        tex_px = _texture_px_for(diameter, depth, calib.fx * max(1, Conditions.coerce(conditions).supersample))
-        patches.append(sign_patch(number, M, float(diameter), tex_px))
+        tex_px, sigma = texture_px_for(diameter, depth, calib.fx * max(1, Conditions.coerce(conditions).supersample))
+        patches.append(sign_patch(number, M, float(diameter), tex_px, sigma))
     patches.extend(extra_patches)
     return render_patches(calib, patches, background=background, rng=rng, conditions=conditions)
 

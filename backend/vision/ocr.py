@@ -1,0 +1,230 @@
+"""Reading the table number: frontal rectification of the detected disk and template matching.
+
+Paper §2.4, eq. 14–15: the number is recognised by correlating the character image Y with a
+template T_i per class and taking the best similarity S_i; "if max S_i > λ, Y is T_i, else refuse".
+Here the templates are whole signs, one per table number, rendered by `signs.render_sign` (what is
+printed is what is read) and the similarity is the zero-mean normalised cross-correlation
+
+    S_i = Σ (Y − Ȳ)(T_i − T̄_i) / sqrt(Σ (Y − Ȳ)² · Σ (T_i − T̄_i)²)
+
+over the inner disk: eq. 15's Σ Y·T_i / Σ T_i made invariant to the image's gain and offset (eq. 15
+on binary images scores a blotch of ink as high as the right digits; NCC does not).
+
+Steps:
+1. Rectify: the fitted outer ellipse is mapped to a frontal disk of radius `CANON_RADIUS` px by the
+   symmetric affine that turns the ellipse into a circle (a sign is a circle; the symmetric map
+   adds no rotation). Small in-plane rotations (camera roll, head tilt) and ±2 px registration
+   errors are searched.
+2. Stage 1: every candidate number, 3 rotations, blurred templates → the 10 best numbers.
+3. Stage 2: those 10, 5 rotations × 5×5 shifts, templates blurred to the observation's
+   resolution → S_i per number.
+4. Decide: the best number if S_best ≥ λ (`READ_LAMBDA`) and S_best − S_second ≥ μ (`READ_MARGIN`),
+   else None (a rejection only waits for the next frame; a misread sends a robot to a wrong table).
+
+Double-sided signs: the back face is printed unmirrored (see `signs`), so both faces read with
+the same templates; no mirrored search is needed, which also keeps "12" from matching a mirrored "21".
+
+λ and μ calibration (`bench/vision.py --calibrate-reader`): render 600 signs with random numbers
+1–999 at 0.5–6 m, yaw ±60°, with random gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG
+≥ 70, collect (S_best, margin) for correct and wrong top-1 reads, and set λ and μ above every
+wrong read with a safety factor, keeping ≥ 98 % of correct reads within 2 m. On seed 1234 the wrong
+top-1 reads (all beyond 4.5 m, radius < 14 px) reached S ≤ 0.71 and margin ≤ 0.05; λ = 0.62 with
+μ = 0.08 rejected all of them while keeping the correct reads' median S ≈ 0.93. Tests check the
+targets on other seeds and harder conditions.
+"""
+from __future__ import annotations
+
+import threading
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from backend.vision import signs as _signs
+from backend.vision.signs import MAX_NUMBER, MIN_NUMBER, check_number, render_sign, text_box
+
+CANON_RADIUS = 32.0
+_HALF = 24  # canonical read window is 42×42, centred on the sign centre
+_PAD = 2    # extra pixels for the shift search
+READ_RADIUS = 0.745 * CANON_RADIUS  # inside the inner disk with a margin for the ring's blur
+READ_LAMBDA = 0.60
+READ_MARGIN = 0.30
+STAGE1_SIGMA = 1.4
+STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
+STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
+STAGE2_TOP = 12
+
+_yy, _xx = np.mgrid[0:2 * _HALF, 0:2 * _HALF]
+_MASK = np.hypot(_xx - (_HALF - 0.5), _yy - (_HALF - 0.5)) <= READ_RADIUS
+_MASK_IDX = np.flatnonzero(_MASK.ravel())
+
+
+def _normalise_rows(X: np.ndarray) -> np.ndarray:
+    X = X - X.mean(axis=1, keepdims=True)
+    n = np.linalg.norm(X, axis=1, keepdims=True)
+    return X / np.maximum(n, 1e-6)
+
+
+class TemplateBank:
+    """Canonical grey crops of every candidate sign (rendered once, lazily, thread-safe)."""
+
+    def __init__(self, numbers=None):
+        nums = range(MIN_NUMBER, MAX_NUMBER + 1) if numbers is None else sorted({check_number(n) for n in numbers})
+        self.numbers = np.array(list(nums), dtype=np.int32)
+        if self.numbers.size == 0:
+            raise ValueError("no candidate numbers")
+        size = int(2 * CANON_RADIUS)
+        o = int(CANON_RADIUS) - _HALF - _PAD
+        crops = [_render_crop(int(n)) for n in self.numbers]
+        self.allowed = frozenset(int(n) for n in self.numbers)
+        self.crops = np.stack(crops)  # (N, 36, 36), sign centre at (17.5, 17.5)
+        s1 = np.stack([cv2.GaussianBlur(c, (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD] for c in self.crops])
+        self.stage1 = _normalise_rows(s1.reshape(len(s1), -1)[:, _MASK_IDX]).astype(np.float32)
+
+    def stage2(self, idx: np.ndarray, sigma: float) -> np.ndarray:
+        t = np.stack([cv2.GaussianBlur(self.crops[i], (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for i in idx])
+        return _normalise_rows(t.reshape(len(t), -1)[:, _MASK_IDX]).astype(np.float32)
+
+
+_BANKS: dict[tuple | None, TemplateBank] = {}
+_BANK_LOCK = threading.Lock()
+
+
+def template_bank(numbers=None) -> TemplateBank:
+    key = None if numbers is None else tuple(sorted({int(n) for n in numbers}))
+    with _BANK_LOCK:
+        bank = _BANKS.get(key)
+        if bank is None:
+            bank = TemplateBank(key)
+            _BANKS[key] = bank
+        return bank
+
+
+def rectify_sign(grey: np.ndarray, center, shape_matrix: np.ndarray, rotation: float = 0.0,
+                 pad: int = _PAD) -> np.ndarray:
+    """The canonical frontal view (float32, (2·(16+pad))² px) of a detected sign, rotated in-plane by `rotation`."""
+    c, s = np.cos(rotation), np.sin(rotation)
+    A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
+    n = 2 * (_HALF + pad)
+    mid = n / 2.0 - 0.5
+    M = np.hstack([A, (np.asarray(center, float) - A @ np.array([mid, mid])).reshape(2, 1)])
+    return cv2.warpAffine(grey, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _crop(number: int) -> np.ndarray:
+    """The canonical grey crop of one number's sign (the full bank's pixels when it is built)."""
+    full = _BANKS.get(None)
+    if full is not None:
+        return full.crops[int(number) - MIN_NUMBER]
+    return _render_crop(int(number))
+
+
+@lru_cache(maxsize=4096)
+def _render_crop(number: int) -> np.ndarray:
+    size = int(2 * CANON_RADIUS)
+    o = int(CANON_RADIUS) - _HALF - _PAD
+    rgba = render_sign(int(number), size)
+    grey = cv2.cvtColor(np.ascontiguousarray(rgba[..., :3]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return grey[o:o + 2 * (_HALF + _PAD), o:o + 2 * (_HALF + _PAD)]
+
+
+def one_digit_variants(number: int) -> list[int]:
+    """Every valid table number that differs from `number` in exactly one digit (the hardest confusers)."""
+    text = str(number)
+    out = []
+    for j in range(len(text)):
+        for d in "0123456789":
+            if d == text[j] or (j == 0 and d == "0"):
+                continue
+            out.append(int(text[:j] + d + text[j + 1:]))
+    return out
+
+
+def _templates(numbers, sigma: float) -> np.ndarray:
+    t = np.stack([cv2.GaussianBlur(_crop(int(n)), (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for n in numbers])
+    return _normalise_rows(t.reshape(len(t), -1)[:, _MASK_IDX]).astype(np.float32)
+
+
+def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
+                numbers=None) -> tuple[int | None, float, float]:
+    """(number or None, S_best, margin) of one detected sign in a grey image (float32 or uint8).
+
+    The number is None (rejected) unless S_best ≥ λ and the relative margin ≥ μ.
+    """
+    candidate, best, margin = best_candidate(grey, center, shape_matrix, radius_px, numbers)
+    if candidate is None or best < READ_LAMBDA or margin < READ_MARGIN:
+        return None, best, margin
+    return candidate, best, margin
+
+
+def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
+                   numbers=None) -> tuple[int | None, float, float]:
+    """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
+    bank = template_bank(numbers)
+    if grey.dtype != np.float32:
+        grey = grey.astype(np.float32)
+    views = [rectify_sign(grey, center, shape_matrix, r) for r in STAGE2_ROTATIONS]
+    # Stage 1: blurred, centred, three rotations.
+    s1_obs = []
+    for r in STAGE1_ROTATIONS:
+        k = int(np.argmin(np.abs(STAGE2_ROTATIONS - r)))
+        v = cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD]
+        s1_obs.append(v.ravel()[_MASK_IDX])
+    O1 = np.stack(s1_obs)
+    if np.max(O1.std(axis=1)) < 2.0:
+        return None, 0.0, 0.0  # a blank disk: nothing printed to read
+    O1 = _normalise_rows(O1).astype(np.float32)
+    s1 = (bank.stage1 @ O1.T).max(axis=1)
+    top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
+
+    # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
+    obs = []
+    n = 2 * _HALF
+    for vb in views:
+        for dy in range(0, 2 * _PAD + 1):
+            for dx in range(0, 2 * _PAD + 1):
+                obs.append(vb[dy:dy + n, dx:dx + n].ravel()[_MASK_IDX])
+    O2 = _normalise_rows(np.stack(obs)).astype(np.float32)
+    top_numbers = [int(bank.numbers[i]) for i in top]
+    # The template blur that best matches the observation: the camera's blur in canonical pixels.
+    to_canon = CANON_RADIUS / max(radius_px, 1.0)
+    sigma, s2 = None, None
+    for image_sigma in (0.45, 0.8, 1.2):
+        sig = float(np.clip(image_sigma * to_canon, 0.4, 4.0))
+        sc = (_templates(top_numbers, sig) @ O2.T).max(axis=1)
+        if s2 is None or sc.max() > s2.max():
+            sigma, s2 = sig, sc
+    number = top_numbers[int(np.argmax(s2))]
+    # Relative margin against every competitor c (the other top numbers and all one-digit variants):
+    # t_c = (S_best − S_c) / (1 − NCC(T_best, T_c)); 1 = the view is exactly the best template,
+    # 0 = halfway between the two, so a fixed threshold means the same whether the two templates
+    # differ a lot ("1" vs "888") or little ("180" vs "186"). If a variant beats the current best
+    # (stage 1 can miss it), it becomes the best and its own variants are checked in turn.
+    allowed = bank.allowed
+    for _ in range(4):
+        rivals = sorted((set(top_numbers) | set(one_digit_variants(number))) - {number})
+        T = _templates([number] + rivals, sigma)
+        S = (T @ O2.T).max(axis=1)
+        k = int(np.argmax(S))
+        if k == 0:
+            break
+        if rivals[k - 1] not in allowed:
+            # a number outside the candidates fits better: this is not confidently any candidate
+            return number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), 1e-3))
+        number = rivals[k - 1]
+    best = float(S[0])
+    sim = T[1:] @ T[0]
+    t = (S[0] - S[1:]) / np.maximum(1.0 - sim, 1e-3)
+    margin = float(np.min(t)) if t.size else 1.0
+    return number, best, margin
+
+
+def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
+    """Fill `number`, `read_score` and `read_margin` of each detection in place; returns them."""
+    if grey is None:
+        grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+    g = grey.astype(np.float32)
+    for d in detections:
+        d.number, d.read_score, d.read_margin = read_number(g, d.center_px, d.shape_matrix(), d.radius_px, numbers)
+    return detections
