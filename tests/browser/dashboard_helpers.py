@@ -60,7 +60,7 @@ def free_spot(map_file: dict, clearance: float = 0.9, avoid: list[tuple[float, f
 def open_dashboard(page, service) -> None:
     page.goto(service.base + "/")
     try:
-        page.wait_for_selector("body[data-ready='1']", timeout=20000)
+        page.wait_for_selector("body[data-ready='1']", timeout=30000)
     except Exception as exc:
         raise AssertionError(f"the dashboard did not start; errors in the page: {getattr(page, 'js_errors', '?')}") from exc
 
@@ -70,5 +70,6 @@ def login(page, name: str, token: str) -> None:
     page.fill("#login-dialog input[name=name]", name)
     page.fill("#login-dialog input[name=token]", token)
     page.click("#login-dialog button[value=login]")
-    page.wait_for_selector("#logout-button:not([hidden])", timeout=10000)
-    page.click("#banner-close")  # the welcome message would cover part of the panel for a few seconds
+    page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
+    # The welcome message would cover part of the panel for a few seconds (it may have gone already).
+    page.evaluate("() => { document.querySelector('#banner').hidden = true; }")

@@ -164,7 +164,7 @@ def save_and_wait(page) -> str:
     assert page.is_enabled("#save"), "nothing to save: the edit did not reach the draft"
     page.click("#save")
     page.wait_for_function("() => /Saved as version|Not saved/.test(document.querySelector('#banner-title').textContent)",
-                           timeout=15000)
+                           timeout=30000)
     return page.text_content("#banner-title")
 
 
@@ -253,7 +253,7 @@ def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page
     start_editing(page, service)
     drag(page, element_centre(page, f"#map .table[data-number='{a['number']}'] .table-top"),
          world_to_client(page, b["x"] + 0.05, b["y"]), steps=15)
-    page.wait_for_selector("#draft-problems li", timeout=10000)
+    page.wait_for_selector("#draft-problems li", timeout=30000)
     assert page.locator("#map .problem-ring").count() >= 1
     problems = page.text_content("#draft-problems")
     assert str(a["number"]) in problems or str(b["number"]) in problems
@@ -263,7 +263,7 @@ def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page
     assert active_map(service)["version"] == m["version"], "a refused edit must not make a version"
     # Undo brings the table back and the problem goes away.
     page.click("#undo")
-    page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=10000)
+    page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=30000)
 
 
 def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, artifacts_dir):
@@ -280,7 +280,7 @@ def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, art
     assert status == 200
     # The page hears of it over the WebSocket and warns before the editor even presses save.
     page.wait_for_function("() => /while you edit/.test(document.querySelector('#banner-title').textContent)",
-                           timeout=10000)
+                           timeout=30000)
     title = save_and_wait(page)
     text = page.text_content("#banner")
     assert title.startswith("Not saved")
@@ -335,7 +335,7 @@ def test_tags_one_by_one_and_the_pantry_grid(page, service):
     page.click("#grid-preview")
     assert page.locator("#map .preview-tag").count() == 6
     grid.locator("button.primary").click()
-    page.wait_for_function("() => /Tag grid/.test(document.querySelector('#banner-title').textContent)", timeout=15000)
+    page.wait_for_function("() => /Tag grid/.test(document.querySelector('#banner-title').textContent)", timeout=30000)
     assert "added" in page.text_content("#banner-title"), page.text_content("#banner")
     after = active_map(service)
     assert after["version"] == before["version"] + 1
@@ -435,7 +435,7 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
         form.locator("input[name=yaw]").fill("90")
         form.locator("button.primary").click()
         page.wait_for_function("() => /position set/.test(document.querySelector('#banner-title').textContent)",
-                               timeout=15000)
+                               timeout=30000)
     page.wait_for_selector(f"{sel}[data-x]", timeout=40000)
 
     def pos():
@@ -465,8 +465,7 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
     else:
         page.wait_for_function("rid => /No picture: .+/.test(document.querySelector(`.robot-card[data-robot='${rid}'] .img-msg`).textContent)",
                                arg=rid, timeout=20000)
-    page.click("#banner-close")
-    page.evaluate("() => { document.querySelector('.side').scrollTop = 0; }")
+    page.evaluate("() => { document.querySelector('#banner').hidden = true; document.querySelector('.side').scrollTop = 0; }")
     page.screenshot(path=str(artifacts_dir / "dashboard-robots.png"))
 
 

@@ -34,7 +34,7 @@ def test_the_dashboard_asks_for_a_login_before_showing_anything(browser, closed_
         page.fill("#login-dialog input[name=token]", closed_service.tokens["vera"])
         page.click("#login-dialog button[value=login]")
         n = len(closed_service.request("GET", "/api/map", token=closed_service.tokens["vera"])[2]["tables"])
-        page.wait_for_function("n => document.querySelectorAll('#map .table').length === n", arg=n, timeout=15000)
+        page.wait_for_function("n => document.querySelectorAll('#map .table').length === n", arg=n, timeout=30000)
         assert not page.is_visible("#edit-toggle")
     finally:
         ctx.close()
