@@ -324,7 +324,7 @@ def test_a_flipped_bit_never_moves_a_tag(map_id, x_mm, y_mm, byte, bit):
     assert (record.map_id, record.x_mm, record.y_mm) == (map_id, x_mm, y_mm)
 
 
-# |x| <= 1e300: beyond that `x * 1000` overflows, which the xfail test below pins down.
+# |x| <= 1e300 here; beyond that `x * 1000` overflows, the case the test below pins down.
 coordinate = st.one_of(st.floats(min_value=-1e300, max_value=1e300), st.sampled_from([float("nan"), float("inf")]),
                        st.integers(-10**6, 10**6))
 
@@ -341,8 +341,6 @@ def test_tag_record_encoder_refuses_impossible_coordinates(x, y, map_id):
     assert abs(record.x - x) <= 0.0005 + 1e-9 and abs(record.y - y) <= 0.0005 + 1e-9
 
 
-@pytest.mark.xfail(strict=True, reason="drivers/tag_format.py _to_mm: round(value * 1000) raises OverflowError "
-                                        "(not the documented ValueError) for a finite x > 1.8e305 m")
 def test_tag_record_encoder_refuses_a_huge_finite_coordinate_with_value_error():
     with pytest.raises(ValueError, match="does not fit"):
         tag_format.encode_record(1, 1e306, 0.0)

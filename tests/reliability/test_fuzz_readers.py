@@ -116,8 +116,6 @@ def test_log_reader_refuses_a_directory_without_a_log(tmp_path):
         list(read_log(tmp_path))
 
 
-@pytest.mark.xfail(strict=True, reason="drivers/log.py read_log: a log.jsonl that is not UTF-8 raises "
-                                        "UnicodeDecodeError, not LogFormatError naming the line")
 def test_log_reader_on_binary_garbage_names_the_line(tmp_path):
     (tmp_path / "log.jsonl").write_bytes(b'{"t": 1, "type": "gyro", "yaw": 0}\n\xff\xfe\x00garbage\n')
     with pytest.raises(LogFormatError) as info:
