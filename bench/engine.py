@@ -117,6 +117,19 @@ def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0
 
 
 def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
+    """Replay + score one log; the figures are kept beside the log so a rerun only reports."""
+    import numpy as np
+    cache = Path(logdir) / ("eval-oracle.json" if oracle else "eval.json")
+    if cache.is_file():
+        out = json.loads(cache.read_text())
+        out["_samples"] = {k: np.asarray(v) for k, v in out["_samples"].items()}
+        return out
+    out = _evaluate_one(logdir, workers, oracle)
+    cache.write_text(json.dumps({**out, "_samples": {k: np.asarray(v).tolist() for k, v in out["_samples"].items()}}))
+    return out
+
+
+def _evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
     from backend.evaluation import public, replay, score
     res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers)
     run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)

@@ -13,6 +13,7 @@ def register(sub) -> None:
     p.add_argument("logdir", type=Path)
     p.add_argument("--out", type=Path, required=True, help="POSES.jsonl to write")
     p.add_argument("--no-vision", action="store_true", help="skip the stereo frames (odometry, gyro, RFID only)")
+    p.add_argument("--workers", type=int, default=None, help="processes for vision (default: up to 4 cores)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_replay)
 
@@ -21,6 +22,7 @@ def register(sub) -> None:
     p.add_argument("--poses", type=Path, nargs="+", help="score these POSES.jsonl (one per LOGDIR) instead of replaying")
     p.add_argument("--plot", type=Path, help="PNG of truth, estimate and fixes (the first log)")
     p.add_argument("--no-vision", action="store_true")
+    p.add_argument("--workers", type=int, default=None, help="processes for vision (default: up to 4 cores)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
@@ -32,14 +34,16 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
-def _replay(logdir: Path, no_vision: bool):
+def _replay(logdir: Path, no_vision: bool, workers: int | None = None):
     from backend.evaluation import EvaluationError, replay
     from drivers.log import LogFormatError
 
     if not logdir.is_dir():
         raise CliError(f"{logdir} is not a directory")
     try:
-        return replay(logdir, use_vision=not no_vision)
+        if workers is not None and workers < 1:
+            raise CliError("--workers must be at least 1")
+        return replay(logdir, use_vision=not no_vision, workers=workers)
     except (EvaluationError, LogFormatError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     except ValueError as exc:  # a robot or map file with a bad field
@@ -49,7 +53,7 @@ def _replay(logdir: Path, no_vision: bool):
 def cmd_replay(args) -> int:
     from backend.evaluation import write_poses
 
-    res = _replay(args.logdir, args.no_vision)
+    res = _replay(args.logdir, args.no_vision, args.workers)
     write_poses(res.poses, args.out)
     summary = {"poses": len(res.poses), "out": str(args.out), "log_duration_s": res.log_duration,
                "wall_time_s": res.wall_time,
@@ -76,7 +80,7 @@ def cmd_evaluate(args) -> int:
                 poses, truth, fixes = read_poses(args.poses[i]), read_truth(logdir), []
                 start = float(truth[0, 0]) if truth.size else None
             else:
-                res = _replay(logdir, args.no_vision)
+                res = _replay(logdir, args.no_vision, args.workers)
                 poses, truth, fixes, map_file, start = res.poses, res.truth, res.fixes, res.map_file, res.start_t
             run = score(poses, truth, map_file, fixes, start_t=start)
         except (EvaluationError, FileNotFoundError) as exc:
