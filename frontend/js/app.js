@@ -697,10 +697,13 @@ export function describeFix(f) {
   }
   const tags = f.tags || f.uids;
   if (Array.isArray(tags) && tags.length) parts.push('tags ' + tags.map((t) => (typeof t === 'object' ? `${t.uid}${t.reader ? ` (${t.reader})` : ''}` : t)).join(', '));
+  if (f.uid != null) parts.push(`tag ${f.uid}${f.reader ? ` under the ${f.reader} reader` : ''}`);
   if (Array.isArray(f.residuals) && f.residuals.length) parts.push('residuals ' + f.residuals.map((x) => `${(Number(x) * 100).toFixed(1)} cm`).join(', '));
   const reason = f.reason || f.why;
   if (reason) parts.push(`because ${reason}`);
-  const shown = new Set(['kind', 'source', 'type', 'signs', 'numbers', 'landmarks', 'tables', 'tags', 'uids', 'residuals', 'reason', 'why', 't', 'stamp', 'cov']);
+  if (Number.isFinite(f.x) && Number.isFinite(f.y)) parts.push(`→ (${f.x.toFixed(2)}, ${f.y.toFixed(2)}) m`);
+  const shown = new Set(['kind', 'source', 'type', 'signs', 'numbers', 'landmarks', 'tables', 'tags', 'uids', 'uid', 'reader', 'residuals',
+    'reason', 'why', 't', 'stamp', 'cov', 'x', 'y']);
   for (const [k, v] of Object.entries(f)) if (!shown.has(k) && v != null && typeof v !== 'object') parts.push(`${k.replaceAll('_', ' ')} ${fmt(v)}`);
   return `${kind ? kind + ': ' : ''}${parts.join(' · ') || fmt(f)}`;
 }

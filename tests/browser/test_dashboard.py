@@ -493,6 +493,8 @@ def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
         return {
           fix: a.describeFix({t: 10, source: 'landmark', signs: [{number: 4, score: 0.934}, {number: 8, score: 0.88}], residuals: [0.012, 0.021]}),
           tag: a.describeFix({t: 11, source: 'rfid', tags: [{uid: '04AB12', reader: 'middle'}]}),
+          engineTag: a.describeFix({t: 11, source: 'rfid', uid: '04AB12', reader: 'left', x: 5.0, y: 7.05}),
+          engineSigns: a.describeFix({t: 12, source: 'landmark', signs: [3, 7], x: 2.5, y: 1.25}),
           rej: a.describeRejection({t: 8, kind: 'landmark', reason: 'unknown_number', detail: 'read 31, not on the map'}, 12),
           diff: a.diffLines({tables: {added: [{number: 20, x: 1, y: 2}], removed: [{number: 3}],
                                       changed: [{number: 5, fields: {sign_yaw: {from: 0, to: Math.PI / 2}, x: {from: 1.5, to: 2.25}}}]},
@@ -502,6 +504,8 @@ def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
         }; }""")
     assert out["fix"] == "table sign: table 4 (score 0.93), table 8 (score 0.88) · residuals 1.2 cm, 2.1 cm"
     assert out["tag"] == "floor tag: tags 04AB12 (middle)"
+    assert out["engineTag"] == "floor tag: tag 04AB12 under the left reader · → (5.00, 7.05) m"
+    assert out["engineSigns"] == "table sign: table 3, table 7 · → (2.50, 1.25) m"
     assert out["rej"] == "table sign: unknown number — read 31, not on the map (4 s ago)"
     assert out["diff"] == ["add table 20 at (1, 2) m", "remove table 3",
                            "change table 5 (sign yaw 0° → 90°, x 1.50 → 2.25)", "add 9 tags"]
