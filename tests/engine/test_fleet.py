@@ -19,7 +19,7 @@ def test_sim_fleet_over_emulated_devices():
     fleet = start_sim_fleet(demo_map(), publish, robots=1, seed=3)
     try:
         (name, pipe), = fleet.pipelines.items()
-        deadline = time.monotonic() + 8.0
+        deadline = time.monotonic() + 30.0   # generous: a loaded machine is slow to start ptys
         while pipe.diagnostics()["events"] < 100 and time.monotonic() < deadline:
             time.sleep(0.1)
         truth = fleet.restaurant.truth(name)

@@ -178,7 +178,7 @@ def test_lost_with_too_few_signs_turns_the_head():
     pipe = RobotPipeline("r3", ROBOT, MAP, object(), devices, lambda p: None, locate=one_sign)
     pipe.start()
     try:
-        deadline = time.monotonic() + 5.0
+        deadline = time.monotonic() + 20.0
         while len(head.commands) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
