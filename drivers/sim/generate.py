@@ -46,13 +46,15 @@ def generate_log(outdir: str | os.PathLike, seed: int, duration: float | None = 
                  wheel_rate: float = 50.0, gyro_rate: float = 50.0, head_rate: float = 20.0,
                  rfid_rate: float = 20.0, rfid_miss: float | None = None, image_ext: str = ".png",
                  max_duration: float = 600.0, overwrite: bool = False,
-                 difficulty: str = "normal", route=None) -> dict:
+                 difficulty: str = "normal", route=None, room_seed: int = 0) -> dict:
     """Write a simulated sensor log to `outdir`; returns a summary (also in sim.json).
 
     `duration`: seconds of robot time; None runs until the route's pantry stop is over
     (capped by `max_duration`); a duration longer than the route plans the next one.
     `start`: (x, y, yaw) or None for a random free start drawn from `seed`.
     `route`: table numbers to serve in order before the pantry (else `n_tables` at random).
+    `room_seed`: the room's decoration (posters, carpet); the same restaurant every run by
+    default, as in the paper's 60 runs in one room.
     `rfid_miss`: chance that a poll misses a tag that is in the field (collisions, detuning);
     default 0.05, or 0.2 when hard.
     `difficulty`: "normal", or "hard" for conditions past the easy case: a slippery floor with
@@ -83,7 +85,7 @@ def generate_log(outdir: str | os.PathLike, seed: int, duration: float | None = 
     rng = np.random.default_rng(seed)
     body = SimBody(map_file, robot, rng, start=start, n_tables=n_tables,
                    loop=duration is not None, difficulty=difficulty, route=route)
-    renderer = RoomRenderer(map_file, calib, seed=seed)
+    renderer = RoomRenderer(map_file, calib, seed=room_seed)
     sensor_rng = np.random.default_rng([seed, 1])
     dt = 1.0 / PHYSICS_HZ
     n_wheel, n_gyro, n_head = _every(wheel_rate), _every(gyro_rate), _every(head_rate)

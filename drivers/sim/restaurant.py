@@ -94,7 +94,8 @@ class SimRobot:
 
     def __init__(self, name: str, map_file: dict, seed: int, start=None, n_tables: int = 2,
                  calibration=None, frame_rate: float = 5.0, rfid_miss: float = 0.05,
-                 clock: Callable[[], float] = time.time, difficulty: str = "normal"):
+                 clock: Callable[[], float] = time.time, difficulty: str = "normal",
+                 room_seed: int = 0):
         self.name = name
         self.map_file = map_file
         self.seed = seed
@@ -106,7 +107,8 @@ class SimRobot:
         rng = np.random.default_rng(seed)
         self.body = SimBody(map_file, self.robot_file, rng, start=start, n_tables=n_tables, loop=True,
                             difficulty=difficulty)
-        self.renderer = RoomRenderer(map_file, self.calibration, seed=seed)
+        # Every robot of a restaurant sees the same room: the decoration has its own seed.
+        self.renderer = RoomRenderer(map_file, self.calibration, seed=room_seed)
         self.map_id = map_id_for(map_file.get("name", ""))
         self.rfid_miss = rfid_miss
         self._rfid_rng = np.random.default_rng([seed, 3])

@@ -108,10 +108,14 @@ def _box_hit(o: np.ndarray, d: np.ndarray, lo, hi) -> np.ndarray:
     return np.where((tmax >= tmin) & (tmin > 0.0), tmin, np.inf)
 
 
+_BAKED: dict = {}     # (room box, seed) -> (floor image, wall images); read-only once baked
+
+
 class RoomRenderer:
     """Draws the room for one map and camera calibration (see module doc)."""
 
     def __init__(self, map_file: dict, calib, seed: int = 0, background_scale: float = 0.4):
+        """`seed` decorates the room (carpet pile, plaster, posters): one restaurant, one seed."""
         self.map = map_file
         self.calib = calib
         self.diameter = float(map_file.get("sign_diameter") or 0.30)
@@ -125,8 +129,13 @@ class RoomRenderer:
             self._pantry_box = (np.array([c[:, 0].min(), c[:, 1].min(), 0.0]),
                                 np.array([c[:, 0].max(), c[:, 1].max(), PANTRY_HEIGHT]), c)
         self._sign_textures: dict[tuple[int, int], np.ndarray] = {}
-        self._floor_img = self._bake_floor(rng)
-        self._wall_imgs = self._bake_walls(rng)
+        # The decoration depends only on the room and `seed`: bake it once per process.
+        key = (tuple(round(v, 6) for v in self.room), int(seed))
+        if key not in _BAKED:
+            if len(_BAKED) >= 4:
+                _BAKED.pop(next(iter(_BAKED)))
+            _BAKED[key] = (self._bake_floor(rng), self._bake_walls(rng))
+        self._floor_img, self._wall_imgs = _BAKED[key]
         self._sign_tables = [t for t in map_file["tables"] if t.get("sign_height") is not None]
         self._T_map_signs = {t["number"]: T_map_sign(t) for t in self._sign_tables}
         # A table may carry its own sign size (the store's per-table `sign_diameter`).

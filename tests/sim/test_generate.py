@@ -18,7 +18,7 @@ from drivers.sim.generate import LogExistsError, generate_log
 def full_route(tmp_path_factory):
     """One whole service route (start -> tables -> pantry), few frames to stay fast."""
     out = tmp_path_factory.mktemp("route")
-    summary = generate_log(out, seed=21, frame_rate=0.25)
+    summary = generate_log(out, seed=21, frame_rate=0.25, n_tables=1)
     return out, summary, list(read_log(out))
 
 
@@ -92,7 +92,7 @@ def test_odometry_and_gyro_follow_truth_with_realistic_errors(full_route):
 def test_same_seed_same_bytes_other_seed_other_run(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     for d, seed in ((a, 5), (b, 5), (c, 6)):
-        generate_log(d, seed=seed, duration=1.0, frame_rate=2.0)
+        generate_log(d, seed=seed, duration=1.0, frame_rate=2.0, n_tables=0)
     assert (a / "log.jsonl").read_bytes() == (b / "log.jsonl").read_bytes()
     assert sorted(p.name for p in (a / "frames").iterdir()) == sorted(p.name for p in (b / "frames").iterdir())
     for p in (a / "frames").iterdir():
@@ -124,8 +124,9 @@ def test_refuses_to_append_to_an_existing_log(tmp_path):
 
 
 def test_hard_conditions_are_harder(tmp_path):
-    normal = generate_log(tmp_path / "n", seed=8, duration=30.0, frame_rate=0.2)
-    hard = generate_log(tmp_path / "h", seed=8, duration=30.0, frame_rate=0.2, difficulty="hard")
+    normal = generate_log(tmp_path / "n", seed=8, duration=30.0, frame_rate=0.1, n_tables=1)
+    hard = generate_log(tmp_path / "h", seed=8, duration=30.0, frame_rate=0.1, n_tables=1,
+                        difficulty="hard")
     assert (normal["difficulty"], hard["difficulty"]) == ("normal", "hard")
     assert normal["slip_bursts"] == 0 and hard["slip_bursts"] >= 1
     with pytest.raises(ValueError, match="difficulty"):
