@@ -13,24 +13,26 @@ on binary images scores a blotch of ink as high as the right digits; NCC does no
 Steps:
 1. Rectify: the fitted outer ellipse is mapped to a frontal disk of radius `CANON_RADIUS` px by the
    symmetric affine that turns the ellipse into a circle (a sign is a circle; the symmetric map
-   adds no rotation). Small in-plane rotations (camera roll, head tilt) and ±2 px registration
+   adds no rotation). Small in-plane rotations (camera roll, head tilt) and ±1 px registration
    errors are searched.
-2. Stage 1: every candidate number, 3 rotations, blurred templates → the 10 best numbers.
-3. Stage 2: those 10, 5 rotations × 5×5 shifts, templates blurred to the observation's
-   resolution → S_i per number.
-4. Decide: the best number if S_best ≥ λ (`READ_LAMBDA`) and S_best − S_second ≥ μ (`READ_MARGIN`),
+2. Stage 1: every candidate number, 3 rotations, blurred templates → the 12 best numbers.
+3. Stage 2: those 12 and every one-digit variant of the best (the hardest confusers: the digit
+   segmentation is the known layout), 5 rotations × 3×3 shifts, 3 template blurs → S_i.
+4. Decide: the best number if S_best ≥ λ (`READ_LAMBDA`) and its relative margin t over every
+   rival, t_c = (S_best − S_c)/(1 − NCC(T_best, T_c)), is ≥ μ(radius) (`required_margin`),
    else None (a rejection only waits for the next frame; a misread sends a robot to a wrong table).
 
 Double-sided signs: the back face is printed unmirrored (see `signs`), so both faces read with
 the same templates; no mirrored search is needed, which also keeps "12" from matching a mirrored "21".
 
-λ and μ calibration (`bench/vision.py --calibrate-reader`): render 600 signs with random numbers
-1–999 at 0.5–6 m, yaw ±60°, with random gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG
-≥ 70, collect (S_best, margin) for correct and wrong top-1 reads, and set λ and μ above every
-wrong read with a safety factor, keeping ≥ 98 % of correct reads within 2 m. On seed 1234 the wrong
-top-1 reads (all beyond 4.5 m, radius < 14 px) reached S ≤ 0.71 and margin ≤ 0.05; λ = 0.62 with
-μ = 0.08 rejected all of them while keeping the correct reads' median S ≈ 0.93. Tests check the
-targets on other seeds and harder conditions.
+λ and μ calibration (`bench/vision.py --calibrate-reader`): 400 renders of one sign with a
+random number 1–999 (all 999 candidates) at 0.5–6 m, ±60° to the line of sight, 30 % from behind,
+gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG 70–95, seed 1234. Collect (S_best,
+margin t, radius) of the top-1 read, correct or not; choose the rule that accepts no wrong top-1
+read. Wrong top-1 reads had S up to 0.97 (S alone cannot separate them) and t up to 0.5, all at
+radius < 21 px. Rule: accept iff radius ≥ 12 px, S ≥ λ = 0.60 and t ≥ μ(r) = 0.30 + 0.25·clip((24 −
+r)/8, 0, 1): 0 misreads, 97 % read within 2 m, 92 % in 2–3 m, 72 % in 2–4 m under those harsh
+conditions. The tests check the targets on other seeds and conditions.
 """
 from __future__ import annotations
 
@@ -44,15 +46,30 @@ from backend.vision import signs as _signs
 from backend.vision.signs import MAX_NUMBER, MIN_NUMBER, check_number, render_sign, text_box
 
 CANON_RADIUS = 32.0
-_HALF = 24  # canonical read window is 42×42, centred on the sign centre
+_HALF = 24  # canonical read window is 48×48, centred on the sign centre
 _PAD = 2    # extra pixels for the shift search
 READ_RADIUS = 0.745 * CANON_RADIUS  # inside the inner disk with a margin for the ring's blur
 READ_LAMBDA = 0.60
 READ_MARGIN = 0.30
+READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (radius → READ_SMALL_RADIUS_PX − 8)
+READ_SMALL_RADIUS_PX = 24.0
+READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
+
+
+def required_margin(radius_px: float) -> float:
+    """μ(r): the relative margin a read needs, larger for small (far) signs whose pixels say less."""
+    return READ_MARGIN + READ_MARGIN_SMALL * float(np.clip((READ_SMALL_RADIUS_PX - radius_px) / 8.0, 0.0, 1.0))
 STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
 STAGE2_TOP = 12
+SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
+
+
+def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """A·Bᵀ with OpenCV's gemm: single small products, no BLAS thread pool fighting other processes."""
+    return cv2.gemm(np.ascontiguousarray(A, np.float32), np.ascontiguousarray(B, np.float32), 1.0, None, 0.0,
+                    flags=cv2.GEMM_2_T)
 
 _yy, _xx = np.mgrid[0:2 * _HALF, 0:2 * _HALF]
 _MASK = np.hypot(_xx - (_HALF - 0.5), _yy - (_HALF - 0.5)) <= READ_RADIUS
@@ -152,8 +169,10 @@ def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: f
 
     The number is None (rejected) unless S_best ≥ λ and the relative margin ≥ μ.
     """
+    if radius_px < READ_MIN_RADIUS_PX:
+        return None, 0.0, 0.0
     candidate, best, margin = best_candidate(grey, center, shape_matrix, radius_px, numbers)
-    if candidate is None or best < READ_LAMBDA or margin < READ_MARGIN:
+    if candidate is None or best < READ_LAMBDA or margin < required_margin(radius_px):
         return None, best, margin
     return candidate, best, margin
 
@@ -175,15 +194,15 @@ def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px
     if np.max(O1.std(axis=1)) < 2.0:
         return None, 0.0, 0.0  # a blank disk: nothing printed to read
     O1 = _normalise_rows(O1).astype(np.float32)
-    s1 = (bank.stage1 @ O1.T).max(axis=1)
+    s1 = _mm(bank.stage1, O1).max(axis=1)
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
     obs = []
     n = 2 * _HALF
     for vb in views:
-        for dy in range(0, 2 * _PAD + 1):
-            for dx in range(0, 2 * _PAD + 1):
+        for dy in SHIFTS:
+            for dx in SHIFTS:
                 obs.append(vb[dy:dy + n, dx:dx + n].ravel()[_MASK_IDX])
     O2 = _normalise_rows(np.stack(obs)).astype(np.float32)
     top_numbers = [int(bank.numbers[i]) for i in top]
@@ -192,7 +211,7 @@ def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px
     sigma, s2 = None, None
     for image_sigma in (0.45, 0.8, 1.2):
         sig = float(np.clip(image_sigma * to_canon, 0.4, 4.0))
-        sc = (_templates(top_numbers, sig) @ O2.T).max(axis=1)
+        sc = _mm(_templates(top_numbers, sig), O2).max(axis=1)
         if s2 is None or sc.max() > s2.max():
             sigma, s2 = sig, sc
     number = top_numbers[int(np.argmax(s2))]
@@ -205,7 +224,7 @@ def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px
     for _ in range(4):
         rivals = sorted((set(top_numbers) | set(one_digit_variants(number))) - {number})
         T = _templates([number] + rivals, sigma)
-        S = (T @ O2.T).max(axis=1)
+        S = _mm(T, O2).max(axis=1)
         k = int(np.argmax(S))
         if k == 0:
             break

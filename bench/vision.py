@@ -1,0 +1,128 @@
+"""Vision bench: ms per 512×384 stereo pair of the whole locate step and of dense disparity, each
+against OpenCV StereoSGBM's dense disparity on the same pairs in the same run.
+
+    .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
+    .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234]
+
+The second form is the λ/μ calibration procedure documented in backend/vision/ocr.py: it prints the
+misreads and read rates of candidate rules on freshly rendered signs.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+# One BLAS thread: on a shared 2-core machine a thread pool only fights the other processes.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from backend.vision.calibration import StereoCalibration  # noqa: E402
+from backend.vision.detect import detect  # noqa: E402
+from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
+from backend.vision.locate import locate  # noqa: E402
+from backend.vision import ocr  # noqa: E402
+from backend.vision.synth import facing_camera, project_point, render_stereo_pair  # noqa: E402
+
+CALIB = StereoCalibration.ideal()
+
+
+def _pairs(n, seed):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        signs = []
+        for _k in range(int(rng.integers(1, 4))):
+            z = rng.uniform(0.8, 4.0)
+            p = [rng.uniform(-0.3, 0.3) * z, rng.uniform(-0.2, 0.2) * z, z]
+            signs.append((int(rng.integers(1, 60)), facing_camera(p, yaw=rng.uniform(-0.8, 0.8), aim=True), 0.3))
+        out.append(render_stereo_pair(CALIB, signs, rng=rng, conditions=dict(noise_sigma=2, jpeg_quality=90)))
+    return out
+
+
+def _time(fn, pairs, repeat=1):
+    times = []
+    for left, right in pairs:
+        for _ in range(repeat):
+            t = time.perf_counter()
+            fn(left, right)
+            times.append((time.perf_counter() - t) * 1000)
+    return float(np.median(times))
+
+
+def bench(n_pairs: int, seed: int) -> None:
+    pairs = _pairs(n_pairs, seed)
+    map_numbers = list(range(1, 60))  # a restaurant's tables: the pipeline passes the map's numbers
+    ocr.template_bank(map_numbers)
+    ocr.template_bank(None)
+    locate(*pairs[0], CALIB, numbers=map_numbers)  # warm caches
+    rows = [
+        ("locate (map's 59 numbers)", _time(lambda l, r: locate(l, r, CALIB, numbers=map_numbers), pairs, 3)),
+        ("locate (all 999 numbers)", _time(lambda l, r: locate(l, r, CALIB), pairs, 1)),
+        ("detect only (left image)", _time(lambda l, r: detect(l), pairs, 3)),
+        ("dense NCC disparity (64 d)", _time(lambda l, r: dense_disparity(l, r, 64), pairs[:5], 1)),
+        ("StereoSGBM (64 d)", _time(lambda l, r: sgbm_disparity(l, r, 64), pairs[:5], 1)),
+    ]
+    sgbm = rows[-1][1]
+    load = os.getloadavg()[0]
+    print(f"# {n_pairs} pairs 512x384 with 1-3 signs, seed {seed}; load average {load:.1f} on {os.cpu_count()} cores")
+    print(f"{'step':30s} {'ms/pair':>9s} {'SGBM/step':>10s}")
+    for name, ms in rows:
+        print(f"{name:30s} {ms:9.2f} {sgbm / ms:10.2f}x")
+
+
+def calibrate_reader(samples: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(samples):
+        z = rng.uniform(0.5, 6.0)
+        u, v = rng.uniform(60, 452), rng.uniform(60, 324)
+        p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
+        yaw = rng.uniform(-1.05, 1.05) + (np.pi if rng.random() < 0.3 else 0.0)
+        n = int(rng.integers(1, 1000))
+        cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
+                    noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
+        left, _ = render_stereo_pair(CALIB, [(n, facing_camera(p, yaw=yaw, roll=rng.uniform(-0.08, 0.08), aim=True), 0.3)],
+                                     rng=rng, conditions=cond)
+        uv = project_point(CALIB, p)
+        g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        for d in detect(left):
+            if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5:
+                c, s, m = ocr.best_candidate(g, d.center_px, d.shape_matrix(), d.radius_px)
+                rows.append((z, d.radius_px, c == n, s, m))
+    a = np.array(rows, float)
+    ok = a[:, 2] == 1
+    print(f"# {len(a)} detected signs of {samples}; top-1 correct {ok.mean():.3f}")
+    print("wrong top-1 reads (Z m, radius px, S, t):")
+    for r in a[~ok][np.argsort(-a[~ok][:, 4])][:10]:
+        print(f"  {r[0]:.2f} {r[1]:.1f} {r[3]:.3f} {r[4]:.3f}")
+    for name, mu in (("t >= 0.30", np.full(len(a), 0.30)),
+                     ("t >= mu(r) (shipped)", np.array([ocr.required_margin(r) for r in a[:, 1]]))):
+        acc = (a[:, 3] >= ocr.READ_LAMBDA) & (a[:, 4] >= mu) & (a[:, 1] >= ocr.READ_MIN_RADIUS_PX)
+        z = a[:, 0]
+        print(f"{name:22s} misreads {int((acc & ~ok).sum())}  read<2m {(acc & ok)[z < 2].mean():.3f}  "
+              f"read2-4m {(acc & ok)[(z >= 2) & (z < 4)].mean():.3f}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pairs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--calibrate-reader", action="store_true")
+    ap.add_argument("--samples", type=int, default=400)
+    args = ap.parse_args()
+    if args.calibrate_reader:
+        calibrate_reader(args.samples, args.seed if args.seed != 3 else 1234)
+    else:
+        bench(args.pairs, args.seed)
+
+
+if __name__ == "__main__":
+    main()
