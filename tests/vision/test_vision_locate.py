@@ -196,3 +196,24 @@ def test_locate_rejects_mismatched_pairs():
         locate(left, np.zeros((380, 512, 3), np.uint8), CALIB)
     with pytest.raises(ValueError):
         locate(np.zeros((200, 300, 3), np.uint8), np.zeros((200, 300, 3), np.uint8), CALIB)
+
+
+def test_position_covariance_is_honest():
+    """Squared Mahalanobis errors of the 3D points follow (or are below) χ²₃: median 2.37, p90 6.25."""
+    rng = np.random.default_rng(2718)
+    m2 = []
+    for _ in range(14):
+        z = rng.uniform(0.6, 4.0)
+        u, v = rng.uniform(100, 412), rng.uniform(100, 284)
+        p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
+        left, right = render_stereo_pair(CALIB, [(NUMBERS[0], facing_camera(p, yaw=rng.uniform(-1, 1), aim=True), 0.3)],
+                                         rng=rng, conditions=Conditions(noise_sigma=2, blur_sigma=rng.uniform(0, 0.7),
+                                                                        jpeg_quality=85))
+        for o in locate(left, right, CALIB, numbers=NUMBERS):
+            if o.position is not None and np.linalg.norm(o.position - p) < 0.3:
+                e = o.position - p
+                assert np.all(np.linalg.eigvalsh(o.cov) > 0)
+                m2.append(float(e @ np.linalg.solve(o.cov, e)))
+    assert len(m2) >= 12
+    assert 0.2 < np.median(m2) < 4.0
+    assert np.percentile(m2, 90) < 12.0
