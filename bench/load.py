@@ -162,7 +162,8 @@ def pct(values: list[float], q: float) -> float:
 async def _ws_client(url: str, stop: asyncio.Event, slow: float, out: dict) -> None:
     import websockets
 
-    ages, last_seq, gaps, received = [], {}, 0, 0
+    ages, last_seq = [], {}
+    out.update(ages=ages, gaps=0, received=0)   # filled as messages arrive, so a cancelled client still counts
     try:
         async with websockets.connect(url, max_queue=1, open_timeout=30) as ws:
             out["connected"] = True
@@ -176,18 +177,19 @@ async def _ws_client(url: str, stop: asyncio.Event, slow: float, out: dict) -> N
                 if msg.get("type") != "pose":
                     continue
                 pose = msg["data"]
-                received += 1
+                out["received"] += 1
                 ages.append(now - pose["stamp"])
                 seq, robot = pose.get("seq"), pose["robot"]
                 if seq is not None:
                     if robot in last_seq and seq > last_seq[robot] + 1:
-                        gaps += seq - last_seq[robot] - 1
+                        out["gaps"] += seq - last_seq[robot] - 1
                     last_seq[robot] = seq
                 if slow:
                     await asyncio.sleep(slow)
+    except asyncio.CancelledError:
+        raise
     except Exception as exc:  # noqa: BLE001 — a failed client is a figure, not a crash of the bench
         out["error"] = repr(exc)
-    out.update(ages=ages, gaps=gaps, received=received)
 
 
 async def _rest_load(base: str, rate: float, stop: asyncio.Event, out: dict) -> None:
@@ -235,12 +237,14 @@ def _ws_process(ws_url: str, clients: int, slow_interval: float, seconds: float,
         await asyncio.sleep(max(0.0, start_at + seconds - time.time()))
         stop.set()
         late = time.time() - (start_at + seconds)
-        await asyncio.wait(tasks, timeout=15)
-        print(f"  websocket clients stopped {late:.1f} s late, done {time.time() - start_at - seconds:.1f} s after "
-              f"the end", file=sys.stderr)
-        # Only what the summary needs crosses the process boundary.
-        return [{k: v for k, v in r.items()} for r in results]
-    q.put(("ws", asyncio.run(run())))
+        done, _ = await asyncio.wait(tasks, timeout=5)
+        print(f"  websocket clients stopped {late:.1f} s late; {len(done)}/{clients} closed within 5 s",
+              file=sys.stderr)
+        # Hand the figures over now: closing connections with a backlog can take long, and is not measured.
+        q.put(("ws", results))
+        for task in tasks:
+            task.cancel()
+    asyncio.run(run())
 
 
 def _rest_process(base: str, rate: float, seconds: float, start_at: float, q) -> None:
@@ -271,9 +275,11 @@ def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_
         time.sleep(min(1.0, seconds))
         rss.append(rss_kb(pid))
     got = dict(q.get(timeout=seconds + 300) for _ in procs)
-    for p in procs:
-        p.join(10)
     rss.append(rss_kb(pid))
+    for p in procs:
+        p.join(5)
+        if p.is_alive():
+            p.terminate()
     results, rest = got["ws"], got["rest"]
     normal = results[1:]
     ages = [a for r in normal for a in r.get("ages", [])]

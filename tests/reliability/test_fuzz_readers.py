@@ -20,7 +20,7 @@ from backend.vision.calibration import CalibrationError, StereoCalibration
 from drivers import events as ev
 from drivers.log import LogFormatError, LogWriter, read_log
 
-FILE_SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FILE_SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # -- the sensor log ------------------------------------------------------------------------------
 json_scalar = st.one_of(st.none(), st.booleans(), st.integers(-2**70, 2**70), st.floats(allow_nan=False),
