@@ -25,14 +25,15 @@ Steps:
 Double-sided signs: the back face is printed unmirrored (see `signs`), so both faces read with
 the same templates; no mirrored search is needed, which also keeps "12" from matching a mirrored "21".
 
-λ and μ calibration (`bench/vision.py --calibrate-reader`): 400 renders of one sign with a
-random number 1–999 (all 999 candidates) at 0.5–6 m, ±60° to the line of sight, 30 % from behind,
-gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG 70–95, seed 1234. Collect (S_best,
-margin t, radius) of the top-1 read, correct or not; choose the rule that accepts no wrong top-1
-read. Wrong top-1 reads had S up to 0.97 (S alone cannot separate them) and t up to 0.5, all at
-radius < 21 px. Rule: accept iff radius ≥ 12 px, S ≥ λ = 0.60 and t ≥ μ(r) = 0.30 + 0.25·clip((24 −
-r)/8, 0, 1): 0 misreads, 97 % read within 2 m, 92 % in 2–3 m, 72 % in 2–4 m under those harsh
-conditions. The tests check the targets on other seeds and conditions.
+λ and μ calibration (`bench/vision.py --calibrate-reader --samples 300`, seed 1234): renders of one
+sign with a random number 1–999 (all 999 candidates) at 0.5–6 m, ±60° to the line of sight, 30 %
+from behind, gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG 70–95. Collect (S_best,
+margin t, radius) of the top-1 read, correct or not; ship the rule that accepts no wrong top-1 read.
+Wrong top-1 reads had S up to 0.97 (S alone cannot separate them) and t up to 0.52, all at
+radius < 21 px, so the margin must grow as the sign shrinks. Rule: accept iff radius ≥ 12 px,
+S ≥ λ = 0.60 and t ≥ μ(r) = 0.30 + 0.30·clip((26 − r)/8, 0, 1). On that data: 0 misreads (a flat
+t ≥ 0.30 gives 4), 95.8 % read within 2 m, 66 % in 2–4 m under those harsh conditions. The tests
+check the targets on other seeds and conditions.
 """
 from __future__ import annotations
 
@@ -51,8 +52,8 @@ _PAD = 2    # extra pixels for the shift search
 READ_RADIUS = 0.745 * CANON_RADIUS  # inside the inner disk with a margin for the ring's blur
 READ_LAMBDA = 0.60
 READ_MARGIN = 0.30
-READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (radius → READ_SMALL_RADIUS_PX − 8)
-READ_SMALL_RADIUS_PX = 24.0
+READ_MARGIN_SMALL = 0.30      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − 8)
+READ_SMALL_RADIUS_PX = 26.0
 READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
 
 
@@ -158,9 +159,16 @@ def one_digit_variants(number: int) -> list[int]:
     return out
 
 
+@lru_cache(maxsize=16384)
+def _template_vec(number: int, sigma_q: int) -> np.ndarray:
+    t = cv2.GaussianBlur(_crop(number), (0, 0), sigma_q / 20.0)[_PAD:-_PAD, _PAD:-_PAD]
+    return _normalise_rows(t.reshape(1, -1)[:, _MASK_IDX]).astype(np.float32)[0]
+
+
 def _templates(numbers, sigma: float) -> np.ndarray:
-    t = np.stack([cv2.GaussianBlur(_crop(int(n)), (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for n in numbers])
-    return _normalise_rows(t.reshape(len(t), -1)[:, _MASK_IDX]).astype(np.float32)
+    """Normalised, blurred template vectors (sigma quantised to 0.05 px so repeated frames hit the cache)."""
+    q = int(round(sigma * 20.0))
+    return np.stack([_template_vec(int(n), q) for n in numbers])
 
 
 def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,

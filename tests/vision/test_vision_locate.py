@@ -110,7 +110,7 @@ def test_position_2_to_4m_median_under_3cm_and_most_read(scenes):
 
 
 @pytest.mark.xfail(reason="issue target 2-4 m >= 90 % read is not met: the zero-misread margin rule "
-                          "calibrated in backend.vision.ocr rejects ~25 % of signs at 16-21 px radius",
+                          "calibrated in backend.vision.ocr rejects ~25-35 % of signs at 16-21 px radius",
                    strict=False)
 def test_reads_2_to_4m_meet_target(scenes):
     mid = scenes[(scenes[:, 0] >= 2.0) & (scenes[:, 0] < 4.0)]

@@ -78,7 +78,7 @@ def test_dense_disparity_marks_untextured_and_occluded_pixels_invalid():
         dense_disparity(flat, flat[:100], 16)
 
 
-def test_chessboard_calibration_recovers_known_rig():
+def _chessboard_pairs():
     rng = np.random.default_rng(8)
     board = (9, 6)
     tex = chessboard_texture(board, 40)
@@ -92,10 +92,32 @@ def test_chessboard_calibration_recovers_known_rig():
         pairs.append(render_patches(CALIB, [Patch(tex, M, w_m, h_m)], rng=rng,
                                     background=np.full((384, 512, 3), 128, np.uint8),
                                     conditions=dict(noise_sigma=1.0, supersample=2)))
-    calib, report = calibrate_stereo(pairs, board=board, square_m=sq)
+    return pairs
+
+
+def test_chessboard_calibration_recovers_known_rig():
+    calib, report = calibrate_stereo(_chessboard_pairs(), board=(9, 6), square_m=0.03)
     assert report["pairs_used"] >= 8 and report["rms_px"] < 0.5
     assert abs(calib.K1[0, 0] - 420) / 420 < 0.02
     assert abs(report["baseline_m"] - 0.12) < 0.002
+
+
+def test_cli_calibrate_writes_the_calibration_file(tmp_path, capsys):
+    pairs = _chessboard_pairs()
+    d = tmp_path / "cb"
+    d.mkdir()
+    for i, (left, right) in enumerate(pairs):
+        _write(d / f"view{i:02d}_left.png", left)
+        _write(d / f"view{i:02d}_right.png", right)
+    out = tmp_path / "calib.yaml"
+    assert main(["calibrate", "--pairs", str(d), "--board", "9x6", "--square", "0.03", "--out", str(out),
+                 "--camera-info", str(tmp_path / "ros"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["rms_px"] < 0.5
+    calib = StereoCalibration.load(out)
+    assert abs(calib.baseline - 0.12) < 0.003
+    ros = StereoCalibration.load_camera_info(tmp_path / "ros_left.yaml", tmp_path / "ros_right.yaml")
+    assert np.allclose(ros.T, calib.T, atol=1e-6)
 
 
 def _write(path, img):
