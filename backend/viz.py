@@ -207,7 +207,7 @@ class VizScene:
         p = m.get("pantry")
         if p:
             self._add("/map/pantry", scene.add_box(
-                "/map/pantry", color=(150, 150, 200), dimensions=(p["width"], p["depth"], TABLE_HEIGHT),
+                "/map/pantry", color=(150, 150, 200), dimensions=(p["depth"], p["width"], TABLE_HEIGHT),
                 position=(p["x"], p["y"], TABLE_HEIGHT / 2), wxyz=vtf.SO3.from_z_radians(p["yaw"]).wxyz))
         if m.get("tags"):
             tags = np.array([[g["x"], g["y"], 0.005] for g in m["tags"]], np.float32)

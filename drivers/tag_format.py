@@ -162,6 +162,9 @@ def map_bounds(map_file: dict, margin: float = 1.0) -> tuple[float, float, float
         ys.append(float(pantry["y"]))
     for wall in map_file.get("walls", []) or []:
         points = wall.get("points", []) if isinstance(wall, dict) else wall
+        # A wall is a segment [x0, y0, x1, y1] (the store's form) or a list of [x, y] points.
+        if points and all(isinstance(v, (int, float)) for v in points):
+            points = [points[i:i + 2] for i in range(0, len(points) - 1, 2)]
         for p in points:
             xs.append(float(p[0]))
             ys.append(float(p[1]))

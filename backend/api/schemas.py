@@ -73,7 +73,8 @@ class TagPublic(BaseModel):
 
 class TagGrid(Strict):
     """A rectangular grid of tags, x0..x1 × y0..y1 inclusive at `spacing`; with `relative_to_pantry`
-    the corners are in the pantry's frame (x along its width, y along its depth)."""
+    the corners are in the pantry's frame: x along `yaw` (the service face's outward normal,
+    the depth direction), y along the face (the width direction), origin at the pantry's centre."""
     x0: Metres
     y0: Metres
     x1: Metres

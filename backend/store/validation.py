@@ -97,7 +97,8 @@ def _in_pantry(pt, pantry, margin=0.0) -> bool:
     dx, dy = pt[0] - pantry["x"], pt[1] - pantry["y"]
     c, s = math.cos(pantry["yaw"]), math.sin(pantry["yaw"])
     lx, ly = c * dx + s * dy, -s * dx + c * dy
-    return abs(lx) <= pantry["width"] / 2 + margin and abs(ly) <= pantry["depth"] / 2 + margin
+    # yaw is the service face's outward normal: depth runs along it, width along the face.
+    return abs(lx) <= pantry["depth"] / 2 + margin and abs(ly) <= pantry["width"] / 2 + margin
 
 
 def _wall_distance(pt, w) -> float:
@@ -181,7 +182,7 @@ def validate_map(map_file: Any) -> list[dict]:
             if bounds:
                 c, s = math.cos(pv["yaw"]), math.sin(pv["yaw"])
                 corners = [(pv["x"] + c * a - s * b, pv["y"] + s * a + c * b)
-                           for a in (-pv["width"] / 2, pv["width"] / 2) for b in (-pv["depth"] / 2, pv["depth"] / 2)]
+                           for a in (-pv["depth"] / 2, pv["depth"] / 2) for b in (-pv["width"] / 2, pv["width"] / 2)]
                 if any(not room.contains((cx, cy)) for cx, cy in corners):
                     problems.append(_problem("pantry_outside", "the pantry reaches outside the walls"))
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from conftest import room_map
+from service_support import room_map
 
 
 def test_get_map_is_the_map_file_with_version_and_etag(svc):
@@ -212,17 +212,18 @@ def test_tags_crud_grid_and_validation(svc):
     assert c.get("/api/tags/DEADBEEF").status_code == 404
     n_before = len(c.get("/api/tags").json())
     v = svc.version()
-    r = c.post("/api/tags/grid", json={"x0": -0.3, "y0": 0.6, "x1": 0.3, "y1": 1.2, "spacing": 0.3,
+    # local x runs out of the service face (along yaw), y along the face
+    r = c.post("/api/tags/grid", json={"x0": 0.6, "y0": -0.3, "x1": 1.2, "y1": 0.3, "spacing": 0.3,
                                        "relative_to_pantry": True}, headers=h)
     assert r.status_code == 201, r.text
     grid = r.json()
     assert len(grid) == 3 * 3 and svc.version() == v + 1          # one version for the whole grid
-    # pantry at (11.4, 4.0) turned 90°: local (-0.3, 0.6) → map (11.4 - 0.6, 4.0 - 0.3)
-    assert grid[0]["x"] == pytest.approx(10.8) and grid[0]["y"] == pytest.approx(3.7)
-    assert grid[-1]["x"] == pytest.approx(10.2) and grid[-1]["y"] == pytest.approx(4.3)
+    # pantry at (11.4, 4.0) facing west (yaw π): local (0.6, -0.3) → map (11.4 - 0.6, 4.0 + 0.3)
+    assert grid[0]["x"] == pytest.approx(10.8) and grid[0]["y"] == pytest.approx(4.3)
+    assert grid[-1]["x"] == pytest.approx(10.2) and grid[-1]["y"] == pytest.approx(3.7)
     assert len({g["uid"] for g in grid}) == 9 and len(c.get("/api/tags").json()) == n_before + 9
     before = svc.snapshot()   # the same grid turned the wrong way lands behind the wall: refused whole
-    r = c.post("/api/tags/grid", json={"x0": -0.3, "y0": -0.6, "x1": 0.3, "y1": -1.2, "spacing": 0.3,
+    r = c.post("/api/tags/grid", json={"x0": -0.7, "y0": -0.3, "x1": -1.3, "y1": 0.3, "spacing": 0.3,
                                        "relative_to_pantry": True}, headers=h)
     assert r.status_code == 422 and r.json()["problems"][0]["kind"] == "tag_outside"
     assert svc.snapshot() == before
@@ -233,7 +234,7 @@ def test_tags_crud_grid_and_validation(svc):
 def test_pantry_get_put(svc):
     c, h = svc.client, svc.auth("editor")
     assert c.get("/api/pantry").json()["width"] == 1.6
-    r = c.put("/api/pantry", json={"x": 11.3, "y": 4.0, "yaw": math.pi / 2, "width": 1.4, "depth": 0.8}, headers=h)
+    r = c.put("/api/pantry", json={"x": 11.3, "y": 4.0, "yaw": math.pi, "width": 1.4, "depth": 0.8}, headers=h)
     assert r.status_code == 200 and c.get("/api/pantry").json()["width"] == 1.4
     before = svc.snapshot()
     r = c.put("/api/pantry", json={"x": 11.9, "y": 4.0, "yaw": 0.0, "width": 1.4, "depth": 0.8}, headers=h)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import make_pose
+from service_support import make_pose
 
 
 def test_pose_404_unknown_503_not_localized_then_the_pose(svc):

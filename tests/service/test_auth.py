@@ -77,7 +77,7 @@ def test_reads_can_require_a_login(service_factory):
             ws.receive_json()
     c.post("/api/auth/login", json={"name": "viewer1", "token": svc.tokens["viewer"]})
     with c.websocket_connect("/api/ws") as ws:
-        from conftest import make_pose
+        from service_support import make_pose
         svc.bus.publish_pose(make_pose())
         assert ws.receive_json()["type"] == "pose"
 

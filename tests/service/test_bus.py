@@ -5,7 +5,7 @@ import asyncio
 import threading
 
 from backend.bus import Bus
-from conftest import make_pose
+from service_support import make_pose
 
 
 def test_slow_subscriber_gets_only_the_latest_pose_per_robot():

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from backend.app import create_app
 from backend.settings import Settings, SettingsError
-from conftest import room_map
+from service_support import room_map
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "hardware.yaml"
 
@@ -115,7 +115,7 @@ def test_robots_waiting_for_a_map_start_when_one_is_imported(tmp_path, monkeypat
 
     from backend.store import users as user_repo
     from backend.store.db import Database
-    from conftest import FakeFleet
+    from service_support import FakeFleet
 
     started = []
 

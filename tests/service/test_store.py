@@ -17,7 +17,7 @@ from backend.store import robots as robot_repo
 from backend.store import users as user_repo
 from backend.store.db import Database
 from backend.store.migrate import MigrationError, available, migrate
-from conftest import make_pose, room_map
+from service_support import make_pose, room_map
 
 LATEST = len(available())
 

@@ -10,7 +10,7 @@ import pytest
 
 from backend.bus import Bus
 from backend.viz import VizScene, camera_in_base, covariance_ellipse
-from conftest import FakeFleet, make_pose, room_map
+from service_support import FakeFleet, make_pose, room_map
 
 
 def _free_port() -> int:

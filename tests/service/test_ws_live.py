@@ -12,7 +12,7 @@ import uvicorn
 
 from backend.app import create_app
 from backend.settings import Settings
-from conftest import make_pose
+from service_support import make_pose
 
 
 @pytest.fixture
@@ -68,7 +68,7 @@ def test_the_edit_map_example_moves_a_table_and_names_refusals(live_server, tmp_
 
     from backend.store import maps as map_repo
     from backend.store import users as user_repo
-    from conftest import room_map
+    from service_support import room_map
 
     app, port = live_server
     db = app.state.runtime.db
