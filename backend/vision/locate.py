@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - only before geometry lands
         return np.array([x, y, z]), J @ C @ J.T
 
 MIN_NCC = 0.6         # a weaker peak is not the same sign
-MIN_DEPTH_M = 0.25    # nearest range searched
+MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
 
 
 @dataclass

@@ -68,9 +68,14 @@ SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
 
 
 def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """A·Bᵀ with OpenCV's gemm: single small products, no BLAS thread pool fighting other processes."""
-    return cv2.gemm(np.ascontiguousarray(A, np.float32), np.ascontiguousarray(B, np.float32), 1.0, None, 0.0,
-                    flags=cv2.GEMM_2_T)
+    """A·Bᵀ in blocks of 12 rows: each block is small enough for BLAS's single-threaded path, so
+    the product never waits on a thread pool fighting other processes for a shared machine's cores."""
+    A = np.ascontiguousarray(A, np.float32)
+    Bt = np.ascontiguousarray(B, np.float32).T
+    if len(A) <= 12:
+        return A @ Bt
+    return np.vstack([A[i:i + 12] @ Bt for i in range(0, len(A), 12)])
+
 
 _yy, _xx = np.mgrid[0:2 * _HALF, 0:2 * _HALF]
 _MASK = np.hypot(_xx - (_HALF - 0.5), _yy - (_HALF - 0.5)) <= READ_RADIUS
