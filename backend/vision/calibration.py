@@ -78,7 +78,12 @@ class StereoCalibration:
         path = Path(path)
         if not path.is_file():
             raise CalibrationError(f"calibration file {path} does not exist")
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        # OpenCV's parser raises (cv2.error, or SystemError from the binding) while opening a file
+        # that is not valid YAML/XML: that is the user's mistake, so it must become a CalibrationError.
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError) as exc:
+            raise CalibrationError(f"{path}: not a valid OpenCV FileStorage YAML file ({exc})") from exc
         try:
             if not fs.isOpened():
                 raise CalibrationError(f"{path} is not an OpenCV FileStorage file")
@@ -87,15 +92,18 @@ class StereoCalibration:
                 node = fs.getNode(key)
                 if node.empty():
                     raise CalibrationError(f"{path}: missing {key}")
-                values[key] = int(node.real())
+                value = float(node.real())
+                if not np.isfinite(value) or value != int(value):
+                    raise CalibrationError(f"{path}: {key} must be a whole number of pixels, got {value}")
+                values[key] = int(value)
             for key in ("K1", "D1", "K2", "D2", "R", "T"):
                 node = fs.getNode(key)
                 mat = None if node.empty() else node.mat()
                 if mat is None:
                     raise CalibrationError(f"{path}: missing matrix {key}")
                 values[key] = mat
-        except cv2.error as exc:
-            raise CalibrationError(f"{path}: unreadable calibration ({exc.err})") from exc
+        except (cv2.error, SystemError) as exc:
+            raise CalibrationError(f"{path}: unreadable calibration ({exc})") from exc
         finally:
             fs.release()
         return cls(**values)

@@ -188,3 +188,14 @@ def test_cli_calibrate_reports_too_few_boards(tmp_path, capsys):
     assert main(["calibrate", "--pairs", str(pairs), "--out", str(tmp_path / "c.yaml")]) != 0
     assert "at least 4" in capsys.readouterr().err
     assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.mark.parametrize("text", [b"%YAML:1.0\n---\nimage_width: [1, 2\n", b"garbage: : : {{\n", b"\x00\xff\xfe binary",
+                                  b"%YAML:1.0\n---\nimage_width: .inf\nimage_height: 384\n",
+                                  b"%YAML:1.0\n---\nimage_width: .nan\nimage_height: 384\n"])
+def test_malformed_calibration_file_is_a_calibration_error(tmp_path, text):
+    from backend.vision.calibration import CalibrationError
+    path = tmp_path / "calib.yaml"
+    path.write_bytes(text)
+    with pytest.raises(CalibrationError, match="calib.yaml"):
+        StereoCalibration.load(path)
