@@ -128,7 +128,7 @@ class RoomRenderer:
             c = pantry_corners(map_file["pantry"])
             self._pantry_box = (np.array([c[:, 0].min(), c[:, 1].min(), 0.0]),
                                 np.array([c[:, 0].max(), c[:, 1].max(), PANTRY_HEIGHT]), c)
-        self._sign_textures: dict[tuple[int, int], np.ndarray] = {}
+        self._sign_textures: dict[tuple[int, int, int], np.ndarray] = {}
         # The decoration depends only on the room and `seed`: bake it once per process.
         key = (tuple(round(v, 6) for v in self.room), int(seed))
         if key not in _BAKED:
@@ -401,11 +401,27 @@ class RoomRenderer:
 
 
     def _sign_texture(self, number: int, radius_px: float) -> np.ndarray:
+        """The sign's texture for a sign of `radius_px` in the image, anti-aliased as synth does.
+
+        synth.texture_px_for's rule (≥ 2 texels per image pixel, blurred by half a camera pixel's
+        footprint so bilinear warping integrates instead of aliasing far signs), with the size
+        rounded up to a power of two and the blur quantised to 0.25 texel so textures are cached.
+        """
         from backend.vision.signs import render_sign
-        px = int(np.clip(2 ** math.ceil(math.log2(max(4.0 * radius_px, 32))), 32, 1024))
-        key = (number, px)
+        from backend.vision.synth import texture_px_for
+        projected = max(2.0 * float(radius_px), 1.0)
+        tex_px, _ = texture_px_for(1.0, 1.0, projected)
+        px = int(np.clip(2 ** math.ceil(math.log2(max(tex_px, 32))), 32, 1024))
+        texels_per_px = px / projected
+        sigma_q = int(round(4.0 * 0.5 * texels_per_px)) if texels_per_px > 1.0 else 0
+        key = (number, px, sigma_q)
         if key not in self._sign_textures:
-            self._sign_textures[key] = cv2.cvtColor(render_sign(number, px), cv2.COLOR_RGBA2BGRA)
+            base = self._sign_textures.get((number, px, 0))
+            if base is None:
+                base = cv2.cvtColor(render_sign(number, px), cv2.COLOR_RGBA2BGRA)
+                self._sign_textures[(number, px, 0)] = base
+            tex = base if sigma_q <= 1 else cv2.GaussianBlur(base, (0, 0), sigma_q / 4.0)
+            self._sign_textures[key] = tex
         return self._sign_textures[key]
 
 
