@@ -240,10 +240,12 @@ def _ws_process(ws_url: str, clients: int, slow_interval: float, seconds: float,
         done, _ = await asyncio.wait(tasks, timeout=5)
         print(f"  websocket clients stopped {late:.1f} s late; {len(done)}/{clients} closed within 5 s",
               file=sys.stderr)
-        # Hand the figures over now: closing connections with a backlog can take long, and is not measured.
-        q.put(("ws", results))
-        for task in tasks:
-            task.cancel()
+        # Hand the figures over and leave: closing 50 connections with a backlog can take minutes and is
+        # not what is measured.
+        q.put(("ws", [dict(r) for r in results]))
+        q.close()
+        q.join_thread()
+        os._exit(0)
     asyncio.run(run())
 
 
