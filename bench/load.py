@@ -276,7 +276,20 @@ def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_
     while time.monotonic() - began < seconds:
         time.sleep(min(1.0, seconds))
         rss.append(rss_kb(pid))
-    got = dict(q.get(timeout=seconds + 300) for _ in procs)
+    got = {}
+    import queue as _queue
+    for _ in procs:
+        try:
+            kind, data = q.get(timeout=seconds + 120)
+        except _queue.Empty:      # a generator process that never reported: say so instead of hanging
+            break
+        got[kind] = data
+    missing = {"ws", "rest"} - set(got)
+    if missing:
+        print(f"  no figures from the {', '.join(sorted(missing))} load process (it did not report in time)",
+              file=sys.stderr)
+    got.setdefault("ws", [dict() for _ in range(clients)])
+    got.setdefault("rest", {"latencies": [], "errors": 0, "sent": 0})
     rss.append(rss_kb(pid))
     for p in procs:
         p.join(5)
