@@ -52,6 +52,10 @@ class Detection:
     read_score: float = 0.0
     read_margin: float = 0.0
     occluded: float = 0.0                   # fraction of the ring not visible
+    inside_ring: float = 0.0                # fraction of the inner disk that is ring-coloured (an overlapping sign)
+    in_image: bool = True                   # the whole outer ellipse lies inside the image
+    edge_coverage: float = 1.0              # fraction of 24 sectors with points on the ring's inner edge (the
+                                            # white disk's boundary; the outer edge when the inner is not fitted)
 
     @property
     def radius_px(self) -> float:
@@ -245,6 +249,7 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
     band = (rho > RING_INNER_RATIO - 0.13) & (rho < RING_INNER_RATIO + 0.12)
     inner_fit = None
     inner_ratio = None
+    inner_cov = 0.0
     if band.sum() >= 10:
         inner_fit = _fit_robust(allp[band], tol_px=max(1.2, 0.04 * a))
         if inner_fit is not None:
@@ -266,7 +271,8 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
         scale = float((np.sqrt(a * b) + 0.5) / np.sqrt(a * b))  # typical blur bias of half a pixel
 
     fit_q = float(np.clip(1.0 - np.median(res) / tol, 0, 1))
-    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why)
+    edge = inner_cov if inner_fit is not None else coverage
+    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge)
 
 
 def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection | None:
@@ -292,17 +298,17 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
     outer = (ci, ai * k, bi * k, thi)
     fit_q = float(np.clip(1.0 - np.median(res) / tol, 0, 1))
-    return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why)
+    return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
 
 
-def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why) -> Detection | None:
+def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why, edge_coverage=1.0) -> Detection | None:
     c, a, b, th = outer
     struct = _structure(hsv, mask, c, a, b, th, why)
     if struct is None:
         if why is not None:
             why.append("structure")
         return None
-    ring_frac, quality = struct
+    ring_frac, quality, inside_ring = struct
     centre = c
     if inner_fit is not None:
         cc = concentric_centre((c, a, b, th), inner_fit)
@@ -310,8 +316,19 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
             centre = cc
     score = float(np.clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0, 1))
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
+                     edge_coverage=float(edge_coverage),
                      axes_px=(float(a * scale), float(b * scale)), angle=float(th), score=score,
-                     inner_ratio=inner_ratio, occluded=float(1.0 - ring_frac))
+                     inner_ratio=inner_ratio, occluded=float(1.0 - ring_frac), inside_ring=inside_ring,
+                     in_image=_ellipse_in_image(c, a, b, th, mask.shape))
+
+
+def _ellipse_in_image(c, a, b, th, shape) -> bool:
+    """Whether the ellipse's bounding box lies inside the image (a sign cut by the border is not wholly seen)."""
+    H, W = shape
+    ct, st = np.cos(th), np.sin(th)
+    hx = np.hypot(a * ct, b * st)
+    hy = np.hypot(a * st, b * ct)
+    return bool(c[0] - hx >= 0.5 and c[1] - hy >= 0.5 and c[0] + hx <= W - 1.5 and c[1] + hy <= H - 1.5)
 
 
 def _hull_distance(hull, pts) -> np.ndarray:
@@ -391,7 +408,7 @@ def _structure(hsv, mask, c, a, b, th, why=None):
             why.append(f"white/dark fractions ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
         return None
     quality = float(np.clip(ring_frac, 0, 1) * np.clip(white_frac / 0.6, 0, 1))
-    return ring_frac, quality
+    return ring_frac, quality, float(m[inside].mean())
 
 
 def _suppress_duplicates(dets: list[Detection]) -> list[Detection]:

@@ -55,6 +55,13 @@ READ_MARGIN = 0.30
 READ_MARGIN_SMALL = 0.30      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − 8)
 READ_SMALL_RADIUS_PX = 26.0
 READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
+# Occlusion-aware reading: a sign is read only when it is wholly visible. A partly covered sign can
+# look exactly like another number (a "9" whose lower arc is hidden by a nearer sign is a "6"'s
+# template minus the same pixels), and no score on the visible part can tell. Clean signs lose at
+# most 2 of the 24 ring sectors to blur/JPEG (tests/vision); a third missing sector means something
+# stands in front of the ring. A sign cut by the image border is not read either.
+READ_MAX_OCCLUDED = 0.10          # ring-colour sectors missing in the annulus (≤ 2 of 24)
+READ_MIN_EDGE_COVERAGE = 0.90     # outer-edge sectors carrying edge points (≥ 22 of 24)
 
 
 def required_margin(radius_px: float) -> float:
@@ -258,5 +265,14 @@ def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.nd
         grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
     g = grey.astype(np.float32)
     for d in detections:
+        if not wholly_visible(d):
+            d.number, d.read_score, d.read_margin = None, 0.0, 0.0
+            continue
         d.number, d.read_score, d.read_margin = read_number(g, d.center_px, d.shape_matrix(), d.radius_px, numbers)
     return detections
+
+
+def wholly_visible(det) -> bool:
+    """Whether a detection may be read: its ring and outer edge visible all around, inside the image."""
+    return (bool(getattr(det, "in_image", True)) and float(getattr(det, "occluded", 0.0)) <= READ_MAX_OCCLUDED
+            and float(getattr(det, "edge_coverage", 1.0)) >= READ_MIN_EDGE_COVERAGE)

@@ -217,3 +217,48 @@ def test_position_covariance_is_honest():
     assert len(m2) >= 12
     assert 0.2 < np.median(m2) < 4.0
     assert np.percentile(m2, 90) < 12.0
+
+
+def test_a_sign_partly_covered_by_a_nearer_sign_is_never_misread():
+    """Regression (SIM, tests/sim scene): sign 9 partly behind sign 10 was read as 6. Whatever is
+    read of a partly covered sign is its true number."""
+    rng = np.random.default_rng(906)
+    numbers = list(range(1, 16))
+    for z in (2.4, 4.0):
+        p = np.array([0.0, 0.0, z])
+        r_far = 0.15 * 420 / z
+        for ang in np.deg2rad([40, 90, 150, 270]):
+            for cover in (0.1, 0.25, 0.4):  # how deep the nearer sign reaches into the far disk
+                zn = z - 0.5
+                d_px = r_far + 0.15 * 420 / zn - cover * 2 * r_far
+                q = np.array([np.cos(ang) * d_px * zn / 420, np.sin(ang) * d_px * zn / 420, zn])
+                signs = [(9, facing_camera(p, yaw=0.3, aim=True), 0.3), (10, facing_camera(q, aim=True), 0.3)]
+                left, _ = render_stereo_pair(CALIB, signs, rng=rng, conditions=Conditions(noise_sigma=2, blur_sigma=0.6))
+                uv, qv = project_point(CALIB, p), project_point(CALIB, q)
+                for d in detect(left, numbers=numbers):
+                    if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 0.3 * r_far:
+                        assert d.number in (None, 9), (z, np.rad2deg(ang), cover, d.number)
+                    elif np.hypot(d.center_px[0] - qv[0], d.center_px[1] - qv[1]) < 0.3 * r_far:
+                        assert d.number in (None, 10)
+                    else:
+                        assert d.number is None, d
+
+
+@pytest.mark.parametrize("width_m", [0.01, 0.04])
+def test_a_sign_whose_disk_is_not_wholly_visible_is_not_read(width_m):
+    """Occlusion-aware reading: a post in front of the digits leaves a readable-looking part of the
+    sign; it is refused (ocr.wholly_visible), never guessed."""
+    from backend.vision import ocr
+    rng = np.random.default_rng(31)
+    numbers = list(range(1, 200))
+    for z, off in ((1.2, 0.0), (2.5, 0.03)):
+        post = Patch(np.full((40, 10, 3), (90, 100, 110), np.uint8), facing_camera([off, 0.0, z - 0.2]), width_m, 0.5)
+        left, _ = render_stereo_pair(CALIB, [(88, facing_camera([0.0, 0.0, z], aim=True), 0.3)], rng=rng,
+                                     extra_patches=[post], conditions=Conditions(noise_sigma=2))
+        dets = detect(left, numbers=numbers)
+        assert dets, "the covered sign is still detected (it is a landmark position even unread)"
+        assert all(not ocr.wholly_visible(d) and d.number is None for d in dets)
+        # The same sign without the post is read: the refusal is the occlusion's doing.
+        clear, _ = render_stereo_pair(CALIB, [(88, facing_camera([0.0, 0.0, z], aim=True), 0.3)], rng=rng,
+                                      conditions=Conditions(noise_sigma=2))
+        assert [d.number for d in detect(clear, numbers=numbers)] == [88]
