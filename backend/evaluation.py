@@ -67,31 +67,69 @@ def load_log_files(logdir: Path) -> tuple[dict, dict | None, object]:
     return robot, map_file, calib
 
 
-_worker_calib = None
+_worker_calibs: dict = {}
+
+# BLAS/OpenMP/OpenCV each start a thread per core by default; with one vision process per core
+# those threads only take turns on the same cores (and thrash caches), so workers run one each.
+_SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                      "NUMEXPR_NUM_THREADS": "1"}
 
 
-def _vision_worker_init(calib_path: str) -> None:
-    global _worker_calib
-    from backend.vision.calibration import StereoCalibration
-    _worker_calib = StereoCalibration.load(calib_path)
+def _vision_worker_init() -> None:
+    import cv2
+    cv2.setNumThreads(1)
+
+
+def vision_pool(workers: int):
+    """A process pool for `locate`: fresh (spawned) interpreters whose BLAS reads the single-thread
+    environment before numpy loads (a forked child would inherit the parent's thread pools).
+    Reusable across logs, so each worker builds its templates once."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    saved = {k: os.environ.get(k) for k in _SINGLE_THREAD_ENV}
+    os.environ.update(_SINGLE_THREAD_ENV)
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_vision_worker_init)
+        # Start every worker now, while the environment says one thread.
+        list(pool.map(_noop, range(workers)))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return pool
+
+
+def _noop(_):
+    return None
 
 
 def _vision_job(job):
-    """One stereo pair of a log through VISION's locate (in a worker process)."""
+    """One stereo pair of a log through VISION's locate (in a worker process), reading only the
+    map's numbers."""
     import cv2
     from backend.vision.locate import locate
 
-    left_path, right_path = job
+    left_path, right_path, calib_path, numbers = job
+    calib = _worker_calibs.get(calib_path)
+    if calib is None:
+        from backend.vision.calibration import StereoCalibration
+        calib = _worker_calibs[calib_path] = StereoCalibration.load(calib_path)
     left, right = cv2.imread(left_path, cv2.IMREAD_COLOR), cv2.imread(right_path, cv2.IMREAD_COLOR)
     if left is None or right is None or left.shape != right.shape:
         return None
     try:
-        return locate(left, right, _worker_calib)
+        return locate(left, right, calib, numbers=list(numbers) if numbers else None)
     except Exception as exc:  # noqa: BLE001 — one bad frame is a fault, not the end of the replay
         return exc
 
 
-def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = None) -> ReplayResult:
+def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = None,
+           pool=None) -> ReplayResult:
     """Run one sensor log through the engine; deterministic for a given log.
 
     With VISION's own `locate` and `workers` > 1 the stereo pairs are located in a process
@@ -115,7 +153,7 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
     vision = use_vision and locate is not None and calib is not None
     if workers is None:
         workers = min(4, os.cpu_count() or 1)
-    pooled = vision and default_locate and workers > 1
+    pooled = vision and default_locate and (workers > 1 or pool is not None)
     loc = Localizer(robot, map_file or {"tables": []}, calib if vision else None,
                     locate=locate if vision else None)
     poses: list[dict] = []
@@ -125,12 +163,17 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
     located = None
     if pooled:
         events = list(read_log(logdir, load_images=False))
-        jobs = [(str(logdir / e.source[0]), str(logdir / e.source[1])) for e in events
+        calib_path = str((logdir / robot["calibration"]).resolve())
+        jobs = [(str(logdir / e.source[0]), str(logdir / e.source[1]), calib_path, loc.numbers) for e in events
                 if type(e).__name__ == "StereoFrame"]
-        from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(max_workers=workers, initializer=_vision_worker_init,
-                                 initargs=(str(logdir / robot["calibration"]),)) as pool:
+        own_pool = pool is None
+        if own_pool:
+            pool = vision_pool(workers)
+        try:
             located = iter(list(pool.map(_vision_job, jobs, chunksize=4)))
+        finally:
+            if own_pool:
+                pool.shutdown()
         source = iter(events)
     else:
         source = read_log(logdir, load_images=vision)

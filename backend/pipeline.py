@@ -18,6 +18,7 @@ A failed optional device (camera, head, RFID) is a warning in `device_health()`,
 from __future__ import annotations
 
 import bisect
+import inspect
 import logging
 import math
 import threading
@@ -70,6 +71,32 @@ def _observation_dict(sign) -> dict:
             "score": (None if getattr(sign, "score", None) is None else float(sign.score))}
 
 
+_ACCEPTS_NUMBERS: dict = {}
+
+
+def call_locate(locate: Callable, left, right, calib, numbers):
+    """`locate(left, right, calib, numbers=...)` when the function takes the candidate numbers.
+
+    VISION reads a sign against a template per candidate number: the map's dozen numbers cost
+    a fraction of all 999 (no bank of 999 built per process, fewer products per sign). A
+    stand-in locate without that parameter is called plainly.
+    """
+    takes = _ACCEPTS_NUMBERS.get(locate)
+    if takes is None:
+        try:
+            params = inspect.signature(locate).parameters
+            takes = "numbers" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+        except (TypeError, ValueError):
+            takes = False
+        try:
+            _ACCEPTS_NUMBERS[locate] = takes
+        except TypeError:       # unhashable callable: ask again next time
+            pass
+    if takes and numbers:
+        return locate(left, right, calib, numbers=numbers)
+    return locate(left, right, calib)
+
+
 class Localizer:
     """Events → measurements → estimator, synchronously. Not thread-safe: one caller at a time."""
 
@@ -111,6 +138,8 @@ class Localizer:
                 raise ValueError(f"map file: table {n} has non-finite coordinates")
             tables[n] = {"x": x, "y": y, "sign_height": h}
         self.tables = tables
+        # What vision may read: only the numbers on this map (rebuilt with every map edit).
+        self.numbers = tuple(sorted(tables))
 
     # ------------------------------------------------------------------ events
     def handle(self, event) -> None:
@@ -206,7 +235,7 @@ class Localizer:
             return
         self.counters["frames"] += 1
         try:
-            signs = self._locate(ev.left, ev.right, self.calib)
+            signs = call_locate(self._locate, ev.left, ev.right, self.calib, self.numbers)
         except Exception as exc:  # noqa: BLE001 — a bad frame is the camera's fault, not ours
             self.counters["vision_errors"] += 1
             log.warning("vision failed on the frame at t=%.3f: %s", ev.t, exc)
@@ -460,8 +489,10 @@ class RobotPipeline:
                 frame, self._pending_frame = self._pending_frame, None
             if frame is None or self._locate is None:
                 continue
+            with self._lock:
+                numbers = self.localizer.numbers
             try:
-                signs = self._locate(frame.left, frame.right, self.calib)
+                signs = call_locate(self._locate, frame.left, frame.right, self.calib, numbers)
             except Exception as exc:  # noqa: BLE001
                 self.localizer.counters["vision_errors"] += 1
                 log.warning("robot %s: vision failed: %s", self.name, exc)

@@ -116,7 +116,7 @@ def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0
                         start_t=events[0].t)
 
 
-def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
+def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None) -> dict:
     """Replay + score one log; the figures are kept beside the log so a rerun only reports."""
     import numpy as np
     cache = Path(logdir) / ("eval-oracle.json" if oracle else "eval.json")
@@ -124,14 +124,14 @@ def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
         out = json.loads(cache.read_text())
         out["_samples"] = {k: np.asarray(v) for k, v in out["_samples"].items()}
         return out
-    out = _evaluate_one(logdir, workers, oracle)
+    out = _evaluate_one(logdir, workers, oracle, pool)
     cache.write_text(json.dumps({**out, "_samples": {k: np.asarray(v).tolist() for k, v in out["_samples"].items()}}))
     return out
 
 
-def _evaluate_one(logdir: str, workers: int = 1, oracle: bool = False) -> dict:
+def _evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None) -> dict:
     from backend.evaluation import public, replay, score
-    res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers)
+    res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers, pool=pool)
     run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)
     run["replay_wall_s"] = res.wall_time
     run["log_duration_s"] = res.log_duration
@@ -190,12 +190,17 @@ def main() -> int:
     t0 = time.perf_counter()
     # One log at a time, its stereo pairs spread over `jobs` processes.
     runs = []
+    from backend.evaluation import vision_pool
+    # One pool for all logs (its start-up is paid once, as a service would); 1 job = in process.
+    vpool = vision_pool(args.jobs) if args.jobs > 1 and not args.oracle_vision else None
     for i, d in enumerate(dirs):
-        runs.append(evaluate_one(d, workers=args.jobs, oracle=args.oracle_vision))
+        runs.append(evaluate_one(d, workers=args.jobs, oracle=args.oracle_vision, pool=vpool))
         r = runs[-1]
         print(f"{Path(d).name}: first fix {r.get('time_to_first_fix_s')}, "
               f"p95 {r.get('error_m', {}).get('p95')}, replay {r['replay_wall_s']:.1f} s "
               f"for {r['log_duration_s']:.0f} s", flush=True)
+    if vpool is not None:
+        vpool.shutdown()
     eval_wall = time.perf_counter() - t0
     summary = aggregate(runs)
     try:
