@@ -18,6 +18,8 @@ silently dropped. Modes:
 - LOST: no pose. A fix with ≥ 3 signs starts it (global start).
 - TRACKING: odometry predicts (paper eq. 16–19, exact arc); gyro, one-sign (eq. 11–13),
   two-or-more-sign and bearing-heading fixes update.
+- DEGRADED: localized, but the wheels have gone quiet: nothing predicts the motion, so the
+  covariance grows with time as far as the robot's top speed could have carried it.
 - PRECISE: tracking with an RFID floor-tag fix (paper §3) in the last few seconds and a
   position standard deviation under 2 cm.
 
@@ -53,7 +55,7 @@ from backend.localization.measurements import (
     TagFix,
 )
 
-LOST, TRACKING, PRECISE = "LOST", "TRACKING", "PRECISE"
+LOST, TRACKING, PRECISE, DEGRADED = "LOST", "TRACKING", "PRECISE", "DEGRADED"
 
 N = 7   # x, y, yaw, gyro offset b, gyro drift w, left and right wheel scale errors
 
@@ -110,6 +112,10 @@ class EstimatorConfig:
     precise_window_s: float = 3.0
     precise_sigma: float = 0.02
     source_window_s: float = 5.0
+    # Odometry silent this long (several missed wheel reads at ≥ 10 Hz) means the motion is unknown.
+    odometry_stale_s: float = 0.3
+    max_speed: float = 0.5                    # m/s: a service robot among guests (sim cruises at 0.35)
+    max_yaw_rate: float = 1.5                 # rad/s
 
 
 @dataclass
@@ -143,12 +149,14 @@ class _Core:
     gyro_disagree: int = 0
     scales_known: bool = False
     lost_views: list = field(default_factory=list)            # recent views while LOST
+    motion_t: float | None = None                             # motion accounted for up to here
+    outage_covered: float = 0.0                               # s of unknown motion already in P
 
     def copy(self) -> "_Core":
         c = _Core(self.X.copy(), self.P.copy(), self.t, self.localized, self.gyro_ready,
                   self.last_gyro, self.odom.copy(), self.path, dict(self.last_accept),
                   list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree, self.scales_known,
-                  list(self.lost_views))
+                  list(self.lost_views), self.motion_t, self.outage_covered)
         if self.tentative is not None:
             c.tentative = dict(self.tentative)
             if self.tentative.get("fallback") is not None:
@@ -176,11 +184,20 @@ class Estimator:
         c = self.core
         if not c.localized:
             return LOST
+        if self.odometry_stale:
+            return DEGRADED
         last_tag = c.last_accept.get("rfid")
         if (last_tag is not None and c.t is not None and c.t - last_tag <= self.config.precise_window_s
                 and math.sqrt(max(np.linalg.eigvalsh(c.P[:2, :2]))) < self.config.precise_sigma):
             return PRECISE
         return TRACKING
+
+    @property
+    def odometry_stale(self) -> bool:
+        """No odometry for longer than `odometry_stale_s`: the motion since is unknown."""
+        c = self.core
+        return (c.localized and c.t is not None and c.motion_t is not None
+                and c.t - c.motion_t > self.config.odometry_stale_s)
 
     def process(self, m) -> bool:
         """Apply one measurement at its capture time. Returns whether it was used."""
@@ -215,7 +232,9 @@ class Estimator:
             return []
         window = self.config.source_window_s
         src = {k for k, t in c.last_accept.items() if c.t - t <= window}
-        if c.predicted:
+        if self.odometry_stale:
+            src.add("unknown_motion")
+        elif c.predicted:
             src.add("odometry")
         if c.tentative is not None:
             src.add("set_pose")
@@ -297,6 +316,8 @@ class Estimator:
             return True
         if c.t is None or m.t > c.t:
             c.t = m.t
+        if c.localized:
+            self._cover_unknown_motion(c.t)
         if isinstance(m, GyroHeading):
             return self._gyro(m)
         if isinstance(m, SetPose):
@@ -341,8 +362,22 @@ class Estimator:
         c.path += abs(d)
         c.t = m.t if c.t is None else max(c.t, m.t)
         c.odom_t = m.t
+        spans_outage = c.outage_covered > 0.0
+        fixed_since = c.motion_t is not None and any(
+            c.last_accept.get(s, -math.inf) > c.motion_t
+            for s in ("landmark", "landmarks", "trilateration", "rfid", "relocalization", "set_pose"))
+        c.motion_t = m.t
+        c.outage_covered = 0.0
         if not c.localized:
             return
+        if spans_outage:
+            self._event(m.t, "odometry_resumed", gap=float(m.t - m.t0))
+            if fixed_since:
+                # The wheels are back after an outage in which absolute fixes already placed the
+                # robot: the increment's motion is in those fixes, and the grown covariance
+                # covered it; applying it again would count it twice.
+                self._reject(m, "spans_outage", f"{m.t - m.t0:.2f} s of motion already fixed")
+                return
         P = c.P
         mid = X[2] + 0.5 * dth
         X[0] += d * math.cos(mid)
@@ -377,6 +412,32 @@ class Estimator:
             live, self._live = self._live, False
             self._predict(m)
             self._live, self.core = live, saved
+
+    def _cover_unknown_motion(self, t: float) -> None:
+        """Odometry silent (wheels unplugged, controller hung): the robot may still be driving.
+
+        Over T seconds it can be anywhere within v_max·T and turned by up to ω_max·T. The mean
+        is left where it is (no better guess) and the covariance grows to that reach: per axis
+        (v_max·T)²/4, the spread of a uniform disc of that radius, and (ω_max·T)²/3 in yaw. The
+        reach grows linearly with T (a robot drives straight, its motion is not a random walk),
+        so each call adds Q(T) − Q(T already covered), not Q(Δt).
+        """
+        c, cfg = self.core, self.config
+        if c.motion_t is None:
+            c.motion_t = t
+            return
+        T = t - c.motion_t
+        if T <= cfg.odometry_stale_s or T <= c.outage_covered:
+            return
+        T0 = c.outage_covered
+        dp = cfg.max_speed ** 2 * (T * T - T0 * T0) / 4.0
+        dyaw = cfg.max_yaw_rate ** 2 * (T * T - T0 * T0) / 3.0
+        c.P[0, 0] += dp
+        c.P[1, 1] += dp
+        c.P[2, 2] += dyaw
+        c.outage_covered = T
+        if T0 == 0.0:
+            self._event(t, "odometry_stale", since=float(c.motion_t))
 
     @staticmethod
     def _arc(pose: np.ndarray, d: float, dth: float) -> np.ndarray:
@@ -694,6 +755,8 @@ class Estimator:
         c.P[5:7, 5:7] = scales_P
         c.localized = True
         c.scales_known = True
+        c.motion_t = t if c.odom_t is None else max(t, c.odom_t)
+        c.outage_covered = 0.0
         c.gyro_ready = False
         c.candidates = []
         c.t = t if c.t is None else max(c.t, t)

@@ -278,3 +278,52 @@ def test_global_start_from_signs_seen_one_at_a_time():
     assert start["views"] >= 3 and len(start["signs"]) >= 3
     assert position_error(run, est.pose()) < 0.1
     assert est.rejected[("landmark", "lost")] >= 2
+
+
+def test_wheel_outage_grows_the_covariance_with_time_and_says_so():
+    """Odometry silent while the robot drives on: the covariance must reach the truth (bounded by
+    the robot's top speed), the mode degrade and 'odometry' leave the sources; when the wheels are
+    back the pose tracks again."""
+    est = make()
+    run = SyntheticRun(21)
+    run_stream(est, run, 4.0, max_signs=3)
+    before = est.pose()
+    assert before["mode"] == TRACKING and "odometry" in before["sources"]
+    sig_before = math.sqrt(before["cov"][0])
+    for _ in range(100):                  # 2 s: the wheels unplugged (increments lost), the gyro reading
+        run.step()
+        est.process(run.gyro())
+    pose = est.pose()
+    err = position_error(run, pose)
+    assert err > 0.5                      # the robot really did move away from the frozen mean
+    assert nees_xy(run.pose, pose) < 9.21, (err, pose["cov"][0])   # 99 % ellipse holds it
+    # Bounded: no more than the robot's reach in 2 s (σ = v_max·T/2 = 0.5 m), not unbounded growth.
+    assert sig_before < math.sqrt(pose["cov"][0]) <= 0.5 * 2.0 + sig_before
+    assert pose["mode"] == "DEGRADED"
+    assert "odometry" not in pose["sources"] and "unknown_motion" in pose["sources"]
+    assert any(e["event"] == "odometry_stale" for e in est.events)
+    # Wheels back: with signs in view, the filter returns to TRACKING and to the truth.
+    run_stream(est, run, 3.0, max_signs=3)
+    after = est.pose()
+    assert after["mode"] == TRACKING and "odometry" in after["sources"]
+    assert position_error(run, after) < 0.05
+
+
+def test_wheel_increment_spanning_an_outage_with_fixes_is_not_counted_twice():
+    est = make()
+    run = SyntheticRun(22)
+    run_stream(est, run, 3.0, max_signs=3)
+    t_last = run.t
+    dl = dr = 0.0
+    for k in range(50):                   # 1 s outage, signs still seen
+        inc = run.step()
+        dl += inc.d_left
+        dr += inc.d_right
+        est.process(run.gyro())
+        if k % 10 == 9:
+            est.process(run.fix(max_signs=3))
+    assert est.mode == "DEGRADED"
+    est.process(OdometryIncrement(run.t + 0.02, t_last, dl, dr))   # the ticks counted meanwhile
+    assert est.rejected[("odometry", "spans_outage")] == 1
+    assert position_error(run, est.pose()) < 0.1
+    assert est.mode == TRACKING

@@ -108,11 +108,6 @@ def test_wheels_unplugged_and_replugged(rig):
     assert rig.pipeline.device_health()["wheels"]["counters"]["reconnects"] >= 1
 
 
-@pytest.mark.xfail(strict=True, reason="backend/localization/estimator.py (+ backend/pipeline.py): with the wheels "
-                   "unplugged, gyro updates keep advancing the pose stamp but nothing predicts, so the published "
-                   "covariance stays frozen while the robot drives on (~0.35 m off at sigma ~2 cm after 1.5 s); the "
-                   "mode stays TRACKING and 'odometry' stays in sources. The covariance must grow with time (or the "
-                   "mode degrade) when odometry stops.")
 def test_wheel_outage_grows_the_covariance_to_cover_the_truth(rig):
     time.sleep(0.5)
     rig.emulators["wheels"].inject("unplug")
@@ -120,6 +115,8 @@ def test_wheel_outage_grows_the_covariance_to_cover_the_truth(rig):
     pose = rig.poses[-1]
     sigma = math.sqrt(max(pose["cov"][0], pose["cov"][4]))
     assert position_error(rig, pose) < 3 * sigma, (position_error(rig, pose), sigma)
+    # ... and the pose says so: no odometry behind it, the mode degraded.
+    assert pose["mode"] == "DEGRADED" and "odometry" not in pose["sources"], pose
 
 
 def test_gyro_unplugged_yaw_uncertainty_grows_then_recovers(rig):
@@ -246,7 +243,7 @@ def test_the_service_shows_device_faults_on_health_and_websocket(tmp_path):
                 client.get("/api/health").json()), what="health degraded")
             wheels = degraded["robots"]["r1"]["devices"]["wheels"]
             assert wheels["connected"] is False and wheels["warning"]
-            assert degraded["robots"]["r1"]["mode"] in ("TRACKING", "PRECISE")
+            assert degraded["robots"]["r1"]["mode"] in ("TRACKING", "PRECISE", "DEGRADED")
             pose = client.get("/api/robots/r1/pose")
             assert pose.status_code == 200 and len(pose.json()["cov"]) == 9
             assert client.get("/api/robots/r1/devices").json()["wheels"]["connected"] is False
