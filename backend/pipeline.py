@@ -31,6 +31,7 @@ import numpy as np
 from backend.localization.estimator import LOST, Estimator, EstimatorConfig
 from backend.localization.measurements import (
     GyroHeading,
+    GyroZeroReset,
     LandmarkFix,
     MultiLandmarkFix,
     OdometryIncrement,
@@ -159,6 +160,9 @@ class Localizer:
             self.counters["faults"] += 1
             self.faults.append({"t": event.t, "device": event.device, "message": event.message})
             del self.faults[:-20]
+            if "heading zero changed" in str(event.message):
+                # DEVICES' BNO055 driver says so after a chip reset: the old gyro zero is void.
+                self.estimator.process(GyroZeroReset(float(event.t)))
         # Truth, TagRejected and unknown events carry nothing for the estimator.
 
     def on_wheels(self, ev) -> None:

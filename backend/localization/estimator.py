@@ -47,6 +47,7 @@ import numpy as np
 from backend.localization.measurements import (
     BearingHeading,
     GyroHeading,
+    GyroZeroReset,
     LandmarkFix,
     LandmarkObservation,
     MultiLandmarkFix,
@@ -203,6 +204,9 @@ class Estimator:
         """Apply one measurement at its capture time. Returns whether it was used."""
         kind = m.kind
         now = self.core.t
+        if (isinstance(m, GyroZeroReset) and now is not None and m.t < now
+                and (not self._history or m.t < self._history[0][0])):
+            m = GyroZeroReset(now)     # reported too late to place: the zero is void from now on
         if now is not None and m.t < now - 1e-9 and not isinstance(m, OdometryIncrement):
             return self._insert_late(m)
         odom_t = self.core.odom_t
@@ -320,6 +324,8 @@ class Estimator:
             self._cover_unknown_motion(c.t)
         if isinstance(m, GyroHeading):
             return self._gyro(m)
+        if isinstance(m, GyroZeroReset):
+            return self._gyro_reset(m)
         if isinstance(m, SetPose):
             return self._set_pose(m)
         if isinstance(m, (LandmarkFix, MultiLandmarkFix)):
@@ -502,6 +508,29 @@ class Estimator:
                     c.P[3, 3] += float(res[0]) ** 2
             return False
         c.gyro_disagree = 0
+        return True
+
+    def _gyro_reset(self, m: GyroZeroReset) -> bool:
+        """The chip re-zeroed: readings from now on are against a new, unknown zero. Forget the
+        old zero (and the reading taken against it) so the next reading re-anchors b with the
+        pose's own yaw uncertainty instead of being gated out as a jump."""
+        c = self.core
+        old = float(c.X[3]) if c.gyro_ready else None
+        c.gyro_ready = False
+        c.last_gyro = None
+        c.gyro_disagree = 0
+        c.X[3] = 0.0
+        c.X[4] = 0.0
+        c.P[3, :] = 0.0
+        c.P[:, 3] = 0.0
+        c.P[4, :] = 0.0
+        c.P[:, 4] = 0.0
+        c.P[3, 3] = 1.0
+        c.P[4, 4] = self.config.gyro_drift_sigma0 ** 2
+        c.last_accept.pop("gyro", None)
+        if self._live:
+            self.accepted["gyro_reset"] += 1
+        self._event(m.t, "gyro_reanchored", old_offset=old)
         return True
 
     def _init_gyro_offset(self) -> None:

@@ -214,4 +214,15 @@ class SetPose:
         object.__setattr__(self, "cov", _as_cov(self.cov, 3))
 
 
-Measurement = OdometryIncrement | GyroHeading | LandmarkFix | MultiLandmarkFix | BearingHeading | TagFix | SetPose
+@dataclass(frozen=True)
+class GyroZeroReset:
+    """The gyro re-initialised (a BNO055 reset): its heading zero is new and unknown from time t."""
+
+    t: float
+    kind: str = field(default="gyro_reset", init=False)
+
+    def __post_init__(self):
+        _finite("gyro reset", self.t)
+
+
+Measurement = GyroZeroReset | OdometryIncrement | GyroHeading | LandmarkFix | MultiLandmarkFix | BearingHeading | TagFix | SetPose

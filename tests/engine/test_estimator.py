@@ -327,3 +327,40 @@ def test_wheel_increment_spanning_an_outage_with_fixes_is_not_counted_twice():
     assert est.rejected[("odometry", "spans_outage")] == 1
     assert position_error(run, est.pose()) < 0.1
     assert est.mode == TRACKING
+
+
+def test_gyro_reset_reanchors_the_offset_instead_of_fighting_the_new_zero():
+    from backend.localization.measurements import GyroZeroReset
+
+    est = make()
+    run = SyntheticRun(23)
+    run_stream(est, run, 4.0, max_signs=3)
+    assert abs(est.gyro_offset[0] - run.gyro_offset) < math.radians(2)
+    var_before = est.gyro_offset[1]
+    run.gyro_offset -= 2.0                       # the BNO055 came back from a reset with a new zero
+    est.process(GyroZeroReset(run.t))
+    assert est.gyro_offset[1] > 100 * var_before   # the old zero is forgotten, not trusted
+    rejected_before = est.rejected[("gyro", "gate")]
+    run_stream(est, run, 2.0, max_signs=3)
+    assert est.rejected[("gyro", "gate")] == rejected_before      # new readings anchor, none gated
+    assert abs(math.remainder(est.gyro_offset[0] - run.gyro_offset, 2 * math.pi)) < math.radians(2)
+    assert abs(math.remainder(est.pose()["yaw"] - run.pose[2], 2 * math.pi)) < math.radians(2)
+    assert any(e["event"] == "gyro_reanchored" for e in est.events)
+
+
+def test_localizer_reanchors_on_the_bno055_fault_message():
+    from drivers.events import DeviceFault, GyroYaw
+
+    from backend.pipeline import Localizer
+    from test_pipeline import MAP, ROBOT
+
+    loc = Localizer(ROBOT, MAP)
+    loc.set_pose(0.0, 1.0, 1.0, 0.0)
+    loc.handle(GyroYaw(0.05, 0.3))
+    assert loc.estimator.core.gyro_ready
+    loc.handle(DeviceFault(0.1, "gyro", "BNO055 reset (found mode 0x00): re-initialized; heading zero changed"))
+    assert not loc.estimator.core.gyro_ready and loc.estimator.accepted["gyro_reset"] == 1
+    loc.handle(DeviceFault(0.2, "gyro", "no reply within 0.2 s"))     # other faults leave the zero alone
+    loc.handle(GyroYaw(0.25, -1.2))
+    assert loc.estimator.core.gyro_ready and loc.estimator.accepted["gyro_reset"] == 1
+    assert abs(math.remainder(loc.estimator.gyro_offset[0] - (-1.2), 2 * math.pi)) < 1e-6
