@@ -284,7 +284,8 @@ class Localizer:
             cov_cam = 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
             try:
                 obs = observation_from_camera(int(s.number), (table["x"], table["y"]), p_cam, cov_cam,
-                                              pan, tilt, self.geometry.head, cfg.head_sigma)
+                                              pan, tilt, self.geometry.head, cfg.head_sigma,
+                                              score=getattr(s, "score", None))
             except ValueError:
                 self.counters["signs_unreadable"] += 1
                 continue
@@ -314,6 +315,8 @@ class Localizer:
         d = self.estimator.diagnostics()
         d.update({"counters": dict(self.counters), "signs_in_view": self.last_signs_in_view,
                   "observations": list(self.last_observations), "frame_t": self.last_frame_t,
+                  # The stereo points of the last pair (left camera optical frame, m), for the 3-D view.
+                  "point_cloud": [o["position"] for o in self.last_observations if o.get("position") is not None],
                   "faults": list(self.faults)})
         if self._head:
             t, pan, tilt = self._head[-1]
@@ -424,7 +427,8 @@ class RobotPipeline:
     def diagnostics(self) -> dict:
         with self._lock:
             d = self.localizer.diagnostics()
-        d.update({"robot": self.name, "published": self._published, "events": self._events_seen,
+        # "events" stays the estimator's list of events; the device-event count has its own name.
+        d.update({"robot": self.name, "published": self._published, "events_seen": self._events_seen,
                   "warnings": list(self.warnings)})
         return d
 

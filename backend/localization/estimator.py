@@ -256,6 +256,7 @@ class Estimator:
             "rejected": {f"{k}:{r}": n for (k, r), n in self.rejected.items()},
             "recent_rejections": list(self.recent_rejections),
             "events": list(self.events),
+            "fixes": list(self.fixes[-20:]),        # newest last: what shaped the pose, with residuals
             "gyro_offset": self.gyro_offset[0] if self.core.gyro_ready else None,
             "gyro_drift": float(self.core.X[4]) if self.core.gyro_ready else None,
             "set_pose_pending": self.core.tentative is not None,
@@ -576,9 +577,11 @@ class Estimator:
         H = np.zeros((2, N))
         H[:, :2] = np.eye(2)
         H[:, 2] = _drot(yaw) @ m.reader_xy_base
-        ok, d2, _ = self._update(m.tag_xy - pred, H, m.cov)
+        res = m.tag_xy - pred
+        ok, d2, _ = self._update(res, H, m.cov)
         if ok:
-            self._accept(m, "rfid", {"uid": m.uid, "reader": m.reader, "x": float(m.tag_xy[0]), "y": float(m.tag_xy[1])})
+            self._accept(m, "rfid", {"uid": m.uid, "reader": m.reader, "x": float(m.tag_xy[0]), "y": float(m.tag_xy[1]),
+                                     "residuals": self._norms(res), "d2": d2})
             self._confirm(m)
             return True
         self._reject(m, "gate", f"tag {m.uid} d2={d2:.1f}")
@@ -618,7 +621,8 @@ class Estimator:
         numbers = [o.number for o in obs]
         if ok:
             c.candidates = []
-            self._accept(m, source, {"signs": numbers, "x": float(c.X[0]), "y": float(c.X[1])})
+            self._accept(m, source, {"signs": self._sign_reads(obs, z - zhat), "residuals": self._norms(z - zhat),
+                                     "d2": d2, "x": float(c.X[0]), "y": float(c.X[1])})
             self._confirm(m)
             return True
         self._reject(m, "gate", f"signs {numbers} d2={d2:.1f} > {chi2_99(dof):.1f}")
@@ -654,12 +658,29 @@ class Estimator:
             self._reject(m, "inconsistent", "the signs do not agree on one pose")
             return False
         pose, cov, used = sol
+        X = np.zeros(N)
+        X[:3] = pose
+        used_obs = [o for o in everything if o.number in set(used)]
+        z, zhat, _, _ = self._obs_model(used_obs, X)
         self._initialise(m.t, pose, cov)
         c.lost_views = []
-        self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]), "signs": used})
+        self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]),
+                                          "signs": self._sign_reads(used_obs, z - zhat),
+                                          "residuals": self._norms(z - zhat)})
         self._event(m.t, "global_start", x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2]), signs=used,
                     views=len(recent) + 1)
         return True
+
+    @staticmethod
+    def _sign_reads(obs, res) -> list[dict]:
+        """Per sign of a fix: the number read, vision's score and the residual (base_link, m)."""
+        return [{"number": int(o.number), "score": o.score, "range": o.range,
+                 "residual": [float(res[2 * i]), float(res[2 * i + 1])]} for i, o in enumerate(obs)]
+
+    @staticmethod
+    def _norms(res) -> list[float]:
+        r = np.asarray(res, dtype=float).reshape(-1, 2)
+        return [float(v) for v in np.hypot(r[:, 0], r[:, 1])]
 
     def _carry_observation(self, o: LandmarkObservation, view) -> LandmarkObservation:
         """A sign seen at an earlier time, moved into the current base_link by the motion since."""
@@ -678,7 +699,7 @@ class Estimator:
         s_rot = math.radians(0.5) + cfg.gyro_scale_sigma * abs(dyaw)
         r2 = float(p_now @ p_now)
         cov = R @ o.cov_base @ R.T + (s_trans ** 2 + s_rot ** 2 * r2) * np.eye(2)
-        return LandmarkObservation(o.number, o.landmark_xy, p_now, cov)
+        return LandmarkObservation(o.number, o.landmark_xy, p_now, cov, o.score)
 
     def solve_global(self, obs: list[LandmarkObservation], yaw_prior: tuple[float, float] | None = None):
         """Pose from ≥ 2 signs (or 1 with a heading prior): initial guess, Gauss–Newton, χ² check.

@@ -76,6 +76,7 @@ class LandmarkObservation:
     landmark_xy: np.ndarray
     p_base: np.ndarray
     cov_base: np.ndarray
+    score: float | None = None      # vision's reading score, for diagnostics only
 
     def __post_init__(self):
         object.__setattr__(self, "landmark_xy", np.asarray(self.landmark_xy, dtype=float).reshape(2))
@@ -93,7 +94,8 @@ class LandmarkObservation:
 
 
 def observation_from_camera(number: int, landmark_xy, p_camera, cov_camera, pan: float, tilt: float,
-                            head, sigma_head: float = np.deg2rad(0.3)) -> LandmarkObservation:
+                            head, sigma_head: float = np.deg2rad(0.3), score: float | None = None
+                            ) -> LandmarkObservation:
     """A sign's stereo point (camera optical frame) carried into `base_link` (paper eq. 9–10).
 
     The covariance takes the stereo covariance through the head's rotation and adds the
@@ -113,7 +115,8 @@ def observation_from_camera(number: int, landmark_xy, p_camera, cov_camera, pan:
     eps = 1e-6
     J = np.stack([(to_base(pan + eps, tilt) - p_b) / eps, (to_base(pan, tilt + eps) - p_b) / eps], axis=1)
     cov_b = R @ cov_camera @ R.T + (sigma_head ** 2) * (J @ J.T)
-    return LandmarkObservation(number, landmark_xy, p_b[:2], cov_b[:2, :2])
+    return LandmarkObservation(number, landmark_xy, p_b[:2], cov_b[:2, :2],
+                               None if score is None else float(score))
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ def test_sim_fleet_over_emulated_devices():
     try:
         (name, pipe), = fleet.pipelines.items()
         deadline = time.monotonic() + 30.0   # generous: a loaded machine is slow to start ptys
-        while pipe.diagnostics()["events"] < 100 and time.monotonic() < deadline:
+        while pipe.diagnostics()["events_seen"] < 100 and time.monotonic() < deadline:
             time.sleep(0.1)
         truth = fleet.restaurant.truth(name)
         # Staff put the robot where it is; odometry and the gyro carry it from there.
@@ -32,7 +32,7 @@ def test_sim_fleet_over_emulated_devices():
         now = fleet.restaurant.truth(name)
     finally:
         fleet.close()
-    assert diag["events"] >= 100, diag
+    assert diag["events_seen"] >= 100 and isinstance(diag["events"], list), diag
     assert {"wheels", "gyro"} <= set(health)
     assert health["wheels"]["connected"] and health["gyro"]["connected"]
     assert published.get(name), "no pose published after the set pose"

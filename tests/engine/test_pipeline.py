@@ -239,3 +239,64 @@ def test_vision_observations_without_range_or_number_are_counted_not_used():
     assert (c["signs_no_range"], c["signs_unreadable"], c["signs_unknown"]) == (1, 2, 1)
     assert loc.estimator.mode == "LOST" and sum(loc.estimator.rejected.values()) == 0
     assert len(loc.diagnostics()["observations"]) == 4
+
+
+class _Sign:
+    """A vision observation as VISION's locate returns it (number, score, camera-frame point)."""
+
+    def __init__(self, number, position, score):
+        self.number, self.position, self.score = number, np.asarray(position, float), score
+        self.cov = np.eye(3) * 1e-6
+        self.center_px, self.radius_px = (100.0, 100.0), 12.0
+
+
+def test_vision_reads_only_the_map_numbers_and_diagnostics_show_the_fix_reads():
+    """locate gets the map's numbers (again after a map edit); the diagnostics name each sign's number,
+    score and residual, keep the estimator's events as a list and count device events separately."""
+    tables = [{"number": n, "x": x, "y": y, "sign_height": 1.2}
+              for n, x, y in ((4, 3.0, 0.5), (7, 3.0, 2.5), (12, 4.0, 1.5))]
+    calls = []
+    pose = (1.0, 1.5, 0.1)
+
+    def locate(left, right, calib, numbers=None):
+        calls.append(numbers)
+        loc_ = holder["loc"]
+        T = loc_.geometry.T_base_camera(0.0, 0.0)
+        out = []
+        for i, tb in enumerate(loc_.tables.items()):
+            n, t = tb
+            c, s = math.cos(pose[2]), math.sin(pose[2])
+            dx, dy = t["x"] - pose[0], t["y"] - pose[1]
+            p_base = np.array([c * dx + s * dy, -s * dx + c * dy, t["sign_height"]])
+            out.append(_Sign(n, T.inverse().apply(p_base), 0.9 - 0.1 * i))
+        return out
+
+    holder = {}
+    from drivers.events import HeadAngles, StereoFrame
+    loc = Localizer(ROBOT, {"tables": tables}, calib=object(), locate=locate)
+    holder["loc"] = loc
+    img = np.zeros((4, 4, 3), np.uint8)
+    loc.handle(HeadAngles(0.0, 0.0, 0.0))
+    loc.handle(StereoFrame(0.1, img, img))
+    assert calls[-1] == (4, 7, 12)
+    d = loc.diagnostics()
+    assert d["mode"] == "TRACKING"
+    fix = d["fixes"][-1]
+    assert fix["source"] == "trilateration"
+    assert [s["number"] for s in fix["signs"]] == [4, 7, 12]
+    assert [round(s["score"], 2) for s in fix["signs"]] == [0.9, 0.8, 0.7]
+    assert len(fix["residuals"]) == 3 and max(fix["residuals"]) < 0.01
+    assert len(d["point_cloud"]) == 3 and d["observations"][0]["number"] == 4
+    loc.update_map({"tables": tables[:2]})
+    loc.handle(StereoFrame(0.2, img, img))
+    assert calls[-1] == (4, 7)
+    assert loc.diagnostics()["fixes"][-1]["source"] == "landmarks"
+
+
+def test_pipeline_diagnostics_keep_the_estimator_events():
+    devices = DeviceSet({})
+    pipe = RobotPipeline("r9", ROBOT, MAP, None, devices, lambda p: None)
+    pipe.set_pose(1.0, 1.0, 0.0)
+    d = pipe.diagnostics()
+    assert isinstance(d["events"], list) and d["events"][-1]["event"] == "set_pose"
+    assert d["events_seen"] == 0 and "fixes" in d and "head" not in d
