@@ -42,6 +42,9 @@ class Settings:
     cors_origins: list = field(default_factory=list)    # closed by default
     session_ttl_s: float = 12 * 3600.0
     cookie_secure: bool = False                         # set true behind TLS
+    # Failed logins per client address and per user name: a burst, then one per login_refill_s.
+    login_burst: int = 5
+    login_refill_s: float = 12.0
     # The pose log: downsampled per robot, bounded retention.
     pose_log_rate_hz: float = 1.0
     pose_log_retention_s: float = 7 * 24 * 3600.0

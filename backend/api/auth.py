@@ -13,11 +13,22 @@ log = logging.getLogger(__name__)
 router = APIRouter(tags=["auth"])
 
 
-@router.post("/auth/login", response_model=Me)
-def login(body: Login, db: DbDep, settings: SettingsDep, response: Response) -> dict:
+@router.post("/auth/login", response_model=Me,
+             responses={429: {"description": "too many failed logins; see Retry-After"}})
+def login(body: Login, request: Request, db: DbDep, settings: SettingsDep, response: Response) -> dict:
+    throttle = request.app.state.login_throttle
+    address = request.client.host if request.client else "unknown"
+    keys = (f"address:{address}", f"name:{body.name}")
+    wait = throttle.retry_after(keys)
+    if wait:   # checked before the token, so a guesser learns nothing while throttled
+        log.warning("throttled a login for %r from %s", body.name, address)
+        raise ApiError(429, f"too many failed logins for this name or from this address; wait {wait} s and try "
+                            f"again with the right token (an admin can issue a new one: tableside user add)",
+                       headers={"Retry-After": str(wait)}, retry_after_s=wait)
     with db.read() as conn:
         user = user_repo.user_for_token(conn, body.token, name=body.name)
     if user is None:
+        throttle.failed(keys)
         log.info("refused a login for %r", body.name)   # never the token
         raise ApiError(401, "that name and token do not match a user")
     with db.write() as conn:

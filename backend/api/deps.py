@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Callable
 
-from fastapi import Depends, Request, WebSocket
+from fastapi import Depends, Path, Query, Request, WebSocket
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
@@ -17,6 +17,12 @@ from backend.store import users as user_repo
 from backend.store.db import Database
 
 SESSION_COOKIE = "tableside_session"
+
+# SQLite integers are signed 64-bit: a larger id in a path or query would overflow in sqlite3 (a 500),
+# so every integer that reaches SQL is bounded here and answered 422 beyond.
+SQLITE_INT_MAX = 2 ** 63 - 1
+MapVersionPath = Annotated[int, Path(ge=1, le=SQLITE_INT_MAX, description="a map version (1, 2, ...)")]
+TableNumberPath = Annotated[int, Path(ge=1, le=999, description="a table number (1..999)")]
 
 
 class ApiError(Exception):

@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 from fastapi import Response
 
-from backend.api.deps import ApiError
+from backend.api.deps import SQLITE_INT_MAX, ApiError
 from backend.bus import Bus
 from backend.store import maps as map_repo
 from backend.store.db import Database
@@ -31,7 +31,10 @@ def parse_if_match(header: str | None, *, required: bool = False) -> int | None:
     m = _ETAG.match(header)
     if not m:
         raise ApiError(400, f'If-Match must be the map version in quotes, e.g. "12"; got {header!r}')
-    return int(m.group(1))
+    version = int(m.group(1))
+    if version > SQLITE_INT_MAX:   # sqlite3 cannot bind it: no such version can exist
+        raise ApiError(400, f"If-Match names map version {version}, beyond any version this service can store")
+    return version
 
 
 def etag(version: int) -> str:

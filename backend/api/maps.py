@@ -5,7 +5,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query, Response
 
-from backend.api.deps import ApiError, BusDep, DbDep, Editor, FleetDep, Reader
+from backend.api.deps import SQLITE_INT_MAX, ApiError, MapVersionPath, BusDep, DbDep, Editor, FleetDep, Reader
 from backend.api.mapedit import apply_edit, parse_if_match, set_etag
 from backend.api.schemas import MapImport, MapPublic, MapVersion, ValidationResult
 from backend.store import maps as map_repo
@@ -62,7 +62,7 @@ def list_versions(db: DbDep, _: Reader) -> list[dict]:
 
 
 @router.get("/versions/{version}", response_model=MapPublic)
-def get_version(version: int, db: DbDep, response: Response, _: Reader) -> dict:
+def get_version(version: MapVersionPath, db: DbDep, response: Response, _: Reader) -> dict:
     m = _load(db, version)
     set_etag(response, m["version"])
     return m
@@ -70,7 +70,7 @@ def get_version(version: int, db: DbDep, response: Response, _: Reader) -> dict:
 
 @router.post("/versions/{version}/activate", response_model=MapPublic,
              summary="Roll back or forward: a new version copying `version` becomes active")
-def activate(version: int, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
+def activate(version: MapVersionPath, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
              if_match: Annotated[str | None, Header()] = None) -> dict:
     old = _load(db, version)
 
@@ -85,7 +85,8 @@ def activate(version: int, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor,
 
 
 @router.get("/diff", summary="What changed between two versions")
-def diff(db: DbDep, _: Reader, from_: Annotated[int, Query(alias="from")], to: int) -> dict:
+def diff(db: DbDep, _: Reader, from_: Annotated[int, Query(alias="from", ge=1, le=SQLITE_INT_MAX)],
+         to: Annotated[int, Query(ge=1, le=SQLITE_INT_MAX)]) -> dict:
     return map_repo.diff(_load(db, from_), _load(db, to))
 
 

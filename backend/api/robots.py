@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from backend.api.deps import Admin, ApiError, BusDep, DbDep, Editor, FleetDep, Reader, jsonable
@@ -17,6 +17,8 @@ from backend.store import robots as robot_repo
 
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/robots", tags=["robots"])
+# A time bound is a UNIX stamp in seconds: finite (inf/nan would be a silent no-op bound).
+StampQuery = Annotated[float | None, Query(allow_inf_nan=False, description="UNIX time, seconds")]
 
 
 def _pipelines(fleet: Any) -> dict:
@@ -122,8 +124,8 @@ async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Re
 
 
 @router.get("/{robot_id}/poses", response_model=list[Pose], summary="Pose history (downsampled) over [since, until]")
-def get_poses(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader, since: float | None = None,
-              until: float | None = None, limit: int = 10000) -> list[dict]:
+def get_poses(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader, since: StampQuery = None,
+              until: StampQuery = None, limit: Annotated[int, Query(ge=1, le=100000)] = 10000) -> list[dict]:
     _require(robot_id, db, fleet, bus)
     if since is not None and until is not None and until < since:
         raise ApiError(422, f"until ({until}) is before since ({since})")

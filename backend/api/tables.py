@@ -5,7 +5,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Response
 
-from backend.api.deps import ApiError, BusDep, DbDep, Editor, FleetDep, Reader
+from backend.api.deps import ApiError, TableNumberPath, BusDep, DbDep, Editor, FleetDep, Reader
 from backend.api.mapedit import apply_edit, parse_if_match, set_etag
 from backend.api.schemas import TableCreate, TablePublic, TableUpdate
 from backend.store import maps as map_repo
@@ -41,7 +41,7 @@ def list_tables(db: DbDep, response: Response, _: Reader) -> list[dict]:
 
 
 @router.get("/{number}", response_model=TablePublic)
-def get_table(number: int, db: DbDep, response: Response, _: Reader) -> dict:
+def get_table(number: TableNumberPath, db: DbDep, response: Response, _: Reader) -> dict:
     m = _active(db)
     set_etag(response, m["version"])
     return _public(_find(m, number), m["sign_diameter"])
@@ -66,7 +66,7 @@ def create_table(body: TableCreate, db: DbDep, bus: BusDep, fleet: FleetDep, who
 
 
 @router.patch("/{number}", response_model=TablePublic)
-def update_table(number: int, body: TableUpdate, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor,
+def update_table(number: TableNumberPath, body: TableUpdate, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor,
                  response: Response, if_match: IfMatch = None) -> dict:
     changes = body.model_dump(exclude_unset=True)
 
@@ -87,7 +87,7 @@ def update_table(number: int, body: TableUpdate, db: DbDep, bus: BusDep, fleet: 
 
 
 @router.delete("/{number}", status_code=204)
-def delete_table(number: int, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, if_match: IfMatch = None) -> Response:
+def delete_table(number: TableNumberPath, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, if_match: IfMatch = None) -> Response:
     def remove(draft: dict) -> None:
         _find(draft, number)
         draft["tables"] = [t for t in draft["tables"] if t["number"] != number]

@@ -61,6 +61,9 @@ def _serve(args) -> int:
             check_map_file(settings.map_file)
         except ValueError as exc:
             raise CliError(str(exc)) from None
+    # Open and migrate the database here, so a damaged or foreign file is one clear line, not a traceback
+    # from the app's lifespan (uvicorn's "Application startup failed").
+    _open(str(settings.db_path)).close()
     uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
     return 0
 

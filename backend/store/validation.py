@@ -71,7 +71,9 @@ class _Room:
         if not (b[0] + margin - 1e-9 <= pt[0] <= b[2] - margin + 1e-9 and b[1] + margin - 1e-9 <= pt[1] <= b[3] - margin + 1e-9):
             return False
         if self.closed:
-            if not _even_odd(pt, self.walls):
+            # A point on a wall is inside (the even-odd rule alone is undecided on the outline).
+            on_wall = any(_wall_distance(pt, w) <= 1e-9 for w in self.walls)
+            if not on_wall and not _even_odd(pt, self.walls):
                 return False
             if margin > 0 and any(_wall_distance(pt, w) < margin - 1e-9 for w in self.walls):
                 return False

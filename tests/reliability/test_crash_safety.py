@@ -304,10 +304,7 @@ def test_migrate_on_a_damaged_database_is_a_clear_error_and_touches_nothing(tmp_
     assert damaged.read_bytes() == before
 
 
-@pytest.mark.xfail(strict=True, reason="backend/commands/service.py _serve: a damaged database file is only opened "
-                   "in the app's lifespan, so `tableside serve --db DAMAGED` prints a Python traceback and uvicorn's "
-                   "'Application startup failed' instead of a one-line `tableside serve: error: ...` (open/check the "
-                   "database before uvicorn.run, as migrate does)")
+# Regression: the damaged file was only opened in the app's lifespan (a traceback and "Application startup failed").
 def test_serve_on_a_damaged_database_is_a_clear_error(tmp_path):
     damaged = tmp_path / "damaged.db"
     damaged.write_bytes(os.urandom(8192))

@@ -13,7 +13,7 @@ import os
 
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, given, reject, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 
@@ -79,11 +79,6 @@ def check_response(case, response, who: str | None, db, before) -> None:
         assert dump(db) == before, f"{label} changed stored data"
 
 
-def _beyond_int64(case) -> bool:
-    values = list((case.path_parameters or {}).values()) + list((case.query or {}).values())
-    return any(isinstance(v, int) and not isinstance(v, bool) and abs(v) >= 2**63 for v in values)
-
-
 # Reads are open by default, so a viewer reads what anyone reads: the viewer is fuzzed on writes only.
 CASES = [(m, p, who) for m, p in OPERATIONS for who in ((None, "viewer", "admin") if m in WRITES else (None, "admin"))]
 
@@ -101,8 +96,6 @@ def test_fuzz_operation(service, method, path, who):
               suppress_health_check=list(HealthCheck))
     @given(case=cases)
     def run(case):
-        if _beyond_int64(case):
-            reject()   # the known 500 on integers beyond SQLite's range: pinned by the strict xfail below
         if who is not None:
             case.headers = {**(case.headers or {}), **headers}
         before = dump(db) if guarded else None
@@ -118,14 +111,26 @@ def test_every_operation_is_fuzzed():
     assert ("PUT", "/api/map") in OPERATIONS and ("DELETE", "/api/tags/{uid}") in OPERATIONS
 
 
-@pytest.mark.xfail(strict=True, reason="backend/api/maps.py get_version/diff/activate: a map version beyond SQLite's "
-                   "64-bit range (e.g. /api/map/versions/99999999999999999999) raises OverflowError in sqlite3 and "
-                   "answers a plain-text 500; the path/query parameter needs bounds (or a 404/422)")
+# Regression: a map version beyond SQLite's 64-bit range raised OverflowError in sqlite3 (a plain-text 500).
 @pytest.mark.parametrize("path", ["/api/map/versions/99999999999999999999",
-                                  "/api/map/diff?from=1&to=99999999999999999999"])
+                                  "/api/map/diff?from=1&to=99999999999999999999",
+                                  "/api/map/diff?from=99999999999999999999&to=1",
+                                  "/api/tables/99999999999999999999",
+                                  "/api/robots/r1/poses?since=inf"])
 def test_huge_map_version_is_a_json_client_error(live_service, path):
     from fastapi.testclient import TestClient
 
     with TestClient(live_service.app, raise_server_exceptions=False) as client:
         r = client.get(path)
     assert 400 <= r.status_code < 500 and r.json()["detail"]
+
+
+def test_huge_if_match_is_a_json_client_error_and_changes_nothing(live_service):
+    from fastapi.testclient import TestClient
+
+    with TestClient(live_service.app, raise_server_exceptions=False) as client:
+        before = client.get("/api/map").json()
+        r = client.patch("/api/tables/1", json={"x": 1.5}, headers={**live_service.auth("editor"),
+                                                                   "If-Match": '"99999999999999999999"'})
+        assert 400 <= r.status_code < 500 and r.json()["detail"]
+        assert client.get("/api/map").json() == before

@@ -180,8 +180,7 @@ def test_no_token_or_session_in_the_logs(live_service, caplog):
         assert secret not in text                                       # ...their secrets are not
 
 
-@pytest.mark.xfail(strict=True, reason="backend/api/auth.py login: no rate limit; 50 wrong tokens in a row from "
-                                        "one client are all answered 401 and never 429 (brute force is unthrottled)")
+# Regression: 50 wrong tokens in a row from one client were all answered 401, never 429.
 def test_login_is_rate_limited(live_service):
     codes = [live_service.client.post("/api/auth/login", json={"name": "admin1", "token": f"guess-{i}"}).status_code
              for i in range(50)]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from backend.store.validation import validate_map
@@ -47,6 +47,8 @@ def test_overlap_verdict_matches_the_distance(x1, y1, r1, x2, y2, r2):
 @settings(max_examples=300)
 @given(st.floats(min_value=-3, max_value=13), st.floats(min_value=-3, max_value=13))
 def test_tag_outside_verdict_matches_the_walls(x, y):
+    # Within a nanometre of the outline the verdict is the validator's tolerance, not geometry.
+    assume(not any(0 < abs(v - edge) <= 1e-6 for v in (x, y) for edge in (0, 10)))
     m = {"tables": [], "tags": [{"uid": "ab", "x": x, "y": y}],
          "walls": [[0, 0, 10, 0], [10, 0, 10, 10], [10, 10, 0, 10], [0, 10, 0, 0]]}
     outside = [p for p in validate_map(m) if p["kind"] == "tag_outside"]
