@@ -2,7 +2,7 @@
 against OpenCV StereoSGBM's dense disparity on the same pairs in the same run.
 
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
-    .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234]
+    .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234] [--zmin 0.5 --zmax 6]
 
 The second form is the λ/μ calibration procedure documented in backend/vision/ocr.py: it prints the
 misreads and read rates of candidate rules on freshly rendered signs.
@@ -78,11 +78,11 @@ def bench(n_pairs: int, seed: int) -> None:
         print(f"{name:30s} {ms:9.2f} {sgbm / ms:10.2f}x")
 
 
-def calibrate_reader(samples: int, seed: int) -> None:
+def calibrate_reader(samples: int, seed: int, zmin: float = 0.5, zmax: float = 6.0) -> None:
     rng = np.random.default_rng(seed)
     rows = []
     for _ in range(samples):
-        z = rng.uniform(0.5, 6.0)
+        z = rng.uniform(zmin, zmax)
         u, v = rng.uniform(60, 452), rng.uniform(60, 324)
         p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
         yaw = rng.uniform(-1.05, 1.05) + (np.pi if rng.random() < 0.3 else 0.0)
@@ -96,16 +96,18 @@ def calibrate_reader(samples: int, seed: int) -> None:
         for d in detect(left):
             if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5:
                 c, s, m = ocr.best_candidate(g, d.center_px, d.shape_matrix(), d.radius_px)
-                rows.append((z, d.radius_px, c == n, s, m))
+                rows.append((z, d.radius_px, c == n, s, m, ocr.wholly_visible(d)))
     a = np.array(rows, float)
     ok = a[:, 2] == 1
     print(f"# {len(a)} detected signs of {samples}; top-1 correct {ok.mean():.3f}")
-    print("wrong top-1 reads (Z m, radius px, S, t):")
+    print("wrong top-1 reads (Z m, radius px, S, t), highest t first:")
     for r in a[~ok][np.argsort(-a[~ok][:, 4])][:10]:
         print(f"  {r[0]:.2f} {r[1]:.1f} {r[3]:.3f} {r[4]:.3f}")
-    for name, mu in (("t >= 0.30", np.full(len(a), 0.30)),
+    round1 = 0.30 + 0.30 * np.clip((26.0 - a[:, 1]) / 8.0, 0, 1)
+    for name, mu in (("t >= 0.30", np.full(len(a), 0.30)), ("t >= round-1 mu(r)", round1),
                      ("t >= mu(r) (shipped)", np.array([ocr.required_margin(r) for r in a[:, 1]]))):
-        acc = (a[:, 3] >= ocr.READ_LAMBDA) & (a[:, 4] >= mu) & (a[:, 1] >= ocr.READ_MIN_RADIUS_PX)
+        acc = ((a[:, 3] >= np.array([ocr.required_score(r) for r in a[:, 1]])) & (a[:, 4] >= mu) & (a[:, 1] >= ocr.READ_MIN_RADIUS_PX)
+               & (a[:, 5] == 1))
         z = a[:, 0]
         print(f"{name:22s} misreads {int((acc & ~ok).sum())}  read<2m {(acc & ok)[z < 2].mean():.3f}  "
               f"read2-4m {(acc & ok)[(z >= 2) & (z < 4)].mean():.3f}")
@@ -117,9 +119,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--calibrate-reader", action="store_true")
     ap.add_argument("--samples", type=int, default=400)
+    ap.add_argument("--zmin", type=float, default=0.5)
+    ap.add_argument("--zmax", type=float, default=6.0)
     args = ap.parse_args()
     if args.calibrate_reader:
-        calibrate_reader(args.samples, args.seed if args.seed != 3 else 1234)
+        calibrate_reader(args.samples, args.seed if args.seed != 3 else 1234, args.zmin, args.zmax)
     else:
         bench(args.pairs, args.seed)
 

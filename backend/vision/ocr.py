@@ -18,7 +18,7 @@ Steps:
 2. Stage 1: every candidate number, 3 rotations, blurred templates → the 12 best numbers.
 3. Stage 2: those 12 and every one-digit variant of the best (the hardest confusers: the digit
    segmentation is the known layout), 5 rotations × 3×3 shifts, 3 template blurs → S_i.
-4. Decide: the best number if S_best ≥ λ (`READ_LAMBDA`) and its relative margin t over every
+4. Decide: the best number if S_best ≥ λ(r) (`required_score`) and its relative margin t over every
    rival, t_c = (S_best − S_c)/(1 − NCC(T_best, T_c)), is ≥ μ(radius) (`required_margin`),
    else None (a rejection only waits for the next frame; a misread sends a robot to a wrong table).
 
@@ -30,10 +30,19 @@ sign with a random number 1–999 (all 999 candidates) at 0.5–6 m, ±60° to t
 from behind, gain 0.6–1.4, gamma 0.7–1.4, blur ≤ 1 px, noise ≤ 4, JPEG 70–95. Collect (S_best,
 margin t, radius) of the top-1 read, correct or not; ship the rule that accepts no wrong top-1 read.
 Wrong top-1 reads had S up to 0.97 (S alone cannot separate them) and t up to 0.52, all at
-radius < 21 px, so the margin must grow as the sign shrinks. Rule: accept iff radius ≥ 12 px,
-S ≥ λ = 0.60 and t ≥ μ(r) = 0.30 + 0.30·clip((26 − r)/8, 0, 1). On that data: 0 misreads (a flat
-t ≥ 0.30 gives 4), 95.8 % read within 2 m, 66 % in 2–4 m under those harsh conditions. The tests
-check the targets on other seeds and conditions.
+radius < 21 px, so the margin must grow as the sign shrinks.
+
+Round 2 (`bench/vision.py --calibrate-reader --samples 250`, seed 1234 at 0.5–6 m and, with
+`--zmin 1.5 --zmax 4.5`, seeds 1234, 4321, 555: 990 detected signs): the wrong top-1 reads' t by
+radius is ≤ 0.43 at 15 px, ≤ 0.40 at 16 px, ≤ 0.29 at 21 px, ≤ 0.24 at 27 px, plus one outlier
+t = 0.44 at 20 px whose S = 0.82; correct reads at 17–24 px have S ≥ 0.94 (5th percentile), at
+< 2 m S ≥ 0.93 (1st percentile). The round-1 ramp (0.30 → 0.60 between 26 and 18 px) lay far
+above the t tail at 18–26 px and cost most of the 2–4 m reads. Shipped rule: accept iff radius
+≥ 12 px, S ≥ λ(r) (0.85 below 28 px, else 0.60: a close sign turned 60° scores S ≈ 0.82), t ≥ μ(r) = 0.30 + 0.25·clip((22 − r)/6, 0, 1), and the sign is wholly
+visible (`wholly_visible`). On that data: 0 misreads (λ = 0.60 with this μ: 1), 2–4 m read
+67 % → 77 % under these harsh conditions, < 2 m unchanged at 99 %. The top-1 itself is right for
+only 91–97 % of the 2–4 m signs with all 999 candidates, so the 90 % target needs a better
+reader (digit-level templates), not a looser rule. The tests check the targets on other seeds and conditions.
 """
 from __future__ import annotations
 
@@ -51,9 +60,12 @@ _HALF = 24  # canonical read window is 48×48, centred on the sign centre
 _PAD = 2    # extra pixels for the shift search
 READ_RADIUS = 0.745 * CANON_RADIUS  # inside the inner disk with a margin for the ring's blur
 READ_LAMBDA = 0.60
+READ_LAMBDA_SMALL = 0.85      # λ for signs under READ_LAMBDA_SMALL_RADIUS_PX (far signs' wrong reads reach S 0.82)
+READ_LAMBDA_SMALL_RADIUS_PX = 28.0
 READ_MARGIN = 0.30
-READ_MARGIN_SMALL = 0.30      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − 8)
-READ_SMALL_RADIUS_PX = 26.0
+READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − span)
+READ_SMALL_RADIUS_PX = 22.0
+READ_SMALL_SPAN_PX = 6.0
 READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
 # Occlusion-aware reading: a sign is read only when it is wholly visible. A partly covered sign can
 # look exactly like another number (a "9" whose lower arc is hidden by a nearer sign is a "6"'s
@@ -64,9 +76,16 @@ READ_MAX_OCCLUDED = 0.10          # ring-colour sectors missing in the annulus (
 READ_MIN_EDGE_COVERAGE = 0.90     # outer-edge sectors carrying edge points (≥ 22 of 24)
 
 
+def required_score(radius_px: float) -> float:
+    """λ(r): near signs keep λ = 0.60 (perspective makes a close sign's S lower, ~0.82 at 0.7 m turned
+    60°, yet no wrong top-1 read of a sign ≥ 28 px had t ≥ 0.30); small signs need S ≥ 0.85."""
+    return READ_LAMBDA_SMALL if radius_px < READ_LAMBDA_SMALL_RADIUS_PX else READ_LAMBDA
+
+
 def required_margin(radius_px: float) -> float:
     """μ(r): the relative margin a read needs, larger for small (far) signs whose pixels say less."""
-    return READ_MARGIN + READ_MARGIN_SMALL * float(np.clip((READ_SMALL_RADIUS_PX - radius_px) / 8.0, 0.0, 1.0))
+    return READ_MARGIN + READ_MARGIN_SMALL * float(np.clip((READ_SMALL_RADIUS_PX - radius_px) / READ_SMALL_SPAN_PX,
+                                                           0.0, 1.0))
 STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
@@ -187,12 +206,12 @@ def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: f
                 numbers=None) -> tuple[int | None, float, float]:
     """(number or None, S_best, margin) of one detected sign in a grey image (float32 or uint8).
 
-    The number is None (rejected) unless S_best ≥ λ and the relative margin ≥ μ.
+    The number is None (rejected) unless S_best ≥ λ(r) and the relative margin ≥ μ(r).
     """
     if radius_px < READ_MIN_RADIUS_PX:
         return None, 0.0, 0.0
     candidate, best, margin = best_candidate(grey, center, shape_matrix, radius_px, numbers)
-    if candidate is None or best < READ_LAMBDA or margin < required_margin(radius_px):
+    if candidate is None or best < required_score(radius_px) or margin < required_margin(radius_px):
         return None, best, margin
     return candidate, best, margin
 

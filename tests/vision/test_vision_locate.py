@@ -109,9 +109,10 @@ def test_position_2_to_4m_median_under_3cm_and_most_read(scenes):
     assert (mid[:, 2] == mid[:, 1]).mean() >= 0.65  # regression guard; the target is below
 
 
-@pytest.mark.xfail(reason="issue target 2-4 m >= 90 % read is not met: the zero-misread margin rule "
-                          "calibrated in backend.vision.ocr rejects ~25-35 % of signs at 16-21 px radius",
-                   strict=False)
+@pytest.mark.xfail(reason="issue target 2-4 m >= 90 % read is not met: the zero-misread rule "
+                          "calibrated in backend.vision.ocr (round 2) still rejects ~20 % of signs at 16-20 px "
+                          "radius, where the whole-sign top-1 is itself wrong for 3-9 %: needs a digit-level reader",
+                   strict=True)
 def test_reads_2_to_4m_meet_target(scenes):
     mid = scenes[(scenes[:, 0] >= 2.0) & (scenes[:, 0] < 4.0)]
     assert (mid[:, 2] == mid[:, 1]).mean() >= 0.90
