@@ -228,7 +228,7 @@ class Runtime:
         try:
             from backend.viz import VizScene
 
-            self.viz = VizScene(self.settings.host, self.settings.viz_port, self.bus, map_provider=self.active_map,
+            self.viz = VizScene(self.settings.viz_host, self.settings.viz_port, self.bus, map_provider=self.active_map,
                                 fleet=lambda: self.fleet, rate_hz=self.settings.viz_rate_hz,
                                 robots_provider=self._robot_geometries)
             self.viz.start()

@@ -28,6 +28,8 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     viz_port: int = 8080
+    # viser has no authentication: it stays on loopback even when the API serves the LAN, unless set.
+    viz_host: str = "127.0.0.1"
     viz_enabled: bool = True
     # The simulated restaurant (the default), or real robots from the configuration file.
     sim: bool = True

@@ -9,6 +9,8 @@ service:
   host: 127.0.0.1          # bind address of the API and dashboard; 0.0.0.0 to serve the whole LAN
   port: 8000               # HTTP port of the API and dashboard
   viz_port: 8080           # the viser 3D scene (read-only, no authentication: keep it on a trusted network)
+  viz_host: 127.0.0.1      # bind address of the 3D scene; it has no login, so it stays on loopback even when
+                           # host is 0.0.0.0 -- set 0.0.0.0 only on a network where anyone may watch the robots
   viz_enabled: true
   db: ../var/tableside.db  # the SQLite file (maps, users, robots, pose log)
   require_login_for_reads: false   # true: staff must log in even to look at the map

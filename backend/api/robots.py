@@ -36,8 +36,10 @@ def _require(robot_id: str, db, fleet, bus) -> None:
         raise ApiError(404, f"there is no robot {robot_id!r}; GET /api/robots lists them")
 
 
-def _pipeline(robot_id: str, fleet) -> Any:
+def _pipeline(robot_id: str, fleet, db=None, bus=None) -> Any:
     p = _pipelines(fleet).get(robot_id)
+    if p is None and db is not None:
+        _require(robot_id, db, fleet, bus)   # unknown: 404; known but not running: 503 below
     if p is None:
         raise ApiError(503, f"robot {robot_id!r} has no running pipeline (is the service running with --sim or a "
                             f"hardware configuration that lists it?)")
@@ -167,9 +169,9 @@ def set_pose(robot_id: str, body: SetPose, db: DbDep, bus: BusDep, fleet: FleetD
     return {"robot": robot_id, "x": body.x, "y": body.y, "yaw": yaw, "cov": cov.reshape(-1).tolist()}
 
 
-def _latest_frame(robot_id: str, fleet) -> dict:
+def _latest_frame(robot_id: str, fleet, db, bus) -> dict:
     """The pipeline's latest stereo frame: `latest_frame() -> {"left", "right", "observations"}`."""
-    pipeline = _pipeline(robot_id, fleet)
+    pipeline = _pipeline(robot_id, fleet, db, bus)
     getter = getattr(pipeline, "latest_frame", None)
     if getter is None:
         raise ApiError(503, f"robot {robot_id}'s pipeline does not expose camera frames")
@@ -219,15 +221,15 @@ def _disparity_png(left: np.ndarray, right: np.ndarray, max_disparity: int = 64)
 
 
 @router.get("/{robot_id}/camera.jpg", response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})
-async def camera_jpg(robot_id: str, fleet: FleetDep, _: Reader) -> Response:
-    frame = _latest_frame(robot_id, fleet)
+async def camera_jpg(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> Response:
+    frame = await run_in_threadpool(_latest_frame, robot_id, fleet, db, bus)
     data = await run_in_threadpool(_draw_detections, frame["left"], frame.get("observations"))
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/{robot_id}/depth.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
-async def depth_png(robot_id: str, fleet: FleetDep, _: Reader) -> Response:
-    frame = _latest_frame(robot_id, fleet)
+async def depth_png(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> Response:
+    frame = await run_in_threadpool(_latest_frame, robot_id, fleet, db, bus)
     if frame.get("right") is None:
         raise ApiError(503, f"robot {robot_id} has no right image yet")
     data = await run_in_threadpool(_disparity_png, frame["left"], frame["right"])

@@ -50,7 +50,7 @@ def _serve(args) -> int:
     if args.config and args.sim:
         raise CliError("choose --sim or --config FILE, not both")
     try:
-        settings = Settings.load(args.config, host=args.host, port=args.port, viz_port=args.viz_port,
+        settings = Settings.load(args.config, host=args.host, port=args.port, viz_port=args.viz_port, viz_host=args.viz_host,
                                  db_path=args.db, sim=True if args.sim else (False if args.config else None))
     except SettingsError as exc:
         raise CliError(str(exc)) from None
@@ -166,6 +166,8 @@ def register(sub) -> None:
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="HTTP port (default 8000)")
     p.add_argument("--viz-port", type=int, default=None, help="the 3D scene's port (default 8080)")
+    p.add_argument("--viz-host", default=None,
+                   help="the 3D scene's bind address (default 127.0.0.1 whatever --host is: viser has no login)")
     p.add_argument("--db", default=None, help=f"SQLite file (default {DEFAULT_DB})")
     p.add_argument("--sim", action="store_true", help="run the simulated restaurant (the default)")
     p.add_argument("--config", help="a configuration file for real hardware (see examples/hardware.yaml)")

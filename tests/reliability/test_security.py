@@ -255,3 +255,35 @@ def test_viser_scene_listens_on_loopback_by_default(tmp_path):
         # 0100007F is 127.0.0.1 in /proc's little-endian hex; never 00000000 (all interfaces).
         assert addrs <= {"0100007F", "00000000000000000000000001000000"}, addrs
         assert client.get("/api/viz").json()["url"].startswith("http://127.0.0.1:")
+
+
+def test_viser_stays_on_loopback_when_the_api_serves_the_lan(tmp_path):
+    from backend.app import create_app
+    from backend.settings import Settings
+
+    port = _free_port()
+    settings = Settings(db_path=tmp_path / "lan.db", sim=False, host="0.0.0.0", viz_port=port)
+    assert settings.viz_host == "127.0.0.1"
+    app = create_app(settings)
+    with TestClient(app):
+        runtime = app.state.runtime
+        if runtime.viz is None:
+            pytest.fail(f"the viser scene did not start: {runtime.problems}")
+        deadline = time.monotonic() + 5
+        addrs: set[str] = set()
+        while time.monotonic() < deadline and not addrs:
+            addrs = _listening_addresses(runtime.viz.port)
+            time.sleep(0.05)
+        assert addrs and addrs <= {"0100007F", "00000000000000000000000001000000"}, addrs
+
+
+def test_viz_host_is_a_setting_an_env_variable_and_a_serve_flag(tmp_path):
+    from backend.settings import Settings
+
+    assert Settings.load(env={"TABLESIDE_VIZ_HOST": "0.0.0.0"}).viz_host == "0.0.0.0"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("service:\n  host: 0.0.0.0\n  viz_host: 127.0.0.2\n")
+    assert Settings.load(cfg, env={}).viz_host == "127.0.0.2"
+    from backend.cli import build_parser
+    args = build_parser().parse_args(["serve", "--host", "0.0.0.0", "--viz-host", "127.0.0.3"])
+    assert args.viz_host == "127.0.0.3"

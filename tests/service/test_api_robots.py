@@ -97,7 +97,11 @@ def test_websocket_client_that_does_not_read_costs_bounded_memory(svc):
 
 def test_camera_and_depth_images(svc):
     c = svc.client
-    assert c.get("/api/robots/r1/camera.jpg").status_code == 503
+    first = c.get("/api/robots/r1/camera.jpg")           # known robot, no frame yet
+    assert first.status_code == 503 and "no camera frame yet" in first.json()["detail"]
+    for path in ("/api/robots/nosuchbot/camera.jpg", "/api/robots/nosuchbot/depth.png"):
+        unknown = c.get(path)                              # unknown robot: not found, not "unavailable"
+        assert unknown.status_code == 404 and "nosuchbot" in unknown.json()["detail"]
     rng = np.random.default_rng(1)
     right = (rng.random((120, 160, 3)) * 255).astype(np.uint8)
     left = np.roll(right, 8, axis=1)        # a constant 8 px disparity
