@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import importlib
 import math
+import threading
+from collections import OrderedDict
 
 import numpy as np
 from fastapi import APIRouter, Query, Response
@@ -13,6 +15,42 @@ from backend.store import maps as map_repo
 
 router = APIRouter(prefix="/signs", tags=["signs"])
 SHEET_DPI = 300
+# What a print shop needs: a sheet of at most 30 signs, at most an A2 page at 300 dpi (4961 x 7016 px,
+# ~105 MB as BGR). Beyond that an anonymous GET could make the service allocate gigabytes.
+MAX_SHEET_SIGNS = 30
+MAX_SHEET_PIXELS = 4961 * 7016
+CACHE_BYTES = 256 * 2 ** 20
+
+
+class _SignCache:
+    """Rendered signs by (number, size_px), least recently used evicted past a byte budget."""
+
+    def __init__(self, budget_bytes: int):
+        self.budget, self.used = budget_bytes, 0
+        self._items: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, key: tuple[int, int], make) -> np.ndarray:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                self.hits += 1
+                return self._items[key]
+        img = make()
+        img.setflags(write=False)          # shared between requests: nobody may draw on it
+        with self._lock:
+            self.misses += 1
+            if key not in self._items and img.nbytes <= self.budget:
+                self._items[key] = img
+                self.used += img.nbytes
+                while self.used > self.budget:
+                    _, old = self._items.popitem(last=False)
+                    self.used -= old.nbytes
+        return img
+
+
+_cache = _SignCache(CACHE_BYTES)
 
 
 def _render(number: int, size_px: int) -> np.ndarray:
@@ -20,7 +58,16 @@ def _render(number: int, size_px: int) -> np.ndarray:
         signs = importlib.import_module("backend.vision.signs")
     except ImportError:
         raise ApiError(503, "the sign renderer (backend.vision.signs) is not installed in this build") from None
-    return signs.render_sign(number, size_px)
+    return _cache.get((number, size_px), lambda: signs.render_sign(number, size_px))
+
+
+def _layout(numbers: list[int], diameters: dict[int, float], dpi: int) -> tuple[dict[int, int], int, int, int]:
+    """(sign size px by number, cell px, columns, rows) of a sheet."""
+    sizes = {n: max(32, int(round(diameters[n] / 0.0254 * dpi))) for n in numbers}
+    cell = int(max(sizes.values()) * 1.15) + 80
+    cols = min(len(numbers), max(1, int(math.ceil(math.sqrt(len(numbers))))))
+    rows = int(math.ceil(len(numbers) / cols))
+    return sizes, cell, cols, rows
 
 
 def _png(rgba: np.ndarray) -> bytes:
@@ -37,10 +84,7 @@ def _sheet(numbers: list[int], diameters: dict[int, float], dpi: int = SHEET_DPI
     """A print sheet (300 dpi by default): each sign at its physical size, its number and diameter printed below."""
     import cv2
 
-    sizes = {n: max(32, int(round(diameters[n] / 0.0254 * dpi))) for n in numbers}
-    cell = int(max(sizes.values()) * 1.15) + 80
-    cols = min(len(numbers), max(1, int(math.ceil(math.sqrt(len(numbers))))))
-    rows = int(math.ceil(len(numbers) / cols))
+    sizes, cell, cols, rows = _layout(numbers, diameters, dpi)
     sheet = np.full((rows * cell, cols * cell, 3), 255, np.uint8)
     for i, n in enumerate(numbers):
         r, c = divmod(i, cols)
@@ -82,10 +126,15 @@ async def sheet_png(db: DbDep, _: Reader, tables: str | None = Query(None, descr
         numbers = sorted(known)
     if not numbers:
         raise ApiError(404, "the active map has no tables")
-    if len(numbers) > 60:
-        raise ApiError(422, "at most 60 signs per sheet")
-    if len(numbers) * (max(known[n] for n in numbers) / 0.0254 * dpi) ** 2 > 400e6:
-        raise ApiError(422, "that sheet would exceed 400 megapixels; choose fewer tables or a lower dpi")
+    if len(numbers) > MAX_SHEET_SIGNS:
+        raise ApiError(422, f"at most {MAX_SHEET_SIGNS} signs per sheet; you asked for {len(numbers)}: split them "
+                            f"with tables=1,2,3...")
+    _, cell, cols, rows = _layout(numbers, known, dpi)
+    if cell * cell * cols * rows > MAX_SHEET_PIXELS:
+        fit = max(0, MAX_SHEET_PIXELS // (cell * cell))
+        raise ApiError(422, f"that sheet would be {cols * cell} x {rows * cell} px, more than an A2 page at 300 dpi; "
+                            f"at {dpi} dpi at most {fit} of these signs fit on one sheet: choose fewer tables "
+                            f"(tables=...) or a lower dpi", max_signs_at_this_dpi=fit)
     data = await run_in_threadpool(_sheet, numbers, known, dpi)
     return Response(data, media_type="image/png")
 

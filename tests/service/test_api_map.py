@@ -352,3 +352,27 @@ def test_get_map_answers_304_while_the_version_is_unchanged(svc):
     svc.client.patch("/api/tables/1", json={"sign_yaw": 0.1}, headers=svc.auth("editor"))
     r = svc.client.get("/api/map", headers={"If-None-Match": etag})
     assert r.status_code == 200 and r.headers["etag"] != etag
+
+
+def test_sign_sheet_is_capped_to_a_print_shop_page_and_cached(svc):
+    from backend.api import signs as sign_api
+    try:
+        import backend.vision.signs  # noqa: F401
+    except ImportError:
+        return
+    too_many = ",".join(["1"] * (sign_api.MAX_SHEET_SIGNS + 1))
+    r = svc.client.get(f"/api/signs/sheet.png?tables={too_many}&dpi=50")
+    assert r.status_code == 422 and "at most 30 signs" in r.json()["detail"]
+    # 30 cm signs at 600 dpi: one cell alone is bigger than an A2 page at 300 dpi -> refused before rendering
+    before = sign_api._cache.misses
+    r = svc.client.get("/api/signs/sheet.png?tables=1,2,3&dpi=600")
+    assert r.status_code == 422 and "lower dpi" in r.json()["detail"] and r.json()["max_signs_at_this_dpi"] == 0
+    assert sign_api._cache.misses == before
+    # at 300 dpi only a few 30 cm signs fit; the error says how many
+    fit = svc.client.get("/api/signs/sheet.png?tables=1,2,3&dpi=300").json()["max_signs_at_this_dpi"]
+    assert 1 <= fit < 3
+    # the same sign twice is rendered once
+    assert svc.client.get("/api/signs/sheet.png?tables=2&dpi=60").status_code == 200
+    hits = sign_api._cache.hits
+    assert svc.client.get("/api/signs/sheet.png?tables=2&dpi=60").status_code == 200
+    assert sign_api._cache.hits == hits + 1 and sign_api._cache.used <= sign_api.CACHE_BYTES
