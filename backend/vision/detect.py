@@ -109,7 +109,7 @@ def _coverage(angles: np.ndarray, bins: int = 24) -> float:
     if angles.size == 0:
         return 0.0
     idx = ((angles + np.pi) / (2 * np.pi) * bins).astype(int) % bins
-    return float(np.unique(idx).size) / bins
+    return float(np.count_nonzero(np.bincount(idx, minlength=bins))) / bins
 
 
 def _fit_robust(pts: np.ndarray, tol_px: float):
@@ -359,7 +359,6 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     m = mask[y0:y1, x0:x1] > 0
     s = hsv[y0:y1, x0:x1, 1].astype(np.float32)
     v = hsv[y0:y1, x0:x1, 2].astype(np.float32)
-    ang = _param_angles(pts, c, a, b, th).reshape(yy.shape)
 
     annulus = (rho > 0.82) & (rho < 0.95)
     if annulus.sum() < 8:
@@ -370,7 +369,9 @@ def _structure(hsv, mask, c, a, b, th, why=None):
         return None
     # ring fraction by angle bins: occlusion removes whole sectors
     bins = 24
-    idx = ((ang[annulus] + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    # angles only of the annulus pixels (the ROI's other pixels never need one)
+    ang_annulus = _param_angles(pts[annulus.ravel()], c, a, b, th)
+    idx = ((ang_annulus + np.pi) / (2 * np.pi) * bins).astype(int) % bins
     hits = np.bincount(idx, weights=m[annulus].astype(np.float64), minlength=bins)
     counts = np.bincount(idx, minlength=bins)
     ok_bins = counts > 0
