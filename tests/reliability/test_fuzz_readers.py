@@ -153,7 +153,7 @@ def bad_matrix(name: str):
     )
 
 
-# ±.inf and .nan are left to the strict xfail below, so this property can find other faults.
+# ±.inf and .nan have their own regression test below, so this property can find other faults.
 scalar_text = st.sampled_from(["0", "-5", "512", "1e12", "\"wide\"", "[1]", "4.5", "-0.5"])
 calib_overrides = st.fixed_dictionaries({}, optional={
     "image_width": scalar_text.map(lambda v: f"image_width: {v}\n"),
@@ -188,17 +188,11 @@ def test_calibration_reader_accepts_what_save_writes(tmp_path):
     assert isinstance(load_or_error(calib_text({})), StereoCalibration)
 
 
-@pytest.mark.xfail(strict=True, reason="backend/vision/calibration.py load: int(node.real()) of image_width .inf/.nan "
-                                        "raises a bare OverflowError/ValueError naming neither file nor field, "
-                                        "not CalibrationError")
 @pytest.mark.parametrize("value", [".inf", "-.inf", ".nan"])
 def test_calibration_reader_non_finite_image_size_is_a_calibration_error(value):
     assert isinstance(load_or_error(calib_text({"image_width": f"image_width: {value}\n"})), CalibrationError)
 
 
-@pytest.mark.xfail(strict=True, reason="backend/vision/calibration.py load: cv2.FileStorage(...) is called outside "
-                                        "the try block, so a file that is not valid YAML raises SystemError/cv2.error "
-                                        "instead of CalibrationError")
 @pytest.mark.parametrize("text", [b"%YAML:1.0\n---\nimage_width: [1, 2\n", b"garbage: : : {{\n",
                                   b"\x00\xff\xfe binary"])
 def test_calibration_reader_malformed_yaml_is_a_calibration_error(text):
@@ -208,10 +202,6 @@ def test_calibration_reader_malformed_yaml_is_a_calibration_error(text):
 @FILE_SETTINGS
 @given(st.binary(max_size=200).filter(lambda b: b.strip() != b""))
 def test_calibration_reader_on_random_bytes_never_crashes_the_process(data):
-    # Whatever the error type (see the xfails above), the process survives and nothing is returned.
-    try:
-        got = load_or_error(data)
-    except Exception as exc:   # noqa: BLE001 — the strict tests above pin the wrong type down
-        assert type(exc).__name__ in ("SystemError", "error", "OverflowError", "ValueError")
-        return
+    # Random bytes are never a calibration: the only outcome is a CalibrationError naming the problem.
+    got = load_or_error(data)
     assert isinstance(got, CalibrationError)
