@@ -107,7 +107,8 @@ class EstimatorConfig:
     gyro_drift_sigma0: float = np.deg2rad(1.0) / 60.0   # prior on drift: 1°/min
     map_sigma: float = 0.005                  # sign centres as surveyed
     history_s: float = 3.0                    # how late a fix may be and still be applied
-    lost_window_s: float = 3.0                # views combined for a global start
+    lost_carry_sigma: float = 0.05            # m, see _global_start
+    lost_window_s: float = 30.0               # memory bound on views kept while LOST (see _global_start)
     relocalize_after: int = 3                 # K consecutive gated-out fixes that agree
     confirm_after: int = 2                    # fixes to confirm a staff set pose
     precise_window_s: float = 3.0
@@ -639,12 +640,29 @@ class Estimator:
         c, cfg = self.core, self.config
         g_now = c.last_gyro[1] if c.last_gyro is not None else None
         view = (m.t, tuple(obs), c.odom.copy(), c.path, g_now)
-        recent = [v for v in c.lost_views if m.t - v[0] <= cfg.lost_window_s]
+        # Which earlier views still count: not a fixed age but what the motion since did to them.
+        # A sign seen earlier is carried into this view by odometry and gyro with the doubt that
+        # adds; the solve weighs it by that covariance, so it helps while it still carries a fair
+        # share of a fresh view's information — here ≥ 1/10 (carried variance ≤ 10× its own
+        # stereo variance). Past that it adds little and only risks the carrying model's error.
+        # A near sign's stereo noise is millimetres, so the bound also allows `lost_carry_sigma`,
+        # the range noise of a sign at the camera's working range (~3 m, σ_z = z²σ_d/(f·b) ≈ 5 cm):
+        # a carried point that good still cannot mislead a solve the χ² check then accepts.
+        # A robot waiting or turning its head keeps its views for long; one driving away
+        # forgets them within a metre or two.
+        recent = []
         combined = {o.number: o for o in obs}
-        for v in reversed(recent):
+        for v in reversed([v for v in c.lost_views if m.t - v[0] <= cfg.lost_window_s]):
+            useful = False
             for o in v[1]:
+                carried = self._carry_observation(o, v)
+                if np.trace(carried.cov_base) > 10.0 * np.trace(o.cov_base) + 2 * cfg.lost_carry_sigma ** 2:
+                    continue
+                useful = True
                 if o.number not in combined:
-                    combined[o.number] = self._carry_observation(o, v)
+                    combined[o.number] = carried
+            if useful:
+                recent.insert(0, v)
         everything = list(combined.values())
         if len(everything) < 3:
             c.lost_views = recent + [view]
