@@ -108,6 +108,8 @@ class EstimatorConfig:
     map_sigma: float = 0.005                  # sign centres as surveyed
     history_s: float = 3.0                    # how late a fix may be and still be applied
     lost_carry_sigma: float = 0.05            # m, see _global_start
+    two_sign_start_sigma: float = 0.05        # m: the worst axis of a two-sign start
+    two_sign_start_sigma_yaw: float = np.deg2rad(2.0)
     lost_window_s: float = 30.0               # memory bound on views kept while LOST (see _global_start)
     relocalize_after: int = 3                 # K consecutive gated-out fixes that agree
     confirm_after: int = 2                    # fixes to confirm a staff set pose
@@ -664,6 +666,17 @@ class Estimator:
             if useful:
                 recent.insert(0, v)
         everything = list(combined.values())
+        if len(everything) == 2 and len(recent) >= 1:
+            # Two signs' stereo points fix x, y and yaw on their own (a rigid registration; the
+            # paper's ≥ 3 is for ranges alone). Taken only when read in two or more views (one
+            # misread would have to repeat) and when the pose is as good as tracking needs: a σ
+            # that keeps the next one-sign update's linearisation error under its stereo noise.
+            sol = self.solve_global(everything)
+            if sol is not None:
+                pose, cov, used = sol
+                if (math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) <= cfg.two_sign_start_sigma
+                        and math.sqrt(cov[2, 2]) <= cfg.two_sign_start_sigma_yaw):
+                    return self._start(m, pose, cov, used, everything, recent)
         if len(everything) < 3:
             c.lost_views = recent + [view]
             self._reject(m, "lost", f"global start needs ≥ 3 signs, saw {len(everything)} in {len(recent) + 1} views")
@@ -676,15 +689,19 @@ class Estimator:
             self._reject(m, "inconsistent", "the signs do not agree on one pose")
             return False
         pose, cov, used = sol
+        return self._start(m, pose, cov, used, everything, recent)
+
+    def _start(self, m, pose, cov, used, everything, recent) -> bool:
+        c = self.core
         X = np.zeros(N)
         X[:3] = pose
         used_obs = [o for o in everything if o.number in set(used)]
         z, zhat, _, _ = self._obs_model(used_obs, X)
         self._initialise(m.t, pose, cov)
         c.lost_views = []
-        self._accept(m, "trilateration", {"x": float(pose[0]), "y": float(pose[1]),
-                                          "signs": self._sign_reads(used_obs, z - zhat),
-                                          "residuals": self._norms(z - zhat)})
+        self._accept(m, "trilateration" if len(used) >= 3 else "landmarks",
+                     {"x": float(pose[0]), "y": float(pose[1]), "signs": self._sign_reads(used_obs, z - zhat),
+                      "residuals": self._norms(z - zhat)})
         self._event(m.t, "global_start", x=float(pose[0]), y=float(pose[1]), yaw=float(pose[2]), signs=used,
                     views=len(recent) + 1)
         return True

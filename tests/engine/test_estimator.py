@@ -364,3 +364,21 @@ def test_localizer_reanchors_on_the_bno055_fault_message():
     loc.handle(GyroYaw(0.25, -1.2))
     assert loc.estimator.core.gyro_ready and loc.estimator.accepted["gyro_reset"] == 1
     assert abs(math.remainder(loc.estimator.gyro_offset[0] - (-1.2), 2 * math.pi)) < 1e-6
+
+
+def test_two_signs_read_in_two_views_start_a_good_pose_but_one_view_does_not():
+    est = make()
+    run = SyntheticRun(24, start=(2.5, 1.0, 0.6))     # two signs 1.5 m away
+    est.process(run.step(v=0.0, w=0.0))
+    obs = run.observations()[:2]
+    assert len(obs) == 2
+    est.process(MultiLandmarkFix(run.t, tuple(obs)))
+    assert est.mode == LOST                          # one view of two signs: a misread could do that
+    for _ in range(10):
+        est.process(run.step(v=0.0, w=0.0))
+        est.process(run.gyro())
+    est.process(MultiLandmarkFix(run.t, tuple(run.observations()[:2])))
+    assert est.mode == TRACKING
+    pose = est.pose()
+    assert position_error(run, pose) < 0.05 and nees_xy(run.pose, pose) < 13.8
+    assert est.fixes[-1]["source"] == "landmarks" and len(est.fixes[-1]["signs"]) == 2
