@@ -102,3 +102,56 @@ def test_clients_that_come_and_go_leave_no_subscriptions_behind(live_server):
     while bus.subscriber_count != baseline and time.time() < deadline:
         time.sleep(0.02)
     assert bus.subscriber_count == baseline
+
+
+
+def _server_send_queue(port: int) -> int:
+    """Bytes the server's sockets on `port` hold unsent or unacknowledged (ss's Send-Q)."""
+    import subprocess
+    out = subprocess.run(["ss", "-tnH", "state", "established", f"( sport = :{port} )"],
+                         capture_output=True, text=True, timeout=10).stdout
+    return sum(int(line.split()[1]) for line in out.splitlines() if line.split())
+
+
+def test_a_stalled_client_has_little_in_flight_and_then_gets_a_recent_pose(live_server):
+    """A client stops reading while big poses stream at 50 Hz (~2.5 MB/s offered): the server's socket
+    holds only kilobytes for it (the bus keeps the newest pose instead), and when the client resumes a
+    pose published after the resume reaches it within a bounded time. (The client's own buffers are
+    its own: a 16 KiB receive buffer and a one-frame queue here.)"""
+    import shutil
+    from websockets.sync.client import connect
+
+    if shutil.which("ss") is None:
+        pytest.skip("ss (iproute2) is needed to read the server's send queue")
+    app, port = live_server
+    bus = app.state.runtime.bus
+    stop = threading.Event()
+
+    def publish():
+        while not stop.is_set():
+            bus.publish_pose({**make_pose("r1", stamp=time.time()), "sources": ["odometry"] * 5000})
+            time.sleep(0.02)
+
+    sock = socket.create_connection(("127.0.0.1", port))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)
+    with connect(f"ws://127.0.0.1:{port}/api/ws", sock=sock, max_size=2 ** 24, max_queue=1) as ws:
+        deadline = time.time() + 5
+        while bus.subscriber_count < 2 and time.time() < deadline:
+            time.sleep(0.01)
+        publisher = threading.Thread(target=publish, daemon=True)
+        publisher.start()
+        try:
+            time.sleep(3.0)                   # the client reads nothing: ~150 poses of ~50 kB offered
+            in_flight = _server_send_queue(port)
+            resumed = time.time()
+            while True:
+                msg = json.loads(ws.recv(timeout=10))
+                if msg.get("type") == "pose" and msg["data"]["stamp"] >= resumed:
+                    break
+            reached = time.time() - resumed
+        finally:
+            stop.set()
+            publisher.join(timeout=5)
+    # Unbounded, the kernel autotunes the send buffer to megabytes: seconds of backlog for this client.
+    assert in_flight <= 256 * 1024, in_flight
+    assert reached < 3.0, reached
