@@ -45,9 +45,12 @@ log = logging.getLogger(__name__)
 PUBLISH_PERIOD_S = 0.016           # 62.5 Hz on a fixed schedule: ≥ 50 Hz even with jitter
 TAG_PASS_GAP_S = 0.35              # reads of one tag closer than this are one pass over it
 SIGN_HEIGHT_TOLERANCE = 0.35       # m: a "sign" far off its table's sign height is not that sign
-HEAD_SEARCH_STEP = math.radians(50.0)
+HEAD_SEARCH_STEP = math.radians(50.0)   # without a calibration to take the field of view from
 HEAD_SEARCH_LIMIT = math.radians(150.0)
-HEAD_SEARCH_HOLD_S = 1.2           # let the servo settle and a frame or two arrive
+# A hobby-class pan servo turns ~60° in 0.2 s; a frame captured this long after the command is
+# taken at the new bearing (a smeared frame in between reads nothing and is not counted).
+HEAD_SETTLE_S = 0.35
+HEAD_SEARCH_OVERLAP = 0.8          # step = 80 % of the field of view: a sign at one edge is whole in the next
 
 
 @dataclass
@@ -517,13 +520,17 @@ class RobotPipeline:
 
     def _search_with_head(self, t: float) -> None:
         """LOST with fewer than three signs in view: turn the head to the next bearing."""
+        # Sweep the whole pan range, and move on as soon as vision has read one frame captured
+        # after the head settled at this bearing: every direction is looked at once, no longer
+        # (a fixed hold would waste the time a fast camera gives, and miss with a slow one).
         hs = self._head_search
-        if t - hs["t"] < HEAD_SEARCH_HOLD_S:
+        if t < hs["t"] + HEAD_SETTLE_S:
             return
-        pan = hs["pan"] + hs["dir"] * HEAD_SEARCH_STEP
-        if abs(pan) > HEAD_SEARCH_LIMIT:
+        step = self._head_search_step()
+        pan = hs["pan"] + hs["dir"] * step
+        if abs(pan) > HEAD_SEARCH_LIMIT + 1e-9:
             hs["dir"] = -hs["dir"]
-            pan = hs["pan"] + hs["dir"] * HEAD_SEARCH_STEP
+            pan = hs["pan"] + hs["dir"] * step
         hs.update(t=t, pan=pan)
         try:
             self.devices.command_head(pan, math.radians(5.0))
@@ -532,6 +539,16 @@ class RobotPipeline:
             if msg not in self.warnings:
                 self.warnings.append(msg)
             log.warning("robot %s: %s", self.name, msg)
+
+    def _head_search_step(self) -> float:
+        """HEAD_SEARCH_OVERLAP of the camera's horizontal field of view, from the calibration."""
+        try:
+            hfov = 2.0 * math.atan(0.5 * float(self.calib.image_width) / float(self.calib.fx))
+        except (AttributeError, TypeError, ValueError, ZeroDivisionError):
+            return HEAD_SEARCH_STEP
+        if not (math.isfinite(hfov) and hfov > 0):
+            return HEAD_SEARCH_STEP
+        return min(HEAD_SEARCH_OVERLAP * hfov, HEAD_SEARCH_LIMIT)
 
     def _emit_events(self) -> None:
         if self.on_event is None:

@@ -300,3 +300,24 @@ def test_pipeline_diagnostics_keep_the_estimator_events():
     d = pipe.diagnostics()
     assert isinstance(d["events"], list) and d["events"][-1]["event"] == "set_pose"
     assert d["events_seen"] == 0 and "fixes" in d and "head" not in d
+
+
+def test_head_search_sweeps_the_whole_pan_range_in_field_of_view_steps():
+    from backend.vision.calibration import StereoCalibration
+    from backend.pipeline import HEAD_SEARCH_LIMIT, HEAD_SETTLE_S
+
+    head = RecordingHead()
+    calib = StereoCalibration.ideal()
+    pipe = RobotPipeline("r4", ROBOT, MAP, calib, DeviceSet({"head": head}), lambda p: None)
+    hfov = 2 * math.atan(0.5 * calib.image_width / calib.fx)
+    t = 0.0
+    for _ in range(60):                 # a frame every 0.1 s, all LOST with nothing in view
+        t += 0.1
+        pipe._search_with_head(t)
+    pans = [p for p, _ in head.commands]
+    steps = np.abs(np.diff([0.0] + pans))
+    assert np.all(steps <= hfov + 1e-9) and np.all(steps > 0.5 * hfov)   # overlapping views, no gaps
+    assert max(pans) >= HEAD_SEARCH_LIMIT - hfov and min(pans) <= -(HEAD_SEARCH_LIMIT - hfov)
+    assert all(abs(p) <= HEAD_SEARCH_LIMIT + 1e-9 for p in pans)
+    # Never faster than one settled frame per bearing.
+    assert len(pans) <= 6.0 / HEAD_SETTLE_S + 1
