@@ -62,6 +62,12 @@ class LocalizerConfig:
     # once half its area overlaps (paper §4.1): a ±14 mm, diamond-like zone, σ ≈ 6 mm.
     tag_sigma: float = 0.006
     min_stereo_sigma: float = 0.005     # m floor on the stereo point's standard deviation
+    # VISION's first-order stereo covariance (σ_px 0.5, σ_d 0.25) against the truth on held-out
+    # simulated logs (seeds 5000–5011, none of the benchmark's): its 95 % ellipse held 99+ % of
+    # the signs and the 95th percentile of their NEES was 0.25 × χ²₂(95 %) — twice the σ the
+    # stereo matcher achieves. This scale (the variance ratio at that quantile) makes the sign
+    # fixes as confident as they are; a fixed-offset or heavy-tailed error is left to the gates.
+    stereo_cov_scale: float = 0.25
     head_sigma: float = math.radians(0.3)
 
 
@@ -284,7 +290,7 @@ class Localizer:
             if not (np.all(np.isfinite(p_cam)) and np.all(np.isfinite(cov_cam))) or p_cam[2] <= 0:
                 self.counters["signs_unreadable"] += 1
                 continue
-            cov_cam = 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
+            cov_cam = cfg.stereo_cov_scale * 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
             try:
                 obs = observation_from_camera(int(s.number), (table["x"], table["y"]), p_cam, cov_cam,
                                               pan, tilt, self.geometry.head, cfg.head_sigma,
