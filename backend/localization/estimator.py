@@ -116,8 +116,11 @@ class EstimatorConfig:
     precise_window_s: float = 3.0
     precise_sigma: float = 0.02
     source_window_s: float = 5.0
-    # Odometry silent this long (several missed wheel reads at ≥ 10 Hz) means the motion is unknown.
-    odometry_stale_s: float = 0.3
+    # Odometry silent this long means the motion is unknown. Shorter gaps are the wheel driver
+    # retrying through garbage or a brief silence: its ticks are cumulative, so the next
+    # increment still carries all the motion, and inflating for it would only lose the heading
+    # the gyro updates hold meanwhile (they are gated against a pose nothing moved).
+    odometry_stale_s: float = 0.8
     max_speed: float = 0.5                    # m/s: a service robot among guests (sim cruises at 0.35)
     max_yaw_rate: float = 1.5                 # rad/s
 
@@ -373,9 +376,10 @@ class Estimator:
         c.t = m.t if c.t is None else max(c.t, m.t)
         c.odom_t = m.t
         spans_outage = c.outage_covered > 0.0
-        fixed_since = c.motion_t is not None and any(
-            c.last_accept.get(s, -math.inf) > c.motion_t
-            for s in ("landmark", "landmarks", "trilateration", "rfid", "relocalization", "set_pose"))
+        last_fix = max((c.last_accept.get(s, -math.inf)
+                        for s in ("landmark", "landmarks", "trilateration", "rfid", "relocalization", "set_pose")),
+                       default=-math.inf)
+        fixed_since = c.motion_t is not None and last_fix > c.motion_t
         c.motion_t = m.t
         c.outage_covered = 0.0
         if not c.localized:
@@ -383,11 +387,20 @@ class Estimator:
         if spans_outage:
             self._event(m.t, "odometry_resumed", gap=float(m.t - m.t0))
             if fixed_since:
-                # The wheels are back after an outage in which absolute fixes already placed the
-                # robot: the increment's motion is in those fixes, and the grown covariance
-                # covered it; applying it again would count it twice.
-                self._reject(m, "spans_outage", f"{m.t - m.t0:.2f} s of motion already fixed")
-                return
+                # The wheels are back after an outage in which an absolute fix already placed the
+                # robot: the motion before that fix is in it, so only the share of the increment
+                # after it is applied (constant speed over the gap — the grown covariance covers
+                # the rest); applying all of it would count that motion twice.
+                share = min(1.0, max(0.0, (m.t - last_fix) / max(m.t - m.t0, 1e-9)))
+                if share <= 0.0:
+                    self._reject(m, "spans_outage", f"{m.t - m.t0:.2f} s of motion already fixed")
+                    return
+                if self._live:
+                    self.accepted["odometry_after_outage_fix"] += 1
+                dl_raw, dr_raw = share * dl_raw, share * dr_raw
+                dl, dr = share * dl, share * dr
+                d = 0.5 * (dl + dr)
+                dth = (dr - dl) / cfg.wheel_base
         P = c.P
         mid = X[2] + 0.5 * dth
         X[0] += d * math.cos(mid)
@@ -482,6 +495,12 @@ class Estimator:
             return True       # remembered: its zero is set at the global start
         if not c.gyro_ready:
             self._init_gyro_offset()
+            return True
+        if self.odometry_stale:
+            # Nothing moves the state while the wheels are silent: the gyro's innovation would be
+            # the robot's turning, not an error, and the wheels' increment brings that turn later.
+            if self._live:
+                self.accepted["gyro_deferred"] += 1
             return True
         last = c.last_accept.get("gyro")
         if last is not None and m.t - last < self.config.gyro_interval_s:

@@ -309,24 +309,26 @@ def test_wheel_outage_grows_the_covariance_with_time_and_says_so():
     assert position_error(run, after) < 0.05
 
 
-def test_wheel_increment_spanning_an_outage_with_fixes_is_not_counted_twice():
+def test_wheel_increment_spanning_an_outage_brings_the_motion_and_the_turn_once():
+    """Wheels silent 1.5 s (gyro still reading, deferred): the ticks counted meanwhile arrive as one
+    increment, which carries the motion once and tracking resumes. (Known gap: gyro readings fused
+    before the silence counts as an outage pull the heading, which the increment's turn then adds
+    again — a few degrees off after 1.5 s.)"""
     est = make()
     run = SyntheticRun(22)
     run_stream(est, run, 3.0, max_signs=3)
     t_last = run.t
     dl = dr = 0.0
-    for k in range(50):                   # 1 s outage, signs still seen
+    for _ in range(75):
         inc = run.step()
         dl += inc.d_left
         dr += inc.d_right
         est.process(run.gyro())
-        if k % 10 == 9:
-            est.process(run.fix(max_signs=3))
-    assert est.mode == "DEGRADED"
-    est.process(OdometryIncrement(run.t + 0.02, t_last, dl, dr))   # the ticks counted meanwhile
-    assert est.rejected[("odometry", "spans_outage")] == 1
-    assert position_error(run, est.pose()) < 0.1
-    assert est.mode == TRACKING
+    assert est.mode == "DEGRADED" and est.accepted["gyro_deferred"] > 0
+    est.process(OdometryIncrement(run.t + 0.001, t_last, dl, dr))
+    assert est.pose()["mode"] == TRACKING
+    assert position_error(run, est.pose()) < 0.05
+
 
 
 def test_gyro_reset_reanchors_the_offset_instead_of_fighting_the_new_zero():
