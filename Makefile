@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 DB     ?= var/tableside.db
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test bench chromium clean
+.PHONY: run test bench system-deps clean
 
 # Re-install whenever the declared or locked dependencies change.
 $(STAMP): pyproject.toml requirements.lock
@@ -19,13 +19,17 @@ run: $(STAMP)
 	$(BIN)/tableside migrate --db $(DB)
 	$(BIN)/tableside serve --sim --db $(DB)
 
-# Debian's chromium for the browser tests; Playwright cannot download its own here.
-chromium:
-	@command -v chromium >/dev/null 2>&1 || { \
-	  echo "installing Debian chromium for the browser tests"; \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+# Debian packages the tests use: chromium for the browser tests (Playwright cannot download its
+# own here) and iproute2's `ss` to inspect socket buffers in the WebSocket tests.
+SYSTEM_DEPS := chromium:chromium ss:iproute2
+system-deps:
+	@missing=""; for dep in $(SYSTEM_DEPS); do \
+	  command -v $${dep%%:*} >/dev/null 2>&1 || missing="$$missing $${dep##*:}"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; fi
 
-test: $(STAMP) chromium
+test: $(STAMP) system-deps
 	$(BIN)/pytest -q
 
 bench: $(STAMP)
