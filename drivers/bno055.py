@@ -27,7 +27,8 @@ from typing import Callable
 import serial
 
 from drivers.events import GyroYaw
-from drivers.transport import DeviceTimeout, PolledSerialDevice, ProtocolError
+from drivers.request import Exchange, MismatchedReply, RetryRequest
+from drivers.transport import PolledSerialDevice, ProtocolError
 
 START = 0xAA
 READ_REPLY = 0xBB
@@ -94,6 +95,17 @@ class BNO055Codec:
     def expect(self, length: int | None) -> None:
         self.expected = length
 
+    def request_read(self, register: int, length: int) -> bytes:
+        """The bytes of a read, with the reply's length check armed."""
+        data = encode_read(register, length)
+        self.expect(length)
+        return data
+
+    def request_write(self, register: int, data: bytes) -> bytes:
+        data = encode_write(register, data)
+        self.expect(None)
+        return data
+
     def feed(self, data: bytes) -> list:
         self._buf += data
         events: list = []
@@ -151,60 +163,54 @@ class BNO055Gyro(PolledSerialDevice):
         self.reply_timeout = reply_timeout
         self.retries = retries
         self.codec = BNO055Codec()
+        self.link: Exchange | None = None  # bound to the port by initialize()
 
-    def _exchange(self, port: serial.SerialBase, request: bytes, expect: int | None):
-        """One request; retries on BUS_OVER_RUN (the chip's 'ask again')."""
-        for attempt in range(self.retries + 1):
-            self.codec.clear()
-            self.codec.expect(expect)
-            port.reset_input_buffer()
-            port.write(request)
-            port.flush()
-            reply = self._wait(port)
-            if isinstance(reply, StatusReply) and reply.code == BUS_OVER_RUN:
-                self.count("over_runs")
-                continue
-            return reply
-        raise ProtocolError(f"BUS_OVER_RUN {self.retries + 1} times in a row", "over_runs_exhausted")
+    @staticmethod
+    def _reply_to(op: int):
+        """The `match` of a read (`op` OP_READ) or a write: BUS_OVER_RUN asks for a retry; a
+        write's status answering a read, or read data answering a write, is a late reply."""
+        def match(event):
+            if isinstance(event, StatusReply):
+                if event.code == BUS_OVER_RUN:
+                    raise RetryRequest("BUS_OVER_RUN", "over_runs")
+                if event.code == WRITE_SUCCESS:
+                    if op == OP_READ:
+                        raise MismatchedReply("WRITE_SUCCESS status to a read")
+                    return event
+            elif op == OP_WRITE:
+                raise MismatchedReply(f"{len(event.data)} bytes of read data to a write")
+            return event
+        return match
 
-    def _wait(self, port: serial.SerialBase):
-        deadline = time.monotonic() + self.reply_timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DeviceTimeout("BNO055 reply missing or short")
-            chunk = port.read(max(1, port.in_waiting))
-            if chunk:
-                events = self.codec.feed(chunk)
-                if events:
-                    return events[0]
-
-    def read(self, port: serial.SerialBase, register: int, length: int) -> bytes:
-        reply = self._exchange(port, encode_read(register, length), length)
+    def read(self, register: int, length: int) -> bytes:
+        reply = self.link.request(lambda: self.codec.request_read(register, length), self._reply_to(OP_READ),
+                                  retries=self.retries, missing="BNO055 reply missing or short")
         if isinstance(reply, StatusReply):
             raise ProtocolError(f"read 0x{register:02X} failed: {reply.name}")
         return reply.data
 
-    def write(self, port: serial.SerialBase, register: int, data: bytes) -> None:
-        reply = self._exchange(port, encode_write(register, data), None)
-        if not isinstance(reply, StatusReply) or reply.code != WRITE_SUCCESS:
+    def write(self, register: int, data: bytes) -> None:
+        reply = self.link.request(lambda: self.codec.request_write(register, data), self._reply_to(OP_WRITE),
+                                  retries=self.retries, missing="BNO055 reply missing or short")
+        if reply.code != WRITE_SUCCESS:
             raise ProtocolError(f"write 0x{register:02X} failed: {reply}")
 
     def initialize(self, port: serial.SerialBase) -> None:
-        chip = self.read(port, REG_CHIP_ID, 1)[0]
+        self.link = Exchange(port, self.codec, timeout=self.reply_timeout, count=self.count)
+        chip = self.read(REG_CHIP_ID, 1)[0]
         if chip != CHIP_ID:
             raise ProtocolError(f"CHIP_ID 0x{chip:02X}, not a BNO055 (0xA0)")
-        self.write(port, REG_OPR_MODE, bytes([MODE_CONFIG]))
+        self.write(REG_OPR_MODE, bytes([MODE_CONFIG]))
         time.sleep(0.019)  # datasheet: 19 ms to enter CONFIG mode
-        self.write(port, REG_UNIT_SEL, bytes([0x00]))  # degrees, Windows orientation
-        self.write(port, REG_OPR_MODE, bytes([self.mode]))
+        self.write(REG_UNIT_SEL, bytes([0x00]))  # degrees, Windows orientation
+        self.write(REG_OPR_MODE, bytes([self.mode]))
         time.sleep(0.007)  # 7 ms from CONFIG to a fusion mode
 
     def _chip_was_reset(self, port: serial.SerialBase) -> bool:
         """A brown-out leaves the chip in CONFIG mode, where the heading reads 0 for ever:
         check the mode, and if it changed re-initialize and say the heading zero moved."""
         self._next_mode_check = time.monotonic() + self.mode_check_s
-        mode = self.read(port, REG_OPR_MODE, 1)[0] & 0x0F
+        mode = self.read(REG_OPR_MODE, 1)[0] & 0x0F
         if mode == self.mode:
             return False
         self.count("resets")
@@ -216,7 +222,7 @@ class BNO055Gyro(PolledSerialDevice):
         now = time.monotonic()
         if now >= self._next_mode_check and self._chip_was_reset(port):
             return
-        data = self.read(port, REG_EUL_HEADING, 2)
+        data = self.read(REG_EUL_HEADING, 2)
         raw = int.from_bytes(data, "little", signed=True)
         if raw == 0 and self._chip_was_reset(port):
             return  # CONFIG mode reads 0: never publish that as a heading

@@ -22,7 +22,6 @@ from __future__ import annotations
 import math
 import struct
 import threading
-import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -30,7 +29,8 @@ import serial
 
 from drivers.checksums import crc16_buypass
 from drivers.events import HeadAngles
-from drivers.transport import DeviceTimeout, PolledSerialDevice, ProtocolError
+from drivers.request import Exchange, MismatchedReply
+from drivers.transport import PolledSerialDevice, ProtocolError
 
 HEADER = b"\xff\xff\xfd\x00"
 INST_PING, INST_READ, INST_WRITE, INST_STATUS = 0x01, 0x02, 0x03, 0x55
@@ -181,33 +181,33 @@ class DynamixelHead(PolledSerialDevice):
         self.offsets = (pan_offset, tilt_offset)
         self.reply_timeout = reply_timeout
         self.codec = DynamixelCodec()
+        self.link: Exchange | None = None  # bound to the port by initialize()
         self._goal: tuple[float, float] | None = None
         self._goal_lock = threading.Lock()
 
-    def transact(self, port: serial.SerialBase, request: bytes, servo_id: int) -> Packet:
-        self.codec.clear()
-        port.reset_input_buffer()
-        port.write(request)
-        port.flush()
-        deadline = time.monotonic() + self.reply_timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DeviceTimeout(f"servo {servo_id} did not answer")
-            chunk = port.read(max(1, port.in_waiting))
-            for event in self.codec.feed(chunk) if chunk else ():
-                if isinstance(event, CrcError):
-                    raise ProtocolError(f"CRC error in status of servo {servo_id}", "crc_errors")
-                if event.instruction == INST_STATUS and event.servo_id == servo_id:
-                    if event.error & 0x7F:
-                        raise ProtocolError(f"servo {servo_id}: "
-                                            f"{ERROR_BITS.get(event.error & 0x7F, hex(event.error))}")
-                    return event
+    def _status_from(self, servo_id: int):
+        """The `match` of a request to `servo_id`: its status packet, nothing else."""
+        def match(event):
+            if isinstance(event, CrcError):
+                raise ProtocolError(f"CRC error in status of servo {servo_id}", "crc_errors")
+            if event.instruction != INST_STATUS:
+                return None  # our own instruction, echoed by a half-duplex adapter
+            if event.servo_id != servo_id:
+                # Another servo's position read as this one's would move the head estimate.
+                raise MismatchedReply(f"status from servo {event.servo_id} to a request to servo {servo_id}")
+            if event.error & 0x7F:
+                raise ProtocolError(f"servo {servo_id}: {ERROR_BITS.get(event.error & 0x7F, hex(event.error))}")
+            return event
+        return match
+
+    def transact(self, request: bytes, servo_id: int) -> Packet:
+        return self.link.request(request, self._status_from(servo_id), missing=f"servo {servo_id} did not answer")
 
     def initialize(self, port: serial.SerialBase) -> None:
+        self.link = Exchange(port, self.codec, timeout=self.reply_timeout, count=self.count)
         for servo_id in self.ids:
-            self.transact(port, encode_packet(servo_id, INST_PING), servo_id)
-            self.transact(port, encode_write(servo_id, ADDR_TORQUE_ENABLE, b"\x01"), servo_id)
+            self.transact(encode_packet(servo_id, INST_PING), servo_id)
+            self.transact(encode_write(servo_id, ADDR_TORQUE_ENABLE, b"\x01"), servo_id)
 
     def command(self, pan: float, tilt: float) -> None:
         if not (math.isfinite(pan) and math.isfinite(tilt)):
@@ -221,10 +221,10 @@ class DynamixelHead(PolledSerialDevice):
         if goal is not None:
             for servo_id, angle, sign, offset in zip(self.ids, goal, self.signs, self.offsets):
                 pos = angle_to_position(angle, sign, offset)
-                self.transact(port, encode_write(servo_id, ADDR_GOAL_POSITION, struct.pack("<i", pos)), servo_id)
+                self.transact(encode_write(servo_id, ADDR_GOAL_POSITION, struct.pack("<i", pos)), servo_id)
         angles = []
         for servo_id, sign, offset in zip(self.ids, self.signs, self.offsets):
-            status = self.transact(port, encode_read(servo_id, ADDR_PRESENT_POSITION, 4), servo_id)
+            status = self.transact(encode_read(servo_id, ADDR_PRESENT_POSITION, 4), servo_id)
             if len(status.params) != 4:
                 raise ProtocolError(f"servo {servo_id}: Present Position of {len(status.params)} bytes")
             angles.append(position_to_angle(struct.unpack("<i", status.params)[0], sign, offset))

@@ -26,7 +26,8 @@ import serial
 
 from drivers import tag_format
 from drivers.events import TagRead, TagRejected
-from drivers.transport import PolledSerialDevice, ProtocolError, read_until
+from drivers.request import Exchange, MismatchedReply
+from drivers.transport import PolledSerialDevice, ProtocolError
 
 HOST_TO_PN532 = 0xD4
 PN532_TO_HOST = 0xD5
@@ -255,17 +256,54 @@ class PN532Codec:
 
 
 # -- transport -------------------------------------------------------------------------------
+def _ack_of(command: int):
+    """The `match` of a command's first answer: the ACK."""
+    def match(event):
+        if isinstance(event, Ack):
+            return event
+        if isinstance(event, ChecksumError):
+            raise ProtocolError(f"{event.field} mismatch instead of ACK", "checksum_errors")
+        if isinstance(event, Frame) and (event.tfi, event.command) == (PN532_TO_HOST, command + 1):
+            raise ProtocolError(f"reply to command 0x{command:02X} without its ACK")
+        if isinstance(event, Frame):
+            return _not_ours(event, command)
+        raise ProtocolError(f"expected ACK for command 0x{command:02X}, got {event}")
+    return match
+
+
+def _reply_of(command: int):
+    """The `match` of a command's reply frame (TFI D5, code = command + 1). A checksum
+    error is returned, not raised: the caller asks for the frame again with a NACK."""
+    def match(event):
+        if isinstance(event, Frame):
+            if event.tfi == PN532_TO_HOST and event.command == command + 1:
+                return event
+            return _not_ours(event, command)
+        if isinstance(event, ChecksumError):
+            return event
+        if isinstance(event, ErrorFrame):
+            raise ProtocolError(f"PN532 error frame (syntax error) for command 0x{command:02X}")
+        raise ProtocolError(f"unexpected reply to command 0x{command:02X}: {event}")
+    return match
+
+
+def _not_ours(frame: Frame, command: int) -> None:
+    if frame.tfi == HOST_TO_PN532:
+        return None  # our own frame, echoed by an adapter that loops TX back
+    raise MismatchedReply(f"reply 0x{frame.command:02X} to command 0x{command:02X}")
+
+
 class PN532Client:
     """Blocking command/response over an open serial port: send, wait for ACK, wait for reply.
 
-    Used by the polling reader and by `tableside tag-write`. Every frame parsed goes into one
-    queue, so an ACK and its reply arriving in the same read are both seen.
+    Used by the polling reader and by `tableside tag-write`.
     """
 
-    def __init__(self, port: serial.SerialBase, ack_timeout: float = 0.1, reply_timeout: float = 0.15):
+    def __init__(self, port: serial.SerialBase, ack_timeout: float = 0.1, reply_timeout: float = 0.15,
+                 count: Callable[..., None] | None = None):
         self.port = port
         self.codec = PN532Codec()
-        self.queue: list = []
+        self.link = Exchange(port, self.codec, timeout=reply_timeout, count=count)
         self.ack_timeout = ack_timeout
         self.reply_timeout = reply_timeout
         self.nack_retries = 1
@@ -277,38 +315,21 @@ class PN532Client:
 
     def call(self, frame: bytes, command: int, reply_timeout: float | None = None) -> bytes:
         """Send one command frame; return the reply's data after the command code."""
-        self.codec.clear()
-        self.queue.clear()
-        self.port.reset_input_buffer()
-        self.port.write(frame)
-        self.port.flush()
-        first = read_until(self.port, self.codec,
-                           lambda e: isinstance(e, (Ack, Nack, ErrorFrame, ChecksumError, Frame)),
-                           self.ack_timeout, self.queue)
-        if isinstance(first, ChecksumError):
-            raise ProtocolError(f"{first.field} mismatch instead of ACK", "checksum_errors")
-        if not isinstance(first, Ack):
-            raise ProtocolError(f"expected ACK for command 0x{command:02X}, got {first}")
+        self.link.send(frame)
+        self.link.receive(_ack_of(command), self.ack_timeout,
+                          missing=f"no ACK for command 0x{command:02X} within {self.ack_timeout * 1000:.0f} ms")
+        timeout = reply_timeout or self.reply_timeout
         for attempt in range(1 + self.nack_retries):
-            reply = read_until(self.port, self.codec,
-                               lambda e: isinstance(e, (Frame, ErrorFrame, ChecksumError, Nack, Ack)),
-                               reply_timeout or self.reply_timeout, self.queue)
-            if not isinstance(reply, ChecksumError) or attempt == self.nack_retries:
-                break
-            # A corrupted reply: NACK asks the chip to send the same reply again (UM0701-02
-            # §6.2.1.3), cheaper and safer than re-running the command (a WRITE, say).
-            self.nacks += 1
-            self.codec.clear()
-            self.queue.clear()
-            self.port.write(NACK_FRAME)
-            self.port.flush()
-        if isinstance(reply, ChecksumError):
-            raise ProtocolError(f"{reply.field} mismatch in reply to 0x{command:02X}", "checksum_errors")
-        if isinstance(reply, ErrorFrame):
-            raise ProtocolError(f"PN532 error frame (syntax error) for command 0x{command:02X}")
-        if not isinstance(reply, Frame) or reply.tfi != PN532_TO_HOST or reply.command != command + 1:
-            raise ProtocolError(f"unexpected reply to command 0x{command:02X}: {reply}")
-        return reply.data
+            reply = self.link.receive(_reply_of(command), timeout,
+                                      missing=f"no reply to command 0x{command:02X} within {timeout * 1000:.0f} ms")
+            if isinstance(reply, Frame):
+                return reply.data
+            if attempt < self.nack_retries:
+                # A corrupted reply: NACK asks the chip to send the same reply again (UM0701-02
+                # §6.2.1.3), cheaper and safer than re-running the command (a WRITE, say).
+                self.nacks += 1
+                self.link.send(NACK_FRAME)
+        raise ProtocolError(f"{reply.field} mismatch in reply to 0x{command:02X}", "checksum_errors")
 
     def firmware_version(self) -> tuple[int, int, int, int]:
         data = self.call(get_firmware_version(), CMD_GET_FIRMWARE_VERSION)
@@ -385,7 +406,7 @@ class PN532Reader(PolledSerialDevice):
         self.firmware: tuple[int, int, int, int] | None = None
 
     def initialize(self, port: serial.SerialBase) -> None:
-        self.client = PN532Client(port, self.ack_timeout, self.reply_timeout)
+        self.client = PN532Client(port, self.ack_timeout, self.reply_timeout, count=self.count)
         self.client.setup()
         self.firmware = self.client.firmware_version()
 

@@ -20,7 +20,6 @@ brown-out) from a glitch; both are counted.
 from __future__ import annotations
 
 import struct
-import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -28,7 +27,8 @@ import serial
 
 from drivers.checksums import crc16_xmodem
 from drivers.events import WheelTicks
-from drivers.transport import DeviceTimeout, PolledSerialDevice, ProtocolError
+from drivers.request import Exchange
+from drivers.transport import PolledSerialDevice, ProtocolError
 
 DEFAULT_ADDRESS = 0x80
 CMD_READ_ENC_M1 = 16
@@ -241,37 +241,37 @@ class RoboClawWheels(PolledSerialDevice):
         self.signs = (-1 if invert_left else 1, -1 if invert_right else 1)
         self.reply_timeout = reply_timeout
         self.codec = RoboClawCodec(address)
+        self.link: Exchange | None = None  # bound to the port by initialize()
         self.unwrap = {"m1": EncoderUnwrapper(max_ticks_per_s), "m2": EncoderUnwrapper(max_ticks_per_s)}
         self.version: str | None = None
 
-    def exchange(self, port: serial.SerialBase, request: bytes):
-        port.reset_input_buffer()
-        port.write(request)
-        port.flush()
-        deadline = time.monotonic() + self.reply_timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                self.codec.clear()
-                raise DeviceTimeout("RoboClaw reply missing or short (dropped packet)", "dropped_packets")
-            chunk = port.read(max(1, port.in_waiting))
-            for event in self.codec.feed(chunk) if chunk else ():
-                if isinstance(event, CrcMismatch):
-                    raise ProtocolError(f"CRC mismatch on command {event.command}: got "
-                                        f"0x{event.received:04X}, expected 0x{event.expected:04X}",
-                                        "crc_errors")
-                if isinstance(event, ProtocolError):
-                    raise event
-                return event
+    @staticmethod
+    def _reply(event):
+        """The `match` of a request: the codec parses only the outstanding command's reply
+        (packet serial has no start byte), so any event is the answer or its failure."""
+        if isinstance(event, CrcMismatch):
+            # The CRC covers address and command too: a reply to another request fails it.
+            raise ProtocolError(f"CRC mismatch on command {event.command}: got "
+                                f"0x{event.received:04X}, expected 0x{event.expected:04X}", "crc_errors")
+        if isinstance(event, ProtocolError):
+            raise event
+        return event
+
+    def read(self, command: int, missing: str = "RoboClaw reply missing or short (dropped packet)") -> Reply:
+        return self.link.request(lambda: self.codec.request_read(command), self._reply,
+                                 missing=missing, counter="dropped_packets")
 
     def initialize(self, port: serial.SerialBase) -> None:
-        reply = self.exchange(port, self.codec.request_read(CMD_READ_VERSION))
+        self.link = Exchange(port, self.codec, timeout=self.reply_timeout, count=self.count)
+        # A controller set to another address (Motion Studio: 128..135) or baud rate stays silent.
+        reply = self.read(CMD_READ_VERSION, f"no reply from a RoboClaw at address {self.address} "
+                                            f"at {self.baudrate} baud: check its packet serial address and baud rate")
         self.version = reply.values[0]
 
     def poll(self, port: serial.SerialBase) -> None:
         counts = {}
         for motor, command in (("m1", CMD_READ_ENC_M1), ("m2", CMD_READ_ENC_M2)):
-            reply = self.exchange(port, self.codec.request_read(command))
+            reply = self.read(command)
             raw, status = reply.values
             if status & (STATUS_UNDERFLOW | STATUS_OVERFLOW):
                 self.count("status_wraps")

@@ -41,27 +41,6 @@ class DeviceTimeout(ProtocolError):
         super().__init__(message, counter)
 
 
-def read_until(port: serial.SerialBase, codec, want: Callable[[object], bool], timeout: float,
-               queue: list) -> object:
-    """Feed bytes from `port` into `codec` until an event satisfying `want` is parsed.
-
-    Every event parsed on the way is appended to `queue` (an ACK and its reply often arrive
-    in one read; nothing parsed is thrown away). Returns the wanted event; raises DeviceTimeout.
-    """
-    deadline = time.monotonic() + timeout
-    while True:
-        for i, event in enumerate(queue):
-            if want(event):
-                return queue.pop(i)
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise DeviceTimeout(f"no reply within {timeout * 1000:.0f} ms")
-        waiting = port.in_waiting
-        chunk = port.read(max(1, waiting))
-        if chunk:
-            queue.extend(codec.feed(chunk))
-
-
 class PolledSerialDevice:
     """Base of the serial drivers: thread, reconnect, counters, health()."""
 
