@@ -151,6 +151,18 @@ def _capture_source(source):
     return source
 
 
+def _request_mode(cap, fourcc: str | None, width: int | None, height: int | None, fps: float | None) -> None:
+    """Ask a UVC device for a pixel format, size and rate (it may choose another mode)."""
+    if fourcc:
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))  # before the size
+    if width:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+    if height:
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+    if fps:
+        cap.set(cv2.CAP_PROP_FPS, fps)
+
+
 class UvcStereoCamera(StereoCamera):
     """A side-by-side stereo UVC camera: `width` is the full double width."""
 
@@ -168,14 +180,7 @@ class UvcStereoCamera(StereoCamera):
         if not cap.isOpened():
             cap.release()
             raise OSError(f"VideoCapture({self.source!r}) did not open")
-        if self.fourcc:
-            cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))  # before the size
-        if self.width:
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-        if self.height:
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-        if self.fps:
-            cap.set(cv2.CAP_PROP_FPS, self.fps)
+        _request_mode(cap, self.fourcc, self.width, self.height, self.fps)
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         if self.width and self.height and got != (self.width, self.height) and got != (0, 0):
             # The camera chose another mode (often: the size exists only in MJPG). Frames still
@@ -221,14 +226,7 @@ class DualUvcCamera(StereoCamera):
                 for c in caps + [cap]:
                     c.release()
                 raise OSError(f"VideoCapture({source!r}) did not open")
-            if self.fourcc:
-                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.fourcc))
-            if self.width:
-                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-            if self.height:
-                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-            if self.fps:
-                cap.set(cv2.CAP_PROP_FPS, self.fps)
+            _request_mode(cap, self.fourcc, self.width, self.height, self.fps)
             caps.append(cap)
         self.caps = caps
         self.opened = True
