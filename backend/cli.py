@@ -43,6 +43,13 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"tableside {args.command}: error: {exc}", file=sys.stderr)
         return exc.code
+    except OSError as exc:
+        # A path the user gave is a directory, not writable, on a full disk...: one line they
+        # can act on, not a traceback (which -v still shows).
+        logging.getLogger("tableside").debug("%s failed", args.command, exc_info=True)
+        where = f": {exc.filename}" if getattr(exc, "filename", None) else ""
+        print(f"tableside {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

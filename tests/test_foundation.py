@@ -26,3 +26,13 @@ def test_health_answers():
 def test_cli_unknown_command_fails():
     r = subprocess.run([sys.executable, "-m", "backend.cli", "no-such-command"], capture_output=True, text=True)
     assert r.returncode != 0 and "invalid choice" in r.stderr
+
+
+def test_cli_file_system_errors_are_one_line_not_a_traceback(tmp_path):
+    # A directory where a file is expected: the user's mistake, named with its path.
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "sign", "7", "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().startswith("tableside sign: error:") and str(tmp_path) in r.stderr, r.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing half-written beside it
