@@ -51,8 +51,11 @@ def _load_json(path: Path, what: str) -> dict:
         raise EvaluationError(f"{what} {path} is not valid JSON: {exc}") from None
 
 
-def load_log_files(logdir: Path) -> tuple[dict, dict | None, object]:
-    """The robot file of a log, its map file and its calibration (None when absent)."""
+def load_log_files(logdir: Path, require_calibration: bool = False) -> tuple[dict, dict | None, object]:
+    """The robot file of a log, its map file and its calibration (None when robot.json names
+    none). A calibration robot.json names but the log lacks is an error when
+    `require_calibration` (a replay with vision): a typo in a path must not quietly turn the
+    camera off and report success with no poses."""
     logdir = Path(logdir)
     if not (logdir / "log.jsonl").is_file():
         raise EvaluationError(f"{logdir} is not a sensor log: log.jsonl is missing")
@@ -61,7 +64,12 @@ def load_log_files(logdir: Path) -> tuple[dict, dict | None, object]:
     if robot.get("map"):
         map_file = _load_json(logdir / robot["map"], "map file")
     calib = None
-    if robot.get("calibration") and (logdir / robot["calibration"]).is_file():
+    if robot.get("calibration") and not (logdir / robot["calibration"]).is_file():
+        if require_calibration:
+            raise EvaluationError(
+                f"calibration file {logdir / robot['calibration']} named by robot.json does not exist "
+                "(replay with --no-vision to use odometry, gyro and RFID only)")
+    elif robot.get("calibration"):
         from backend.vision.calibration import StereoCalibration
         calib = StereoCalibration.load(logdir / robot["calibration"])
     return robot, map_file, calib
@@ -142,7 +150,7 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
     from backend.pipeline import Localizer
 
     logdir = Path(logdir)
-    robot, map_file, calib = load_log_files(logdir)
+    robot, map_file, calib = load_log_files(logdir, require_calibration=use_vision)
     default_locate = locate is None
     if use_vision and locate is None:
         try:
