@@ -51,7 +51,17 @@ class Settings:
     pose_log_rate_hz: float = 1.0
     pose_log_retention_s: float = 7 * 24 * 3600.0
     viz_rate_hz: float = 30.0
+    # WebSocket pacing: batches per second per client by default, and the most a client may ask for
+    # (?rate=). Flow control (a batch, then the client's pong) is switched off only to measure what it buys.
+    ws_rate_hz: float = 20.0
+    ws_max_rate_hz: float = 62.5
+    ws_flow_control: bool = True
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (0 < self.ws_max_rate_hz <= 1000 and 0 < self.ws_rate_hz <= self.ws_max_rate_hz):
+            raise SettingsError(f"ws_rate_hz ({self.ws_rate_hz}) must be above 0 and at most ws_max_rate_hz "
+                                f"({self.ws_max_rate_hz}, itself at most 1000)")
 
     @classmethod
     def load(cls, config_file: str | Path | None = None, env: Mapping[str, str] | None = None,

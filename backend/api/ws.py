@@ -1,56 +1,132 @@
-"""WebSocket /api/ws: poses (latest per robot, coalesced for a slow client), map and device events."""
+"""WebSocket /api/ws: poses (the latest per robot), map and device events, paced for each client.
+
+Messages are DESIGN.md's: `{"type": "pose", "data": <REST pose>}`, `{"type": "map", "version"}`,
+`{"type": "device", ...}`. Two things keep a slow client's poses recent whatever buffers lie between
+the server and its reader (the kernel's on both sides, the client library's queue, a proxy):
+
+- flow control: after each batch the server asks the client to confirm it has read that far and sends
+  nothing more until it has. The confirmation is a protocol ping/pong when the server offers the ping
+  extension (backend/api/ws_ping.py; browsers and libraries answer pings by themselves), or, with
+  `?sync=1` on any server, an app-level `{"type": "sync", "seq": n}` the client sends back unchanged.
+  Meanwhile the bus keeps only the newest pose per robot for it, so what it reads next is current:
+  at most one batch of old poses ever sits in buffers the server cannot see;
+- a rate cap: at most `rate` batches per second (so per robot), `Settings.ws_rate_hz` by default
+  (20 Hz; a dashboard does not need the pipelines' 62.5 Hz), `?rate=` between WS_MIN_RATE_HZ and
+  `Settings.ws_max_rate_hz`.
+"""
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
-import socket
+import math
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
 
 from backend.api.deps import websocket_allowed
+from backend.api.ws_ping import PING_EXTENSION
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["stream"])
-# What may be in flight to one client, below the bus's coalescing: the kernel's send buffer (Linux doubles
-# the figure) and asyncio's write buffer. Without this the kernel autotunes to megabytes and a slow client's
-# poses arrive many seconds old; with it, a send waits while the client is slow and `sub` keeps the newest.
-WS_SNDBUF_BYTES = 8192
-WS_WRITE_HIGH_WATER = 4096
+WS_MIN_RATE_HZ = 0.5
+_TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
+_warned_no_ping = False
 
 
-def _transport_of(send, depth: int = 0):
-    """The asyncio transport behind an ASGI `send`: uvicorn's protocol method, possibly wrapped by
-    middleware closures (followed through their closure cells, a few levels deep)."""
-    proto = getattr(send, "__self__", None)
-    if proto is not None and hasattr(proto, "transport"):
-        return proto.transport
-    if depth < 6:
-        for cell in getattr(send, "__closure__", None) or ():
-            try:
-                inner = cell.cell_contents
-            except ValueError:
-                continue
-            if callable(inner):
-                found = _transport_of(inner, depth + 1)
-                if found is not None:
-                    return found
-    return None
+class StreamRequestError(ValueError):
+    """A query parameter of /api/ws the stream cannot honour (the client's mistake)."""
 
 
-def _bound_in_flight(ws: WebSocket) -> bool:
-    """Shrink this connection's send buffers (uvicorn's protocol object holds the asyncio transport)."""
-    transport = _transport_of(ws._send)   # noqa: SLF001
-    if transport is None:
-        return False
-    try:
-        transport.set_write_buffer_limits(high=WS_WRITE_HIGH_WATER)
-        sock = transport.get_extra_info("socket")
-        if sock is not None:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, WS_SNDBUF_BYTES)
-    except (OSError, AttributeError, NotImplementedError) as exc:
-        log.debug("could not bound the websocket's send buffer: %r", exc)
-        return False
-    return True
+def stream_options(query: dict, default_rate_hz: float, max_rate_hz: float) -> tuple[float, bool]:
+    """(rate in Hz, app-level sync) from the connection's query string."""
+    raw = query.get("rate")
+    rate = default_rate_hz
+    if raw is not None:
+        try:
+            rate = float(raw)
+        except ValueError:
+            raise StreamRequestError(f"rate must be a number of batches per second, e.g. rate=10; got {raw!r}") from None
+        if not (math.isfinite(rate) and WS_MIN_RATE_HZ <= rate <= max_rate_hz):
+            raise StreamRequestError(f"rate must be between {WS_MIN_RATE_HZ:g} and {max_rate_hz:g} Hz; got {raw}")
+    sync = str(query.get("sync", "")).strip().lower()
+    if sync not in _TRUE | _FALSE:
+        raise StreamRequestError(f"sync must be 1 or 0; got {query.get('sync')!r}")
+    return rate, sync in _TRUE
+
+
+class _PongFlow:
+    """Confirmation by protocol ping: the pong comes once the client has parsed everything before it."""
+    mode = "ping"
+
+    def __init__(self, ping):
+        self._ping = ping
+
+    async def confirm(self) -> None:
+        await self._ping()
+
+    def received(self, text: str) -> None:
+        pass
+
+
+class _SyncFlow:
+    """Confirmation by the client sending back `{"type": "sync", "seq": n}` (works on any ASGI server)."""
+    mode = "sync"
+
+    def __init__(self, ws: WebSocket):
+        self._ws = ws
+        self._seq = 0
+        self._waiter: asyncio.Future | None = None
+
+    async def confirm(self) -> None:
+        self._seq += 1
+        self._waiter = asyncio.get_running_loop().create_future()
+        await self._ws.send_text(json.dumps({"type": "sync", "seq": self._seq}, separators=(",", ":")))
+        await self._waiter
+
+    def received(self, text: str) -> None:
+        try:
+            msg = json.loads(text)
+        except ValueError:
+            return
+        if (isinstance(msg, dict) and msg.get("type") == "sync" and msg.get("seq") == self._seq
+                and self._waiter is not None and not self._waiter.done()):
+            self._waiter.set_result(None)
+
+
+class _RateOnly:
+    """No confirmation available (or flow control switched off): the rate cap alone paces the client."""
+    mode = "rate"
+
+    async def confirm(self) -> None:
+        pass
+
+    def received(self, text: str) -> None:
+        pass
+
+
+def _flow_for(ws: WebSocket, sync: bool, enabled: bool):
+    global _warned_no_ping
+    if not enabled:
+        return _RateOnly()
+    if sync:
+        return _SyncFlow(ws)
+    ext = (ws.scope.get("extensions") or {}).get(PING_EXTENSION) or {}
+    if callable(ext.get("ping")):
+        return _PongFlow(ext["ping"])
+    if not _warned_no_ping:
+        _warned_no_ping = True
+        log.warning("this server offers no WebSocket ping (%s; `tableside serve` does): a slow client is paced "
+                    "by the rate cap alone unless it asks for ?sync=1", PING_EXTENSION)
+    return _RateOnly()
+
+
+async def _refuse(ws: WebSocket, message: str) -> None:
+    """A JSON 422 before the handshake where the server can send one, else a policy-violation close."""
+    if "websocket.http.response" in (ws.scope.get("extensions") or {}):
+        await ws.send_denial_response(JSONResponse({"detail": message}, status_code=422))
+    else:
+        await ws.close(code=1008, reason=message[:120])
 
 
 @router.websocket("/ws")
@@ -58,36 +134,52 @@ async def stream(ws: WebSocket) -> None:
     if not websocket_allowed(ws):
         await ws.close(code=1008, reason="log in first")
         return
-    await ws.accept()
-    if not _bound_in_flight(ws):
-        log.warning("websocket send buffers not bounded (server without an asyncio transport): a slow client "
-                    "may see old poses")
-    bus = ws.app.state.runtime.bus
-    sub = bus.subscribe()
-    # Anything the client sends is ignored; reading it is how a disconnect is noticed promptly.
-    reader = asyncio.ensure_future(_drain_incoming(ws))
+    settings = ws.app.state.settings
     try:
-        while True:
-            batch = asyncio.ensure_future(sub.next_batch(text=True))
-            done, _ = await asyncio.wait({batch, reader}, return_when=asyncio.FIRST_COMPLETED)
-            if reader in done:
-                batch.cancel()
-                break
-            for text in batch.result():
-                # Sending awaits the client: while it is slow, newer poses replace older ones in `sub`.
-                await ws.send_text(text)
-    except (WebSocketDisconnect, RuntimeError, OSError):
-        pass   # the client went away mid-send
-    except Exception as exc:  # e.g. the server's websocket library's own "connection closed"
-        log.debug("websocket closed: %r", exc)
+        rate, sync = stream_options(dict(ws.query_params), settings.ws_rate_hz, settings.ws_max_rate_hz)
+    except StreamRequestError as exc:
+        await _refuse(ws, str(exc))
+        return
+    await ws.accept()
+    flow = _flow_for(ws, sync, settings.ws_flow_control)
+    sub = ws.app.state.runtime.bus.subscribe()
+    # Reading is how a disconnect (and a sync echo) is noticed while the sender waits.
+    tasks = {asyncio.ensure_future(_read_incoming(ws, flow)), asyncio.ensure_future(_send_paced(ws, sub, rate, flow))}
+    try:
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            exc = task.exception()
+            if exc is not None and not isinstance(exc, (WebSocketDisconnect, ConnectionError, RuntimeError, OSError)):
+                log.debug("websocket closed: %r", exc)   # e.g. the server library's own "connection closed"
     finally:
-        reader.cancel()
+        # No await here: the server may cancel this handler right after the disconnect it reported.
+        for task in tasks:
+            task.cancel()
         sub.close()
 
 
-async def _drain_incoming(ws: WebSocket) -> None:
-    try:
-        while True:
-            await ws.receive_text()
-    except (WebSocketDisconnect, RuntimeError):
-        return
+async def _send_paced(ws: WebSocket, sub, rate_hz: float, flow) -> None:
+    loop = asyncio.get_running_loop()
+    period = 1.0 / rate_hz
+    due = loop.time()
+    while True:
+        batch = await sub.next_batch(text=True)     # events first, then the newest pose of each robot
+        for text in batch:
+            await ws.send_text(text)
+        # Batches start at least a period apart (a late one does not earn a burst after it).
+        due = max(due + period, loop.time())
+        confirmed = asyncio.ensure_future(flow.confirm())
+        try:
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            await confirmed              # the pong's round trip overlaps the rate cap's wait
+        finally:
+            confirmed.cancel()
+
+
+async def _read_incoming(ws: WebSocket, flow) -> None:
+    while True:
+        message = await ws.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+        if message.get("text"):
+            flow.received(message["text"])

@@ -64,7 +64,11 @@ def _serve(args) -> int:
     # Open and migrate the database here, so a damaged or foreign file is one clear line, not a traceback
     # from the app's lifespan (uvicorn's "Application startup failed").
     _open(str(settings.db_path)).close()
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    from backend.api.ws_ping import PingingWebSocketProtocol
+
+    # The WebSocket protocol that lets /api/ws ping its clients (flow control for slow ones).
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info",
+                ws=PingingWebSocketProtocol)
     return 0
 
 

@@ -62,6 +62,9 @@ class ThreadedServer:
 
         self.port = port or free_port()
         self.base = f"http://127.0.0.1:{self.port}"
+        from backend.api.ws_ping import PingingWebSocketProtocol
+
+        config.setdefault("ws", PingingWebSocketProtocol)   # as `tableside serve` runs it
         cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on", **config)
         self.server = uvicorn.Server(cfg)
         self.thread = threading.Thread(target=self.server.run, name="uvicorn-under-test", daemon=True)

@@ -1,7 +1,9 @@
-"""The WebSocket over a real socket (uvicorn on loopback): a client that stops reading gets the
-latest pose when it resumes, and what the server holds for it stays bounded meanwhile."""
+"""The WebSocket over a real socket (uvicorn on loopback, run as `tableside serve` runs it): a client
+that stops reading gets a current pose soon after it resumes, what the server holds for it stays
+bounded meanwhile, and the other clients keep their rate."""
 from __future__ import annotations
 
+import asyncio
 import json
 import socket
 import threading
@@ -10,27 +12,46 @@ import time
 import pytest
 import uvicorn
 
+from backend.api.ws_ping import uvicorn_config
 from backend.app import create_app
 from backend.settings import Settings
 from service_support import make_pose
 
 
-@pytest.fixture
-def live_server(tmp_path):
-    app = create_app(Settings(db_path=tmp_path / "live.db", sim=False, viz_enabled=False, seed_demo=False))
+def _serve(tmp_path, **overrides):
+    app = create_app(Settings(db_path=tmp_path / "live.db", sim=False, viz_enabled=False, seed_demo=False,
+                              **overrides))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn_config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.time() + 10
     while not server.started and time.time() < deadline:
         time.sleep(0.02)
     assert server.started
-    yield app, port
-    server.should_exit = True
-    thread.join(timeout=10)
+    return app, port, server, thread
+
+
+@pytest.fixture
+def live_server_with(tmp_path):
+    running = []
+
+    def start(**overrides):
+        app, port, server, thread = _serve(tmp_path, **overrides)
+        running.append((server, thread))
+        return app, port
+
+    yield start
+    for server, thread in running:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+@pytest.fixture
+def live_server(live_server_with):
+    return live_server_with()
 
 
 def test_slow_client_is_coalesced_not_queued(live_server):
@@ -105,53 +126,148 @@ def test_clients_that_come_and_go_leave_no_subscriptions_behind(live_server):
 
 
 
-def _server_send_queue(port: int) -> int:
-    """Bytes the server's sockets on `port` hold unsent or unacknowledged (ss's Send-Q)."""
-    import subprocess
-    out = subprocess.run(["ss", "-tnH", "state", "established", f"( sport = :{port} )"],
-                         capture_output=True, text=True, timeout=10).stdout
-    return sum(int(line.split()[1]) for line in out.splitlines() if line.split())
+
+ROBOTS = ("r1", "r2")
+PUBLISH_HZ = 62.5          # the pipelines' schedule
+SLOW_CLIENT_QUEUE = 1      # frames the slow client's library queues before it stops reading its socket
+STALE_S = 0.5              # a pose older than this when read is a stale one
 
 
-def test_a_stalled_client_has_little_in_flight_and_then_gets_a_recent_pose(live_server):
-    """A client stops reading while big poses stream at 50 Hz (~2.5 MB/s offered): the server's socket
-    holds only kilobytes for it (the bus keeps the newest pose instead), and when the client resumes a
-    pose published after the resume reaches it within a bounded time. (The client's own buffers are
-    its own: a 16 KiB receive buffer and a one-frame queue here.)"""
-    import shutil
-    from websockets.sync.client import connect
+class Publisher:
+    """Both robots on the pipelines' 16 ms schedule, stamped with the wall clock (so age = now - stamp)."""
 
-    if shutil.which("ss") is None:
-        pytest.skip("ss (iproute2) is needed to read the server's send queue")
-    app, port = live_server
-    bus = app.state.runtime.bus
-    stop = threading.Event()
+    def __init__(self, bus):
+        self.bus, self.stop = bus, threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
 
-    def publish():
-        while not stop.is_set():
-            bus.publish_pose({**make_pose("r1", stamp=time.time()), "sources": ["odometry"] * 5000})
-            time.sleep(0.02)
+    def _run(self):
+        next_t = time.monotonic()
+        while not self.stop.is_set():
+            now = time.time()
+            for robot in ROBOTS:
+                self.bus.publish_pose(make_pose(robot, stamp=now))
+            next_t += 1.0 / PUBLISH_HZ
+            self.stop.wait(max(0.0, next_t - time.monotonic()))
 
-    sock = socket.create_connection(("127.0.0.1", port))
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16384)
-    with connect(f"ws://127.0.0.1:{port}/api/ws", sock=sock, max_size=2 ** 24, max_queue=1) as ws:
-        deadline = time.time() + 5
-        while bus.subscriber_count < 2 and time.time() < deadline:
-            time.sleep(0.01)
-        publisher = threading.Thread(target=publish, daemon=True)
-        publisher.start()
-        try:
-            time.sleep(3.0)                   # the client reads nothing: ~150 poses of ~50 kB offered
-            in_flight = _server_send_queue(port)
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(timeout=5)
+
+
+def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
+    """A slow client (the ordinary `websockets` asyncio client; its own queue is one frame, so what piles
+    up is what the server sent) reads for a moment, stops reading for `stall_s`, then reads again, while
+    a normal client on the same server reads all along. Returns what each saw."""
+    from websockets.asyncio.client import connect
+
+    base = f"ws://127.0.0.1:{port}/api/ws"
+
+    async def main():
+        async with connect(base + slow_query, max_queue=SLOW_CLIENT_QUEUE) as slow, connect(base + normal_query) as normal:
+            normal_seen = []
+
+            async def read_normal():
+                while True:
+                    msg = json.loads(await normal.recv())
+                    if msg["type"] == "pose":
+                        normal_seen.append((time.time(), msg["data"]["robot"], msg["data"]["stamp"]))
+
+            normal_reader = asyncio.ensure_future(read_normal())
+            warm_until = time.time() + 0.5
+            while time.time() < warm_until:
+                await asyncio.wait_for(slow.recv(), timeout=5)
+            stalled = time.time()
+            await asyncio.sleep(stall_s)               # the slow client reads nothing
             resumed = time.time()
-            while True:
-                msg = json.loads(ws.recv(timeout=10))
-                if msg.get("type") == "pose" and msg["data"]["stamp"] >= resumed:
-                    break
-            reached = time.time() - resumed
-        finally:
-            stop.set()
-            publisher.join(timeout=5)
-    # Unbounded, the kernel autotunes the send buffer to megabytes: seconds of backlog for this client.
-    assert in_flight <= 256 * 1024, in_flight
-    assert reached < 3.0, reached
+            stale, fresh_after = 0, None
+            while fresh_after is None:
+                msg = json.loads(await asyncio.wait_for(slow.recv(), timeout=10))
+                if msg["type"] != "pose":
+                    continue
+                age = time.time() - msg["data"]["stamp"]
+                if age > STALE_S:
+                    stale += 1                         # from before the stall, waiting in some buffer
+                else:
+                    fresh_after, fresh_age = time.time() - resumed, age
+            normal_reader.cancel()
+            return {"stale": stale, "fresh_after": fresh_after, "fresh_age": fresh_age,
+                    "normal": [e for e in normal_seen if stalled <= e[0] <= resumed], "stalled": stalled,
+                    "resumed": resumed}
+
+    bus = app.state.runtime.bus
+    with Publisher(bus):
+        return asyncio.run(main())
+
+
+def test_a_stalled_client_gets_a_current_pose_once_it_reads_again_and_others_keep_their_rate(live_server):
+    """Flow control: the server sends a batch, pings, and sends nothing more until the pong. A client that
+    stops reading stops ponging, so at most one batch waits in buffers the server cannot see (the client's
+    kernel and its library's one-frame queue) and the bus keeps the newest pose meanwhile.
+    With flow control off (Settings.ws_flow_control=False, as in the test below) this fails: the 4 s stall
+    leaves ~160 rate-capped poses queued in the client's socket, all read before a current one."""
+    app, port = live_server
+    seen = _stall_scenario(app, port)
+    # What the slow client still reads from before the stall: its library's queue (it stops reading its
+    # socket once past SLOW_CLIENT_QUEUE frames, after parsing at most one batch and its ping in that read)
+    # and the one batch the server sent on that ping's pong. A batch is at most a pose per robot.
+    assert seen["stale"] <= SLOW_CLIENT_QUEUE + 2 * len(ROBOTS), seen["stale"]
+    assert seen["fresh_after"] < 0.5 and seen["fresh_age"] < 0.5, seen
+    # The normal client kept the capped rate (20 Hz per robot) through the stall, with no pause.
+    span = seen["resumed"] - seen["stalled"]
+    cap = app.state.settings.ws_rate_hz
+    for robot in ROBOTS:
+        times = [t for t, r, _ in seen["normal"] if r == robot]
+        assert 0.6 * cap * span <= len(times) <= cap * span + 2, (robot, len(times))
+        assert max(b - a for a, b in zip(times, times[1:])) < 0.5
+    ages = sorted(t - stamp for t, _, stamp in seen["normal"])
+    assert ages[len(ages) // 2] < 0.1, ages[len(ages) // 2]
+
+
+def test_without_flow_control_the_same_stall_leaves_a_backlog(live_server_with):
+    """The control for the test above: the scenario really does pile poses up where the server cannot see
+    them, so the bound above is flow control's doing, not the scenario's."""
+    app, port = live_server_with(ws_flow_control=False)
+    seen = _stall_scenario(app, port)
+    assert seen["stale"] > 50, seen["stale"]
+
+
+def test_rate_query_parameter_paces_one_client_and_bad_values_are_refused(live_server):
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import InvalidStatus
+
+    app, port = live_server
+    base = f"ws://127.0.0.1:{port}/api/ws"
+
+    async def count(query, seconds):
+        async with connect(base + query) as ws:
+            await asyncio.wait_for(ws.recv(), timeout=5)
+            t0, n = time.time(), {r: 0 for r in ROBOTS}
+            while time.time() - t0 < seconds:
+                msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5))
+                if msg["type"] == "pose":
+                    n[msg["data"]["robot"]] += 1
+            return n, time.time() - t0
+
+    async def refused(query):
+        try:
+            async with connect(base + query):
+                return None
+        except InvalidStatus as exc:
+            return exc.response.status_code, json.loads(exc.response.body)["detail"]
+
+    async def main():
+        return await asyncio.gather(count("?rate=5", 2.0), count("?rate=40", 2.0))
+
+    with Publisher(app.state.runtime.bus):
+        (slow_n, slow_s), (fast_n, fast_s) = asyncio.run(main())
+    for robot in ROBOTS:
+        assert 0.6 * 5 * slow_s <= slow_n[robot] <= 5 * slow_s + 2, slow_n
+        assert fast_n[robot] >= 2 * (5 * slow_s + 2), fast_n       # a higher cap is honoured
+    for query, words in (("?rate=1000", "between 0.5 and 62.5"), ("?rate=0", "between"), ("?rate=nan", "between"),
+                         ("?rate=fast", "must be a number"), ("?sync=maybe", "sync must be 1 or 0")):
+        status, detail = asyncio.run(refused(query))
+        assert status == 422 and words in detail, (query, detail)
