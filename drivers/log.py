@@ -69,10 +69,15 @@ def _string(obj: dict, key: str) -> str:
 
 
 def _frame_path(logdir: Path, rel: str) -> Path:
-    path = (logdir / rel).resolve()
-    if not path.is_relative_to(logdir.resolve()):
+    # The check is lexical: a log line may not name a file outside its directory ("../x",
+    # "/etc/x"), but a frames/ folder the user symlinked elsewhere (shared storage) is theirs.
+    parts = Path(rel).parts
+    if Path(rel).is_absolute() or ".." in parts:
         raise ValueError(f"frame path {rel!r} leaves the log directory")
-    return path
+    return logdir / rel
+
+
+KNOWN_TYPES = frozenset({"wheels", "gyro", "head", "rfid", "truth", "stereo"})
 
 
 def parse_line(obj: Any, logdir: Path, load_images: bool = True):
@@ -82,6 +87,8 @@ def parse_line(obj: Any, logdir: Path, load_images: bool = True):
     kind = obj.get("type")
     if not isinstance(kind, str):
         raise ValueError("field 'type' is missing or not a string")
+    if kind not in KNOWN_TYPES:
+        return None  # unknown type: ignored by contract, whatever else the line holds
     t = _number(obj, "t")
     if kind == "wheels":
         return WheelTicks(t, _integer(obj, "left_ticks"), _integer(obj, "right_ticks"))
