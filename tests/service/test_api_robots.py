@@ -54,9 +54,15 @@ def test_set_pose_reaches_the_pipeline_and_refuses_impossible_places(svc):
 
 
 def test_pose_history_is_downsampled_and_ranged(svc):
+    recorder = svc.runtime.recorder._sub
     for i in range(50):          # 10 Hz for 5 s; the recorder keeps ~1 Hz
         svc.bus.publish_pose(make_pose("r1", stamp=1000.0 + 0.1 * i, x=1.0 + 0.01 * i))
-        time.sleep(0.002)
+        # The recorder's subscription coalesces like any other: were the next pose published before the
+        # recorder took this one (a loaded machine), it would never see this one and keep, say, 1001.3
+        # instead of 1001.0. Waiting makes the input exactly these 50 poses, so the counts below are exact.
+        deadline = time.time() + 5
+        while recorder.pending() and time.time() < deadline:
+            time.sleep(0.001)
     deadline = time.time() + 5
     while time.time() < deadline:
         hist = svc.client.get("/api/robots/r1/poses").json()
