@@ -7,9 +7,17 @@ reply) is counted and reported as a `DeviceFault`; after `reinit_after` consecut
 device is re-initialized, after `reopen_after` the port is closed and reopened. An OS-level
 error (unplugged adapter) closes the port and retries opening it with back-off, so a device
 that comes back (udev recreates the same symlink) is picked up without anyone's help.
+
+A port is opened exclusively (an advisory lock, as `screen` and minicom take it), so a second
+program on the same port is refused with "in use" instead of both reading half the replies.
+A port that cannot be opened is reported naming the device, the URL and the likely cause
+(`describe_open_error`). Whatever else goes wrong in the thread (a driver bug on a reply
+nobody foresaw) is logged, reported as a DeviceFault and recovered from by reconnecting:
+a driver thread never dies while it is meant to run.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import termios
 import threading
@@ -26,6 +34,63 @@ log = logging.getLogger(__name__)
 # and read() raises TypeError when its fd is pulled away mid-call.
 READ_TIMEOUT_S = 0.01
 LINK_ERRORS = (serial.SerialException, OSError, termios.error, TypeError)
+# URL schemes pyserial opens, with what their address must look like.
+URL_SCHEMES = {"socket": "socket://HOST:PORT", "rfc2217": "rfc2217://HOST:PORT", "loop": "loop://",
+               "spy": "spy://URL", "alt": "alt://URL", "hwgrep": "hwgrep://REGEXP", "cp2110": "cp2110://PATH"}
+
+_OPEN_HINTS = {
+    errno.ENOENT: "no such device: is it plugged in, and is the path right?",
+    errno.ENODEV: "no such device: is it plugged in, and is the path right?",
+    errno.ENXIO: "no such device: is it plugged in, and is the path right?",
+    errno.EACCES: "permission denied: add the user to the 'dialout' group (or fix the udev rule)",
+    errno.EPERM: "permission denied: add the user to the 'dialout' group (or fix the udev rule)",
+    errno.EBUSY: "in use by another program (another tableside, a serial console, ModemManager?)",
+    errno.EAGAIN: "in use by another program (another tableside, a serial console, ModemManager?)",
+    errno.ENOTTY: "not a serial port",
+    errno.ECONNREFUSED: "nothing listens there: is the serial bridge (ser2net) running?",
+    errno.EHOSTUNREACH: "host unreachable",
+    errno.ETIMEDOUT: "no answer from the serial bridge",
+}
+
+
+def check_url(url: object) -> str:
+    """The URL if pyserial can open something of its form; ValueError saying why not."""
+    if not isinstance(url, str) or not url.strip():
+        raise ValueError(f"a serial port URL must be a non-empty string, got {url!r}")
+    if "://" not in url:
+        return url  # a device path: whether it exists is for open time (it may be plugged in later)
+    scheme, rest = url.split("://", 1)
+    form = URL_SCHEMES.get(scheme.lower())
+    if form is None:
+        raise ValueError(f"unknown URL scheme {scheme!r} in {url!r}; use a device path or one of "
+                         f"{', '.join(sorted(v for v in URL_SCHEMES.values()))}")
+    if scheme.lower() in ("socket", "rfc2217"):
+        host, _, port = rest.partition("/")[0].partition("?")[0].rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"{url!r} is not of the form {form}")
+    return url
+
+
+def _errno_of(exc: BaseException) -> int | None:
+    """The OS error number behind a pyserial exception (it wraps, and sometimes stringifies)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        number = getattr(exc, "errno", None)
+        if isinstance(number, int):
+            return number
+        if isinstance(exc, termios.error) and exc.args and isinstance(exc.args[0], int):
+            return exc.args[0]
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def describe_open_error(exc: BaseException) -> str:
+    """Why a port did not open, with what to do about it."""
+    hint = _OPEN_HINTS.get(_errno_of(exc))
+    if hint is None and "exclusively lock" in str(exc):
+        hint = _OPEN_HINTS[errno.EBUSY]
+    return f"{exc}; {hint}" if hint else str(exc)
 
 
 class ProtocolError(Exception):
@@ -50,9 +115,12 @@ class PolledSerialDevice:
     def __init__(self, url: str, emit: Callable[[object], None], *, name: str | None = None,
                  rate_hz: float = 50.0, clock: Callable[[], float] = time.time,
                  reinit_after: int = 3, reopen_after: int = 10, fault_interval: float = 0.2):
-        self.url = url
-        self.emit = emit
         self.name = name or self.device
+        try:
+            self.url = check_url(url)
+        except ValueError as exc:
+            raise ValueError(f"{self.name} ({self.device}): {exc}") from None
+        self.emit = emit
         self.rate_hz = rate_hz
         self.clock = clock
         self.reinit_after = reinit_after
@@ -103,7 +171,8 @@ class PolledSerialDevice:
         # A fixed short read timeout: reads return at the first byte, and callers loop to
         # their own deadline (setting pyserial's timeout per read re-runs tcsetattr each time).
         port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N",
-                                     stopbits=1, timeout=READ_TIMEOUT_S, write_timeout=0.5)
+                                     stopbits=1, timeout=READ_TIMEOUT_S, write_timeout=0.5,
+                                     exclusive=True)
         port.reset_input_buffer()
         return port
 
@@ -147,6 +216,21 @@ class PolledSerialDevice:
         self.close()
 
     def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._serve()
+            except Exception as exc:  # a driver bug must not silently end the device's thread
+                message = f"driver error ({type(exc).__name__}: {exc}); reconnecting"
+                if message != self.last_error:  # the traceback once, not at every retry
+                    log.exception("%s (%s at %s): %s", self.name, self.device, self.url, message)
+                self.count("errors")
+                self.count("driver_errors")
+                self.fault(message, force=True)
+                self.count("reconnects")
+                self.disconnect()
+                self._stop.wait(0.1)
+
+    def _serve(self) -> None:
         backoff = 0.02
         period = 1.0 / self.rate_hz
         next_poll = time.monotonic()
@@ -155,9 +239,10 @@ class PolledSerialDevice:
                 try:
                     self.connect()
                     backoff = 0.02
-                except LINK_ERRORS as exc:
+                except LINK_ERRORS + (ValueError,) as exc:  # ValueError: pyserial refusing the URL
                     self.disconnect()
-                    self.fault(f"cannot open {self.url}: {exc}")
+                    self.fault(f"cannot open {self.url} for {self.name} ({self.device}): "
+                               f"{describe_open_error(exc)}")
                     self._stop.wait(backoff)
                     backoff = min(backoff * 2, 0.5)
                     continue

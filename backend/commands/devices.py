@@ -56,7 +56,7 @@ def cmd_tag_write(args) -> int:
 
     from drivers import tag_format
     from drivers.pn532 import PN532Client
-    from drivers.transport import ProtocolError
+    from drivers.transport import ProtocolError, check_url, describe_open_error
 
     map_id = _map_id(args.map_id)
     for axis, value in (("x", args.x), ("y", args.y)):
@@ -67,9 +67,10 @@ def cmd_tag_write(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     try:
-        port = serial.serial_for_url(args.port, baudrate=115200, timeout=0.01)
+        # Exclusive: writing a tag while the service polls the same reader would garble both.
+        port = serial.serial_for_url(check_url(args.port), baudrate=115200, timeout=0.01, exclusive=True)
     except (serial.SerialException, OSError, ValueError) as exc:
-        raise CliError(f"cannot open {args.port}: {exc}") from None
+        raise CliError(f"cannot open the PN532 at {args.port}: {describe_open_error(exc)}") from None
     try:
         client = PN532Client(port, ack_timeout=0.2, reply_timeout=0.5)
         try:

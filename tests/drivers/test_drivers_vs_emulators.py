@@ -326,3 +326,39 @@ def test_driver_over_a_network_serial_bridge(collector):
         thread.join(timeout=2)
         server.close()
         emu.close()
+
+
+REJECTED_UNDER = {"roboclaw": "crc_errors"}  # packet serial: only the CRC tells replies apart
+
+
+def test_reply_to_another_request_is_rejected_and_counted(rig, wait_until):
+    """A well-formed frame answering another command (or from another servo / address) is
+    never taken for the reply: it is counted and the values published stay right."""
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    events.drain()
+    since = len(events.seen)
+    counter = REJECTED_UNDER.get(name, "mismatched_replies")
+    emu.inject("foreign_reply", count=3)
+    assert wait_until(lambda: drv.health()["counters"].get(counter, 0) >= 1)
+    if counter == "mismatched_replies":  # the timeout that follows says what came instead
+        fault = events.wait_for(lambda e: isinstance(e, DeviceFault) and e.device == drv.name)
+        assert "not for this request" in fault.message, fault.message
+    events.wait_for(good, timeout=4.0)
+    readings = [e for e in events.seen[since:] + events.drain() if isinstance(e, (TagRead, WheelTicks, GyroYaw, HeadAngles))]
+    assert readings and all(good(e) for e in readings), [e for e in readings if not good(e)][:3]
+
+
+def test_device_vanishing_mid_frame_is_a_fault_not_a_crash(rig, wait_until):
+    name, world, emu, drv, good, events = rig
+    events.wait_for(good)
+    emu.inject("vanish")  # half of the next reply, then the cable is gone
+    fault = events.wait_for(lambda e: isinstance(e, DeviceFault) and e.device == drv.name
+                            and ("link lost" in e.message or "cannot open" in e.message))
+    assert wait_until(lambda: not drv.health()["connected"])
+    assert drv._thread is not None and drv._thread.is_alive(), fault
+    emu.inject("replug")
+    events.drain()
+    events.wait_for(good, timeout=5.0)
+    h = drv.health()
+    assert h["connected"] and h["counters"]["reconnects"] >= 1 and h["counters"].get("driver_errors", 0) == 0

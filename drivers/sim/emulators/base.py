@@ -11,6 +11,9 @@ Faults (`inject(kind, count=1, duration=None)`):
 - `truncate`     the next `count` replies cut short;
 - `bad_checksum` the next `count` replies with a corrupted check value;
 - `silence`      no replies for `duration` seconds (or the next `count` requests);
+- `foreign_reply` the next `count` replies well-formed but answering another request or
+                 coming from another device address (`foreign_reply(reply)`, per protocol);
+- `vanish`       the next reply cut off mid-frame by an unplug (stays unplugged until `replug`);
 - `unplug` / `replug`.
 Subclasses may add their own (RoboClaw `reset`, BNO055 `over_run`).
 """
@@ -30,7 +33,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-COMMON_FAULTS = ("garbage", "truncate", "bad_checksum", "silence", "unplug", "replug")
+COMMON_FAULTS = ("garbage", "truncate", "bad_checksum", "silence", "foreign_reply", "vanish", "unplug", "replug")
 
 
 class PtyEmulator:
@@ -154,10 +157,16 @@ class PtyEmulator:
         """Default: flip bits of the last byte (protocols whose check value ends the frame)."""
         return reply[:-1] + bytes([reply[-1] ^ 0x5A])
 
+    def foreign_reply(self, reply: bytes) -> bytes:
+        """`reply` made into a valid frame that answers something else (per protocol)."""
+        raise NotImplementedError(f"{self.name} emulator has no foreign_reply fault")
+
     def _shape(self, reply: bytes) -> bytes:
         """Apply pending per-reply faults to one reply."""
         if not reply:
             return reply
+        if self.take_fault("foreign_reply"):
+            reply = self.foreign_reply(reply)
         if self.take_fault("bad_checksum"):
             reply = self.corrupt_checksum(reply)
         if self.take_fault("truncate"):
@@ -182,7 +191,13 @@ class PtyEmulator:
             if time.monotonic() < self._silent_until or self.take_fault("silence"):
                 return
             self.replies += 1
-            self._write(self._shape(reply))
+            reply = self._shape(reply)
+            if self.take_fault("vanish"):
+                self._write(reply[: max(1, len(reply) // 2)])
+                time.sleep(0.02)  # let the driver take the first half in
+                self._unplug()  # the cable pulled while the frame was on the wire
+                return
+            self._write(reply)
 
     def _write(self, data: bytes) -> None:
         if self._master is None:

@@ -48,6 +48,12 @@ class BNO055Emulator(PtyEmulator):
             return bytes([reply[0], reply[1] + 1]) + reply[2:]
         return reply[:-1] + bytes([0x55])
 
+    def foreign_reply(self, reply: bytes) -> bytes:
+        """A late answer to another request: a write's status for a read, data for a write."""
+        if reply[0] == b.READ_REPLY:
+            return bytes([b.STATUS_REPLY, b.WRITE_SUCCESS])
+        return bytes([b.READ_REPLY, 1, 0x00])
+
     def _refresh(self) -> None:
         if self.registers[b.REG_OPR_MODE] >= b.MODE_IMU:
             raw = int(round(((self.heading_cw_deg() - self.heading_offset) % 360.0) * 16)) % 5760

@@ -63,6 +63,12 @@ class HeadEmulator(PtyEmulator):
     def corrupt_checksum(self, reply: bytes) -> bytes:
         return reply[:-2] + bytes([reply[-2] ^ 0xA5, reply[-1]])
 
+    def foreign_reply(self, reply: bytes) -> bytes:
+        """The same status as if the other servo had sent it (two servos set to one ID)."""
+        (status,) = dx.DynamixelCodec().feed(reply)
+        other = self.ids[1] if status.servo_id == self.ids[0] else self.ids[0]
+        return dx.encode_status(other, status.error, status.params)
+
     def handle(self, data: bytes) -> list[bytes]:
         out = []
         for event in self.codec.feed(data):

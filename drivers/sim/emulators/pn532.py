@@ -87,6 +87,14 @@ class PN532Emulator(PtyEmulator):
     def corrupt_checksum(self, reply: bytes) -> bytes:
         return reply[:-2] + bytes([reply[-2] ^ 0x5A, reply[-1]])  # DCS, postamble kept
 
+    def foreign_reply(self, reply: bytes) -> bytes:
+        """A stale reply: the firmware version, or "no target" if firmware was asked for."""
+        if reply == p.ERROR_FRAME:
+            return reply
+        if reply[6] == p.CMD_GET_FIRMWARE_VERSION + 1:
+            return p.build_frame(p.CMD_IN_LIST_PASSIVE_TARGET + 1, b"\x00", tfi=p.PN532_TO_HOST)
+        return p.build_frame(p.CMD_GET_FIRMWARE_VERSION + 1, FIRMWARE, tfi=p.PN532_TO_HOST)
+
     def _reply(self, command: int, data: bytes = b"") -> bytes:
         frame = p.build_frame(command + 1, data, tfi=p.PN532_TO_HOST)
         self.last_reply = frame

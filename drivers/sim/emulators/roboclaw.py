@@ -60,6 +60,13 @@ class RoboClawEmulator(PtyEmulator):
             status |= rc.STATUS_UNDERFLOW
         return status
 
+    def foreign_reply(self, reply: bytes) -> bytes:
+        """The reply as a controller at the next address would send it (its CRC covers the
+        address, which is all a host can tell replies apart by)."""
+        if len(reply) < 3 or not self.commands:
+            return reply
+        return rc.encode_reply((self.address + 1) & 0xFF, self.commands[-1], reply[:-2])
+
     def tick(self) -> bytes:
         if self._buf and time.monotonic() - self._last_byte > 0.010:
             self._buf.clear()  # packet timeout: the controller forgets a partial packet
