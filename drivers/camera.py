@@ -45,6 +45,18 @@ def split_side_by_side(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(frame[:, :half]), np.ascontiguousarray(frame[:, half:])
 
 
+def check_pair(left, right) -> None:
+    """What every StereoFrame holds: two BGR uint8 images of one shape (ValueError if not),
+    so a broken source is a DeviceFault here, not a crash in the pipeline's vision."""
+    for side, image in (("left", left), ("right", right)):
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 \
+                or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+            what = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+            raise ValueError(f"{side} image is not a BGR uint8 image: {what}")
+    if left.shape != right.shape:
+        raise ValueError(f"left {left.shape} and right {right.shape} differ")
+
+
 class StereoCamera:
     """Base: a thread calling `capture()` at `rate_hz`; subclasses implement open/capture/release."""
 
@@ -93,6 +105,8 @@ class StereoCamera:
                 return True
         try:
             pair = self.capture()
+            if pair is not None:
+                check_pair(pair[1], pair[2])
         except (OSError, ValueError, cv2.error) as exc:
             self._failures += 1
             self.fault(f"bad frame: {exc}")
@@ -122,8 +136,16 @@ class StereoCamera:
         backoff = 0.05
         while not self._stop.is_set():
             began = time.monotonic()
-            if not self.step():
-                break
+            try:
+                if not self.step():
+                    break
+            except Exception as exc:  # a source's bug must not silently end the camera thread
+                message = f"camera error ({type(exc).__name__}: {exc}); reopening"
+                if message != self.last_error:  # the traceback once, not at every retry
+                    log.exception("%s (%s): %s", self.name, self.device, message)
+                self.fault(message)
+                self.release()
+                self.reconnects += 1
             if not self.opened:
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, 1.0)
@@ -246,8 +268,6 @@ class DualUvcCamera(StereoCamera):
         if any(f is None for f in frames):
             raise OSError("retrieve returned no image")
         left, right = frames
-        if left.shape != right.shape:
-            raise ValueError(f"left {left.shape} and right {right.shape} differ")
         return t, left, right
 
 

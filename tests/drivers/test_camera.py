@@ -152,3 +152,48 @@ def test_camera_refusing_the_requested_size_is_warned_about(tmp_path, caplog):
     camera.release()
     assert frames and frames[0].left.shape == (H, W, 3)  # it still delivers what it has
     assert any("not the requested 1280x480" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("bad_pair,needle", [
+    ((np.zeros((4, 4, 3), np.uint8), np.zeros((4, 6, 3), np.uint8)), "differ"),
+    ((np.zeros((4, 4), np.uint8), np.zeros((4, 4), np.uint8)), "not a BGR uint8 image"),
+    ((np.zeros((4, 4, 3), np.float32), np.zeros((4, 4, 3), np.float32)), "float32"),
+    ((np.zeros((0, 4, 3), np.uint8), np.zeros((0, 4, 3), np.uint8)), "not a BGR uint8 image"),
+    ((b"jpeg bytes", np.zeros((4, 4, 3), np.uint8)), "bytes"),
+])
+def test_a_source_giving_a_broken_pair_is_a_fault_not_a_frame(bad_pair, needle):
+    good = (np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8))
+    pairs = iter([good, bad_pair, good])
+    got = []
+    camera = FunctionCamera(lambda: next(pairs), emit=got.append)
+    for _ in range(3):
+        assert camera.step()
+    frames = [e for e in got if isinstance(e, StereoFrame)]
+    faults = [e for e in got if isinstance(e, DeviceFault)]
+    assert len(frames) == 2 and all(f.left.shape == (4, 4, 3) for f in frames)
+    assert len(faults) == 1 and "bad frame" in faults[0].message and needle in faults[0].message
+
+
+def test_a_renderer_bug_is_a_fault_and_the_camera_thread_goes_on():
+    import time
+
+    state = {"calls": 0}
+
+    def render():
+        state["calls"] += 1
+        if state["calls"] == 2:
+            raise RuntimeError("the renderer tripped")
+        return np.zeros((4, 4, 3), np.uint8), np.ones((4, 4, 3), np.uint8)
+
+    got = []
+    camera = FunctionCamera(render, emit=got.append, rate_hz=50)
+    camera.start()
+    deadline = time.monotonic() + 3
+    while sum(isinstance(e, StereoFrame) for e in got) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    alive = camera._thread.is_alive()
+    camera.close()
+    faults = [e for e in got if isinstance(e, DeviceFault)]
+    assert alive and sum(isinstance(e, StereoFrame) for e in got) >= 3
+    assert len(faults) == 1 and "RuntimeError: the renderer tripped" in faults[0].message
+    assert camera.health()["counters"]["reconnects"] == 1
