@@ -8,8 +8,10 @@ on, an extra FD follows, so a header can never appear inside a packet. A status 
 INST 0x55 followed by an ERROR byte. Instructions used: PING 0x01, READ 0x02 (addr u16, len
 u16), WRITE 0x03 (addr u16, data).
 
-Control table (X-series, e.g. XL430-W250): Torque Enable 64 (1 byte), Goal Position 116
-(4 bytes), Present Position 132 (4 bytes, signed). Position: 4096 counts per revolution,
+Control table (X-series, e.g. XL430-W250): Hardware Error Status 70 (1 byte), Torque Enable
+64 (1 byte), Goal Position 116 (4 bytes), Present Position 132 (4 bytes, signed). Bit 7 of a
+status packet's ERROR byte is the hardware Alert: the servo shut its torque off (overload,
+overheating, ...) and stays so until rebooted; its position replies are still valid. Position: 4096 counts per revolution,
 2048 at the horn's centre, increasing counter-clockwise seen facing the horn.
 
 Angle conversion (documented mounting): the pan servo (ID 1) stands horn up, so its CCW is
@@ -37,6 +39,10 @@ INST_PING, INST_READ, INST_WRITE, INST_STATUS = 0x01, 0x02, 0x03, 0x55
 ADDR_TORQUE_ENABLE = 64
 ADDR_GOAL_POSITION = 116
 ADDR_PRESENT_POSITION = 132
+ADDR_HARDWARE_ERROR_STATUS = 70
+ALERT_BIT = 0x80
+HARDWARE_ERROR_BITS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "electrical shock",
+                       5: "overload"}
 COUNTS_PER_REV = 4096
 CENTER = 2048
 ERROR_BITS = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
@@ -182,8 +188,10 @@ class DynamixelHead(PolledSerialDevice):
         self.reply_timeout = reply_timeout
         self.codec = DynamixelCodec()
         self.link: Exchange | None = None  # bound to the port by initialize()
-        self._goal: tuple[float, float] | None = None
+        self._goal: tuple[float, float] | None = None  # to be written by the poll thread
+        self._commanded: tuple[float, float] | None = None  # the last command, kept for reconnects
         self._goal_lock = threading.Lock()
+        self._alerts: set[int] = set()  # servos whose last status carried the Alert bit
 
     def _status_from(self, servo_id: int):
         """The `match` of a request to `servo_id`: its status packet, nothing else."""
@@ -197,6 +205,8 @@ class DynamixelHead(PolledSerialDevice):
                 raise MismatchedReply(f"status from servo {event.servo_id} to a request to servo {servo_id}")
             if event.error & 0x7F:
                 raise ProtocolError(f"servo {servo_id}: {ERROR_BITS.get(event.error & 0x7F, hex(event.error))}")
+            if event.error & ALERT_BIT:
+                self._alerts.add(servo_id)
             return event
         return match
 
@@ -208,12 +218,16 @@ class DynamixelHead(PolledSerialDevice):
         for servo_id in self.ids:
             self.transact(encode_packet(servo_id, INST_PING), servo_id)
             self.transact(encode_write(servo_id, ADDR_TORQUE_ENABLE, b"\x01"), servo_id)
+        # A power-cycled servo holds where it is: send the last command again.
+        with self._goal_lock:
+            if self._goal is None:
+                self._goal = self._commanded
 
     def command(self, pan: float, tilt: float) -> None:
         if not (math.isfinite(pan) and math.isfinite(tilt)):
             raise ValueError("head angles must be finite")
         with self._goal_lock:
-            self._goal = (pan, tilt)
+            self._goal = self._commanded = (pan, tilt)
 
     def poll(self, port: serial.SerialBase) -> None:
         with self._goal_lock:
@@ -230,3 +244,16 @@ class DynamixelHead(PolledSerialDevice):
             angles.append(position_to_angle(struct.unpack("<i", status.params)[0], sign, offset))
         t = self.seen()
         self.emit(HeadAngles(t, angles[0], angles[1]))
+        if self._alerts:
+            self._report_alerts()
+
+    def _report_alerts(self) -> None:
+        """A servo in Alert no longer follows commands: say which and why, (rate-limited)."""
+        alerts, self._alerts = sorted(self._alerts), set()
+        for servo_id in alerts:
+            self.count("hardware_alerts")
+            status = self.transact(encode_read(servo_id, ADDR_HARDWARE_ERROR_STATUS, 1), servo_id)
+            bits = status.params[0] if status.params else 0
+            causes = [name for bit, name in HARDWARE_ERROR_BITS.items() if bits >> bit & 1] or [hex(bits)]
+            self.fault(f"servo {servo_id} hardware alert ({', '.join(causes)}): torque is off and the head "
+                       f"will not follow commands until the servo is rebooted or power-cycled")

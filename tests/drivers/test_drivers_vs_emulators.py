@@ -362,3 +362,23 @@ def test_device_vanishing_mid_frame_is_a_fault_not_a_crash(rig, wait_until):
     events.wait_for(good, timeout=5.0)
     h = drv.health()
     assert h["connected"] and h["counters"]["reconnects"] >= 1 and h["counters"].get("driver_errors", 0) == 0
+
+
+def test_head_servo_overload_is_reported_and_the_command_resent_after_power_cycle(collector):
+    emu = HeadEmulator(speed=50.0).start()
+    drv = DynamixelHead(emu.port, collector, rate_hz=40)
+    at = lambda pan, tilt: lambda e: (isinstance(e, HeadAngles) and abs(e.pan - pan) < 2e-3  # noqa: E731
+                                      and abs(e.tilt - tilt) < 2e-3)
+    with emu, drv:
+        drv.command(0.4, 0.25)
+        collector.wait_for(at(0.4, 0.25))
+        emu.inject("overload")  # the tilt servo shuts its torque off
+        drv.command(0.4, -0.1)
+        fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "hardware alert" in e.message)
+        assert "servo 2" in fault.message and "overload" in fault.message
+        # The angles published stay the truth: the tilt did not move.
+        collector.drain()
+        collector.wait_for(at(0.4, 0.25))
+        assert drv.health()["counters"]["hardware_alerts"] >= 1
+        emu.inject("replug")  # a power cycle clears the alert; nobody commands the head again
+        collector.wait_for(at(0.4, -0.1), timeout=5.0)

@@ -20,6 +20,7 @@ MODEL_XL430 = 1060
 
 class HeadEmulator(PtyEmulator):
     name = "head"
+    extra_faults = ("overload",)
 
     def __init__(self, *, pan_id: int = 1, tilt_id: int = 2, speed: float = 3.0,
                  initial: tuple[float, float] = (0.0, 0.0),
@@ -34,10 +35,18 @@ class HeadEmulator(PtyEmulator):
         self._goal = list(self._angle)
         self._t = time.monotonic()
         self.torque = [0, 0]
+        self.hardware_error = [0, 0]  # Hardware Error Status (70); cleared by a power cycle
         self.codec = dx.DynamixelCodec()
 
     def on_plug(self) -> None:
         self.codec = dx.DynamixelCodec()
+        self.hardware_error = [0, 0]
+
+    def apply_fault(self, fault: str, count: int) -> None:
+        if fault == "overload":  # the tilt servo stalls: torque off, Alert in every status
+            self._advance()
+            self.hardware_error[1] = 0x20
+            self.torque[1] = 0
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -79,6 +88,13 @@ class HeadEmulator(PtyEmulator):
         return out
 
     def _execute(self, index: int, packet: dx.Packet) -> bytes:
+        reply = self._answer(index, packet)
+        if self.hardware_error[index]:  # set the Alert bit of the status's ERROR byte
+            status = dx.DynamixelCodec().feed(reply)[0]
+            reply = dx.encode_status(status.servo_id, status.error | dx.ALERT_BIT, status.params)
+        return reply
+
+    def _answer(self, index: int, packet: dx.Packet) -> bytes:
         sid = self.ids[index]
         if packet.instruction == dx.INST_PING:
             return dx.encode_status(sid, 0, struct.pack("<HB", MODEL_XL430, 46))
@@ -90,11 +106,15 @@ class HeadEmulator(PtyEmulator):
                 return dx.encode_status(sid, 0, struct.pack("<i", pos))
             if address == dx.ADDR_TORQUE_ENABLE and length == 1:
                 return dx.encode_status(sid, 0, bytes([self.torque[index]]))
+            if address == dx.ADDR_HARDWARE_ERROR_STATUS and length == 1:
+                return dx.encode_status(sid, 0, bytes([self.hardware_error[index]]))
             return dx.encode_status(sid, 7)  # access error: not emulated
         if packet.instruction == dx.INST_WRITE and len(packet.params) >= 3:
             address = struct.unpack("<H", packet.params[:2])[0]
             data = packet.params[2:]
             if address == dx.ADDR_TORQUE_ENABLE and len(data) == 1:
+                if self.hardware_error[index]:
+                    return dx.encode_status(sid, 0)  # accepted, but a shut-down servo stays off
                 self._advance()
                 self.torque[index] = data[0] & 1
                 return dx.encode_status(sid, 0)
