@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -193,7 +194,11 @@ def _run_recording(args, out: Path, devices, robot, files=None, tap=None) -> int
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
     result = {"out": str(out), "seconds": round(time.monotonic() - started, 3), "lines": counts,
-              "devices": {name: {"connected": h["connected"], "frames": h["frames"], "errors": h["errors"]}
+              "devices": {name: {"connected": h["connected"], "frames": h["frames"], "errors": h["errors"],
+                                 "last_error": h.get("last_error")}
                           for name, h in health.items()}}
+    for name, h in health.items():
+        if not h["frames"]:  # the log is still valid, but the user should know it lacks a device
+            print(f"warning: {name} delivered nothing: {h.get('last_error') or 'no reply'}", file=sys.stderr)
     emit(result, args.json, f"recorded {sum(counts.values())} lines to {out}: {counts}")
     return 0

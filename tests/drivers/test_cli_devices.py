@@ -108,3 +108,18 @@ def test_record_needs_exactly_one_source(tmp_path, capsys):
         main(["record", "--out", str(tmp_path / "x")])
     with pytest.raises(SystemExit):
         main(["record", "--sim", "--config", "c.json", "--out", str(tmp_path / "x")])
+
+
+def test_record_warns_about_a_device_that_delivered_nothing(tmp_path, capsys):
+    with BNO055Emulator(lambda: 180.0) as emu:
+        config = tmp_path / "devices.json"
+        config.write_text(json.dumps({"gyro": {"url": emu.port}, "wheels": {"url": str(tmp_path / "ttyACM9")}}))
+        code = main(["record", "--config", str(config), "--out", str(tmp_path / "log"), "--duration", "0.5",
+                     "--json"])
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert code == 0 and summary["lines"]["gyro"] > 5 and "wheels" not in summary["lines"]
+    assert summary["devices"]["wheels"]["frames"] == 0
+    assert "no such device" in summary["devices"]["wheels"]["last_error"]
+    assert f"warning: wheels delivered nothing: cannot open {tmp_path / 'ttyACM9'}" in captured.err
+    assert "gyro delivered nothing" not in captured.err
