@@ -151,7 +151,7 @@ def test_pn532_reports_a_foreign_tag_without_using_it(collector):
     assert not any(isinstance(e, TagRead) for e in collector.seen)
 
 
-def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector):
+def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector, wait_until):
     """A tag that answers InListPassiveTarget but is gone for the READ: counted, no re-init."""
     world = World()
 
@@ -161,26 +161,19 @@ def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector):
     emu = PN532Emulator(flickering).start()
     drv = PN532Reader(emu.port, collector, reader="middle", rate_hz=40)
     with emu, drv:
-        assert _wait(lambda: drv.health()["counters"].get("tag_errors", 0) >= 5)
+        assert wait_until(lambda: drv.health()["counters"].get("tag_errors", 0) >= 5)
         h = drv.health()
     assert h["counters"]["reinits"] == 0 and h["errors"] == 0
     assert not any(isinstance(e, DeviceFault) for e in collector.drain())
 
 
-def _wait(predicate, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and not predicate():
-        time.sleep(0.02)
-    return predicate()
-
-
-def test_pn532_recovers_one_corrupted_reply_with_a_nack(collector):
+def test_pn532_recovers_one_corrupted_reply_with_a_nack(collector, wait_until):
     world = World()
     emu, drv, good = rig_pn532(world, collector)
     with emu, drv:
         collector.wait_for(good)
         emu.inject("bad_checksum", count=1)
-        assert _wait(lambda: drv.health()["counters"].get("nacks", 0) == 1)
+        assert wait_until(lambda: drv.health()["counters"].get("nacks", 0) == 1)
         collector.drain()
         collector.wait_for(good)
         h = drv.health()
