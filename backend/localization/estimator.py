@@ -122,6 +122,10 @@ class EstimatorConfig:
     # the gyro updates hold meanwhile (they are gated against a pose nothing moved).
     odometry_stale_s: float = 0.8
     max_speed: float = 0.5                    # m/s: a service robot among guests (sim cruises at 0.35)
+    # The history is kept back to the last odometry for up to this long, so the increment that
+    # ends an outage can be replayed under what came during it (see `_replay_span`); a longer
+    # outage has grown the covariance to metres and takes the share rule in `_predict`.
+    outage_replay_s: float = 20.0
     max_yaw_rate: float = 1.5                 # rad/s
 
 
@@ -171,6 +175,97 @@ class _Core:
         return c
 
 
+class _SpanProfile:
+    """Cumulative travel s(τ) and turn θ(τ) of one odometry increment over its span [t0, t1].
+
+    The ticks give only the totals. The travel is spread evenly in time (nothing says
+    otherwise). The turn, when gyro readings cover the span, follows the gyro's own turn (it
+    says when the robot turned) plus the remainder — the wheels' and gyro's disagreement —
+    spread over the time the gyro did not cover; without the gyro it is spread evenly too.
+    `doubt(τ, yaw)` is the covariance (x, y, yaw) of the pose at τ from that timing alone: the
+    true fraction done by τ is anything the robot's top speed allows (uniform over it).
+    """
+
+    def __init__(self, t0, t1, d, dth, max_speed, max_yaw_rate):
+        self.t0, self.t1, self.d, self.dth = t0, t1, d, dth
+        self.T = max(t1 - t0, 1e-12)
+        self.v_max, self.w_max = max_speed, max_yaw_rate
+        self.shaped = False
+        self.rest = dth            # the part of the turn spread over `uncovered` time
+
+    def shape_turn(self, ts, g, c0, c1) -> None:
+        self.shaped = True
+        self.ts, self.g, self.c0, self.c1 = ts, g, c0, c1
+        self.g0 = float(np.interp(c0, ts, g))
+        self.rest = self.dth - (float(np.interp(c1, ts, g)) - self.g0)
+        self.uncovered = (c0 - self.t0) + (self.t1 - c1)
+
+    def _uncovered_before(self, tau: float) -> float:
+        return (min(tau, self.c0) - self.t0) + max(0.0, tau - self.c1)
+
+    def __call__(self, tau: float) -> tuple[float, float]:
+        a = min(1.0, max(0.0, (tau - self.t0) / self.T))
+        if not self.shaped:
+            return self.d * a, self.dth * a
+        gyro = float(np.interp(min(max(tau, self.c0), self.c1), self.ts, self.g)) - self.g0
+        share = self._uncovered_before(tau) / self.uncovered if self.uncovered > 1e-9 else a
+        return self.d * a, gyro + self.rest * share
+
+    @staticmethod
+    def _fraction_var(a, amount, rate, before, after) -> float:
+        if amount < 1e-12:
+            return 0.0
+        hi = min(1.0, rate * before / amount)
+        lo = max(0.0, 1.0 - rate * after / amount)
+        if lo > hi:                 # faster than the configured top speed: no bound from it
+            lo, hi = 0.0, 1.0
+        return (hi - lo) ** 2 / 12.0 + (0.5 * (lo + hi) - a) ** 2
+
+    def endpoint_doubt(self, yaw0: float, steps: int = 16) -> np.ndarray:
+        """Covariance (x, y) of where the span ends, from the timing of the travel alone.
+
+        The totals fix the end of a straight run whatever the timing, but not of a turning one:
+        travel done early goes the way the robot pointed early. The two extremes the top speed
+        allows — all of it as early, or as late, as possible — bound the end; uniform between
+        them, around the constant-speed end the filter took.
+        """
+        if abs(self.d) < 1e-12:
+            return np.zeros((2, 2))
+        edges = self.t0 + self.T * np.arange(steps + 1) / steps
+        theta = np.array([self(t)[1] for t in edges])
+        mid = yaw0 + 0.5 * (theta[:-1] + theta[1:])
+        u = np.stack([np.cos(mid), np.sin(mid)], axis=1)
+        cap = self.v_max * self.T / steps              # the most one step can carry
+        n = abs(self.d) / cap if cap > 0 else float("inf")
+        if n >= steps:                                  # no slack: the timing is forced
+            return np.zeros((2, 2))
+        early = np.clip(n - np.arange(steps), 0.0, 1.0) * cap
+        late = early[::-1]
+        sign = 1.0 if self.d >= 0 else -1.0
+        p_lin = sign * (abs(self.d) / steps) * u.sum(axis=0)
+        p_early = sign * (early[:, None] * u).sum(axis=0)
+        p_late = sign * (late[:, None] * u).sum(axis=0)
+        e = p_early - p_late
+        off = 0.5 * (p_early + p_late) - p_lin
+        return np.outer(e, e) / 12.0 + np.outer(off, off)
+
+    def doubt(self, tau: float, yaw: float) -> np.ndarray | None:
+        if not (self.t0 < tau < self.t1):
+            return None
+        before, after = tau - self.t0, self.t1 - tau
+        var_s = self._fraction_var(before / self.T, abs(self.d), self.v_max, before, after)
+        if self.shaped and self.uncovered > 1e-9:
+            ub = self._uncovered_before(tau)
+            var_th = self._fraction_var(ub / self.uncovered, abs(self.rest), self.w_max, ub, self.uncovered - ub)
+        else:
+            var_th = self._fraction_var(before / self.T, abs(self.rest), self.w_max, before, after)
+        u = np.array([math.cos(yaw), math.sin(yaw)]) * self.d
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = var_s * np.outer(u, u)
+        cov[2, 2] = var_th * self.rest ** 2
+        return cov
+
+
 class Estimator:
     """The fused pose of one robot. Feed measurements with `process`; read `pose()`."""
 
@@ -179,6 +274,8 @@ class Estimator:
         self.core = _Core()
         self._history: list[tuple[float, object, _Core]] = []   # (t, measurement, core before it)
         self._live = True
+        self._timing_cov: np.ndarray | None = None     # set only while replaying an outage
+        self._replaying_outage = False
         self.accepted: Counter = Counter()
         self.rejected: Counter = Counter()          # (kind, reason) -> count
         self.recent_rejections: deque = deque(maxlen=50)
@@ -219,6 +316,10 @@ class Estimator:
         if isinstance(m, OdometryIncrement) and odom_t is not None and m.t <= odom_t:
             self._reject(m, "out_of_order", "odometry increment older than the state")
             return False
+        if isinstance(m, OdometryIncrement) and self._history and self._history[-1][0] > m.t0:
+            replayed = self._replay_span(m)
+            if replayed is not None:
+                return replayed
         before = self.core.copy()
         ok = self._apply(m)
         self._history.append((m.t, m, before))
@@ -302,6 +403,111 @@ class Estimator:
         self._prune()
         return ok
 
+    def _replay_span(self, m: OdometryIncrement) -> bool | None:
+        """An increment that arrives after measurements stamped inside it, above all the one that
+        ends a wheel outage (the encoders' ticks are cumulative: it carries all the motion of the
+        gap). Those measurements were applied to a state nothing had moved — gyro readings would
+        turn the heading that the increment's own turn turns again, fixes placed a robot the
+        increment would then drive on from. So the filter goes back to its state at the
+        increment's start, applies the increment piecewise up to each of their stamps (paper
+        eq. 16–19 per piece) and each measurement again at its own stamp. The unknown-motion
+        covariance the outage added is not carried over: the ticks have measured that motion.
+        What they do not say is when in the gap it happened; that doubt goes into the replayed
+        measurements' noise (`_SpanProfile.doubt`) and, once, into where the span ends
+        (`_SpanProfile.endpoint_doubt`).
+
+        Returns None when the history no longer holds the state at the increment's start.
+        """
+        cfg = self.config
+        times = [h[0] for h in self._history]
+        i = bisect_right(times, m.t0)
+        if i >= len(self._history):
+            return None
+        tail = self._history[i:]
+        base = tail[0][2]
+        if ((base.t is not None and base.t > m.t0 + 1e-9) or (base.odom_t is not None and base.odom_t > m.t0 + 1e-9)
+                or any(isinstance(h[1], OdometryIncrement) for h in tail)):
+            return None
+        measurements = [h[1] for h in tail]
+        profile = self._span_profile(m, base, measurements)
+        outage = m.t - m.t0 > cfg.odometry_stale_s
+        self.core = base
+        del self._history[i:]
+        self._replaying_outage = outage
+        try:
+            cur = m.t0
+            for r in measurements:
+                if r.t > cur and cur < m.t:
+                    end = min(r.t, m.t)
+                    self._replay_piece(m, profile, cur, end)
+                    cur = end
+                self._timing_cov = profile.doubt(r.t, float(self.core.X[2]))
+                before = self.core.copy()
+                self._apply_quiet(r)
+                self._timing_cov = None
+                self._history.append((r.t, r, before))
+            if cur < m.t:
+                self._replay_piece(m, profile, cur, m.t)
+        finally:
+            self._replaying_outage = False
+            self._timing_cov = None
+        if self.core.localized:
+            # Where the span ended depends on when the robot drove in it, which the ticks do not
+            # say; added once, at its end (later measurements were replayed with it in).
+            self.core.P[:2, :2] += profile.endpoint_doubt(float(base.X[2]))
+        if outage:
+            if self._live:
+                self.accepted["odometry_outage_replayed"] += 1
+            self._event(m.t, "odometry_resumed", gap=float(m.t - m.t0), replayed=len(measurements),
+                        turn_from_gyro=profile.shaped)
+        self._prune()
+        return True
+
+    def _replay_piece(self, m: OdometryIncrement, profile: "_SpanProfile", start: float, end: float) -> None:
+        s0, th0 = profile(start)
+        s1, th1 = profile(end)
+        half = 0.5 * self.config.wheel_base * (th1 - th0)
+        piece = OdometryIncrement(end, start, (s1 - s0) - half, (s1 - s0) + half)
+        before = self.core.copy()
+        self._apply_quiet(piece)
+        self._history.append((piece.t, piece, before))
+
+    def _span_profile(self, m: OdometryIncrement, base: "_Core", measurements) -> "_SpanProfile":
+        """How the increment's travel and turn are spread over its span (see `_SpanProfile`)."""
+        cfg = self.config
+        d = 0.5 * (m.d_left + m.d_right)
+        dth = (m.d_right - m.d_left) / cfg.wheel_base
+        samples = []
+        if base.last_gyro is not None and not any(isinstance(r, GyroZeroReset) for r in measurements):
+            samples.append((base.last_gyro[0], base.last_gyro[1]))
+            samples += [(r.t, r.yaw) for r in measurements if isinstance(r, GyroHeading)]
+        prof = _SpanProfile(m.t0, m.t, d, dth, cfg.max_speed, cfg.max_yaw_rate)
+        if len(samples) >= 2:
+            ts = np.array([t for t, _ in samples])
+            g = np.cumsum([samples[0][1]] + [wrap_angle(b[1] - a[1]) for a, b in zip(samples, samples[1:])])
+            # Within one sample period of either end the gyro's next reading has just not come
+            # yet: that time is covered (interpolated), not a gap in it.
+            period = float(np.median(np.diff(ts))) if len(ts) >= 3 else 0.0
+            c0, c1 = max(m.t0, ts[0] - period), min(m.t, ts[-1] + period)
+            ts = np.concatenate([[ts[0] - period], ts, [ts[-1] + period]])
+            g = np.concatenate([[g[0]], g, [g[-1]]])
+            if c1 > c0:
+                turn = float(np.interp(c1, ts, g) - np.interp(c0, ts, g))
+                uncovered = (c0 - m.t0) + (m.t - c1)
+                # The gyro's turn and the wheels' may differ by their noise, the wheel scale errors
+                # and whatever turn fell where the gyro did not read; a bigger difference means one
+                # of them is wrong, and the gyro then does not get to say when the turn happened.
+                X, P = base.X, base.P
+                var = base.last_gyro[2]
+                k2 = cfg.wheel_sigma_per_sqrt_m ** 2 * (abs(m.d_left) + abs(m.d_right)) / cfg.wheel_base ** 2
+                scale = ((abs(X[5]) + math.sqrt(max(P[5, 5], 0.0))) * abs(m.d_left)
+                         + (abs(X[6]) + math.sqrt(max(P[6, 6], 0.0))) * abs(m.d_right)) / cfg.wheel_base
+                allowed = (3.0 * math.sqrt((cfg.gyro_scale_sigma * turn) ** 2 + k2 + 2.0 * var) + scale
+                           + cfg.max_yaw_rate * uncovered)
+                if abs(dth - turn) <= allowed:
+                    prof.shape_turn(ts, g, c0, c1)
+        return prof
+
     def _apply_quiet(self, m) -> None:
         live, self._live = self._live, False
         try:
@@ -312,7 +518,12 @@ class Estimator:
     def _prune(self) -> None:
         if self.core.t is None:
             return
-        horizon = self.core.t - self.config.history_s
+        c, cfg = self.core, self.config
+        horizon = c.t - cfg.history_s
+        if c.odom_t is not None and c.odom_t < horizon:
+            # Wheels silent: keep what came since their last increment (bounded), to replay it
+            # under the increment that will span the gap.
+            horizon = max(c.odom_t, c.t - cfg.outage_replay_s)
         k = 0
         while k < len(self._history) and self._history[k][0] < horizon:
             k += 1
@@ -349,6 +560,12 @@ class Estimator:
             self.accepted[source] += 1
             if source not in ("gyro",):
                 self.fixes.append({"t": m.t, "source": source, **(detail or {})})
+        elif self._replaying_outage and source not in ("gyro",):
+            # A fix the stale pose gated out but the replayed one takes: it shapes the pose now.
+            if not any(f["t"] == m.t and f["source"] == source for f in self.fixes[-50:]):
+                self.accepted[f"{source}_on_replay"] += 1
+                self.fixes.append({"t": m.t, "source": source, "replayed": True, **(detail or {})})
+                self.fixes.sort(key=lambda f: f["t"])
 
     def _reject(self, m, reason: str, detail: str = "") -> None:
         if not self._live:
@@ -471,6 +688,12 @@ class Estimator:
     def _update(self, z_res: np.ndarray, H: np.ndarray, R: np.ndarray) -> tuple[bool, float, int]:
         """Gated EKF update (Joseph form). Returns (accepted, mahalanobis², dof)."""
         P = self.core.P
+        if self._timing_cov is not None:
+            # Replaying an outage: where in the gap the robot was at this stamp is not known
+            # exactly (the ticks give the total, not its timing). That doubt is the measurement's,
+            # not the state's — it vanishes once the whole increment is in.
+            Hp = H[:, :3]
+            R = R + Hp @ self._timing_cov @ Hp.T
         S = H @ P @ H.T + R
         try:
             Si = np.linalg.inv(S)
@@ -496,9 +719,10 @@ class Estimator:
         if not c.gyro_ready:
             self._init_gyro_offset()
             return True
-        if self.odometry_stale:
-            # Nothing moves the state while the wheels are silent: the gyro's innovation would be
-            # the robot's turning, not an error, and the wheels' increment brings that turn later.
+        if self.odometry_stale or (c.odom_t is not None and m.t - c.odom_t > self.config.gyro_interval_s):
+            # Nothing has moved the state to this reading's time (the wheels are late or silent):
+            # its innovation would be the robot's turning, not an error. The increment that
+            # covers it brings that turn and replays this reading under it (`_replay_span`).
             if self._live:
                 self.accepted["gyro_deferred"] += 1
             return True

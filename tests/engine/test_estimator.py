@@ -311,9 +311,9 @@ def test_wheel_outage_grows_the_covariance_with_time_and_says_so():
 
 def test_wheel_increment_spanning_an_outage_brings_the_motion_and_the_turn_once():
     """Wheels silent 1.5 s (gyro still reading, deferred): the ticks counted meanwhile arrive as one
-    increment, which carries the motion once and tracking resumes. (Known gap: gyro readings fused
-    before the silence counts as an outage pull the heading, which the increment's turn then adds
-    again — a few degrees off after 1.5 s.)"""
+    increment, which carries the motion once and tracking resumes — the heading turned once, not
+    once by the gyro readings of the gap and again by the increment (tests/engine/test_outages.py
+    has the closed-form cases)."""
     est = make()
     run = SyntheticRun(22)
     run_stream(est, run, 3.0, max_signs=3)
@@ -328,6 +328,9 @@ def test_wheel_increment_spanning_an_outage_brings_the_motion_and_the_turn_once(
     est.process(OdometryIncrement(run.t + 0.001, t_last, dl, dr))
     assert est.pose()["mode"] == TRACKING
     assert position_error(run, est.pose()) < 0.05
+    # Heading within 3σ of what the filter claims (here b, the gyro zero, is known to ~1.4° only).
+    assert abs(math.remainder(est.pose()["yaw"] - run.pose[2], 2 * math.pi)) < 3 * math.sqrt(est.pose()["cov"][8])
+    assert est.accepted["odometry_outage_replayed"] == 1
 
 
 
