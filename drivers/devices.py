@@ -19,6 +19,7 @@ Config (dict, e.g. from a JSON file; URLs are anything `serial.serial_for_url` o
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -56,6 +57,17 @@ def _options(section: str, cfg: Any, allowed: set[str], required: set[str] = fro
         if key in cfg and (not isinstance(cfg[key], str) or not cfg[key]):
             raise ValueError(f"device config {section!r}: {key} must be a non-empty string, got {cfg[key]!r}")
     return dict(cfg)
+
+
+def _map_bounds(bounds: Any) -> tuple[float, float, float, float] | None:
+    """[x_min, y_min, x_max, y_max] in metres, finite and ordered (a NaN would pass any check)."""
+    if bounds is None:
+        return None
+    ok = (isinstance(bounds, (list, tuple)) and len(bounds) == 4
+          and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in bounds))
+    if not ok or bounds[0] >= bounds[2] or bounds[1] >= bounds[3]:
+        raise ValueError(f"rfid.map_bounds must be [x_min, y_min, x_max, y_max], finite metres, got {bounds!r}")
+    return tuple(float(v) for v in bounds)
 
 
 class DeviceSet:
@@ -97,9 +109,7 @@ class DeviceSet:
             if map_id is not None and (isinstance(map_id, bool) or not isinstance(map_id, int)
                                        or not 0 <= map_id <= 0xFFFF):
                 raise ValueError(f"rfid.map_id must be an integer 0..65535, got {map_id!r}")
-            bounds = rfid.get("map_bounds")
-            if bounds is not None and (len(bounds) != 4 or bounds[0] >= bounds[2] or bounds[1] >= bounds[3]):
-                raise ValueError(f"rfid.map_bounds must be [x_min, y_min, x_max, y_max], got {bounds!r}")
+            bounds = _map_bounds(rfid.get("map_bounds"))
             for reader in READERS:
                 if rfid.get(reader):
                     devices.add(f"rfid_{reader}", PN532Reader(

@@ -32,7 +32,7 @@ import serial
 from drivers.checksums import crc16_buypass
 from drivers.events import HeadAngles
 from drivers.request import Exchange, MismatchedReply
-from drivers.transport import PolledSerialDevice, ProtocolError
+from drivers.transport import PolledSerialDevice, ProtocolError, require_int
 
 HEADER = b"\xff\xff\xfd\x00"
 INST_PING, INST_READ, INST_WRITE, INST_STATUS = 0x01, 0x02, 0x03, 0x55
@@ -180,8 +180,19 @@ class DynamixelHead(PolledSerialDevice):
                  tilt_offset: float = 0.0, rate_hz: float = 30.0, reply_timeout: float = 0.1,
                  baudrate: int | None = None, **kw):
         super().__init__(url, emit, name=kw.pop("name", "head"), rate_hz=rate_hz, **kw)
-        if baudrate:
-            self.baudrate = baudrate
+        owner = f"{self.name} ({self.device})"
+        if baudrate is not None:
+            self.baudrate = require_int(owner, "baudrate", baudrate, 9600, 4_500_000)
+        pan_id = require_int(owner, "pan_id", pan_id, 0, 252)  # 253.. are reserved, 254 broadcast
+        tilt_id = require_int(owner, "tilt_id", tilt_id, 0, 252)
+        if pan_id == tilt_id:
+            raise ValueError(f"{owner}: pan_id and tilt_id are both {pan_id}; each servo needs its own ID")
+        for key, sign in (("pan_sign", pan_sign), ("tilt_sign", tilt_sign)):
+            if sign not in (1, -1) or isinstance(sign, bool):
+                raise ValueError(f"{owner}: {key} must be 1 or -1 (the servo's mounting), got {sign!r}")
+        for key, offset in (("pan_offset", pan_offset), ("tilt_offset", tilt_offset)):
+            if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+                raise ValueError(f"{owner}: {key} must be a finite angle in radians, got {offset!r}")
         self.ids = (pan_id, tilt_id)
         self.signs = (pan_sign, tilt_sign)
         self.offsets = (pan_offset, tilt_offset)

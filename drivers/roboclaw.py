@@ -19,6 +19,7 @@ brown-out) from a glitch; both are counted.
 """
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 from typing import Callable
@@ -28,7 +29,7 @@ import serial
 from drivers.checksums import crc16_xmodem
 from drivers.events import WheelTicks
 from drivers.request import Exchange
-from drivers.transport import PolledSerialDevice, ProtocolError
+from drivers.transport import PolledSerialDevice, ProtocolError, require_int
 
 DEFAULT_ADDRESS = 0x80
 CMD_READ_ENC_M1 = 16
@@ -232,10 +233,15 @@ class RoboClawWheels(PolledSerialDevice):
                  max_ticks_per_s: float = 50_000.0, reply_timeout: float = 0.1,
                  rate_hz: float = 50.0, baudrate: int | None = None, **kw):
         super().__init__(url, emit, name=kw.pop("name", "wheels"), rate_hz=rate_hz, **kw)
+        owner = f"{self.name} ({self.device})"
         if left not in ("m1", "m2"):
-            raise ValueError("left must be 'm1' or 'm2'")
-        if baudrate:
-            self.baudrate = baudrate
+            raise ValueError(f"{owner}: left must be 'm1' or 'm2', got {left!r}")
+        # Packet serial addresses are 0x80..0x87, set in Motion Studio.
+        address = require_int(owner, "address", address, 0x80, 0x87)
+        if baudrate is not None:
+            self.baudrate = require_int(owner, "baudrate", baudrate, 2400, 460800)
+        if not (isinstance(max_ticks_per_s, (int, float)) and math.isfinite(max_ticks_per_s) and max_ticks_per_s > 0):
+            raise ValueError(f"{owner}: max_ticks_per_s must be a positive number, got {max_ticks_per_s!r}")
         self.address = address
         self.left = left
         self.signs = (-1 if invert_left else 1, -1 if invert_right else 1)

@@ -71,6 +71,13 @@ def check_url(url: object) -> str:
     return url
 
 
+def require_int(owner: str, key: str, value: object, lo: int, hi: int) -> int:
+    """`value` if it is an integer in lo..hi; a ValueError naming the device and option if not."""
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise ValueError(f"{owner}: {key} must be an integer {lo}..{hi}, got {value!r}")
+    return value
+
+
 def _errno_of(exc: BaseException) -> int | None:
     """The OS error number behind a pyserial exception (it wraps, and sometimes stringifies)."""
     seen = set()

@@ -100,6 +100,19 @@ def test_a_missing_device_is_reported_not_fatal(robot, tmp_path):
     ({"rfid": {"left": "x", "map_id": "demo"}}, "map_id"),
     ({"gyro": {"url": "x", "rate_hz": 0}}, "rate_hz"),
     ({"gyro": {"url": 5}}, "non-empty string"),
+    ({"rfid": {"left": 5}}, "rfid_left (pn532): a serial port URL must be a non-empty string"),
+    ({"rfid": {"left": "x", "map_bounds": 5}}, "map_bounds"),
+    ({"rfid": {"left": "x", "map_bounds": [0, 0, float("nan"), 9]}}, "finite metres"),
+    ({"rfid": {"left": "x", "map_bounds": [0, 0, "12", 9]}}, "map_bounds"),
+    ({"wheels": {"url": "x", "address": 300}}, "wheels (roboclaw): address must be an integer 128..135"),
+    ({"wheels": {"url": "x", "address": 1}}, "address must be an integer 128..135"),
+    ({"wheels": {"url": "x", "left": "left"}}, "left must be 'm1' or 'm2'"),
+    ({"wheels": {"url": "x", "baudrate": "fast"}}, "baudrate must be an integer"),
+    ({"wheels": {"url": "x", "max_ticks_per_s": -5}}, "max_ticks_per_s must be a positive number"),
+    ({"head": {"url": "x", "pan_id": 1, "tilt_id": 1}}, "each servo needs its own ID"),
+    ({"head": {"url": "x", "tilt_id": 254}}, "tilt_id must be an integer 0..252"),
+    ({"head": {"url": "x", "pan_sign": 0.5}}, "pan_sign must be 1 or -1"),
+    ({"head": {"url": "x", "tilt_offset": float("inf")}}, "tilt_offset must be a finite angle"),
 ])
 def test_bad_config_is_a_clear_error(config, needle):
     with pytest.raises(ValueError) as info:
