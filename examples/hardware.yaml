@@ -23,7 +23,7 @@ service:
 # The restaurant's map, imported only when the database has none yet (afterwards edit it in the
 # dashboard or with PUT /api/map). The map-file format of DESIGN.md, plus optional "walls".
 # With robots configured and no map, the service starts, says so in /api/health, and waits for an
-# import (PUT /api/map with If-Match: *); the demo restaurant is only ever seeded for the simulator.
+# import (PUT /api/map); the demo restaurant is only ever seeded for the simulator.
 # map: restaurant/map.json
 
 robots:

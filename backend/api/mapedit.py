@@ -2,7 +2,9 @@
 write a new version in the same transaction, then tell the pipelines and the bus.
 
 A write without If-Match is applied to the current version (last writer wins for that client,
-but still atomically; the dashboard always sends If-Match). `PUT /api/map` requires it.
+but still atomically; the dashboard always sends If-Match). That includes `PUT /api/map`, as
+DESIGN.md's contract has it: nothing is lost, since the replaced map stays a version one can
+re-activate.
 """
 from __future__ import annotations
 
@@ -22,11 +24,8 @@ log = logging.getLogger(__name__)
 _ETAG = re.compile(r'^\s*(?:W/)?"?(\d+)"?\s*$')
 
 
-def parse_if_match(header: str | None, *, required: bool = False) -> int | None:
+def parse_if_match(header: str | None) -> int | None:
     if header is None or header.strip() == "*":
-        if required and header is None:
-            raise ApiError(428, 'this write replaces the whole map: send If-Match: "<version>" of the map you edited '
-                                '(GET /api/map answers it in ETag)')
         return None
     m = _ETAG.match(header)
     if not m:

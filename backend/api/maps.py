@@ -33,12 +33,13 @@ def get_map(db: DbDep, response: Response, _: Reader,
     return m
 
 
-@router.put("", response_model=MapPublic, summary="Replace the whole map as a new version (If-Match required)",
-            description='Send `If-Match: "<version>"` of the map you edited (409 with both versions if it moved on), '
-                        'or `If-Match: *` to replace whatever is active (e.g. the very first import).')
+@router.put("", response_model=MapPublic, summary="Replace the whole map as a new version",
+            description='Send `If-Match: "<version>"` of the map you edited to be refused (409 with both versions) '
+                        'if someone changed it meanwhile. Without If-Match (or with `*`) the import replaces '
+                        'whatever is active; the replaced map stays in `/api/map/versions` and can be re-activated.')
 def put_map(body: MapImport, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
             if_match: Annotated[str | None, Header()] = None) -> dict:
-    expected = parse_if_match(if_match, required=True)
+    expected = parse_if_match(if_match)
     new = body.model_dump(exclude={"version", "message"})
     try:
         new["walls"] = map_repo.normalize_walls(new["walls"])

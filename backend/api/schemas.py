@@ -7,10 +7,14 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+
+from backend.localization.frames import wrap_angle
 
 Metres = Annotated[float, Field(ge=-1000.0, le=1000.0)]
-Radians = Annotated[float, Field(ge=-100.0, le=100.0)]
+# Any angle a person types (270°, −90° in radians, 4.0) is stored wrapped to (−π, π] as
+# DESIGN.md's frames say, so every reader sees one value for one direction.
+Radians = Annotated[float, Field(ge=-100.0, le=100.0), AfterValidator(lambda a: float(wrap_angle(a)))]
 TableNumber = Annotated[int, Field(ge=1, le=999)]
 Colour = Annotated[str, StringConstraints(pattern=r"^#[0-9a-fA-F]{6}$")]
 TagUid = Annotated[str, StringConstraints(pattern=r"^[0-9a-fA-F]{2,32}$")]

@@ -30,7 +30,7 @@ def _find(m: dict, number: int) -> dict:
     for t in m["tables"]:
         if t["number"] == number:
             return t
-    raise ApiError(404, f"there is no table {number} in map version {m.get('version')}")
+    raise ApiError(404, f"there is no table {number} in the active map")
 
 
 @router.get("", response_model=list[TablePublic])

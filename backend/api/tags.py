@@ -20,7 +20,7 @@ def _find(m: dict, uid: str) -> dict:
     for g in m["tags"]:
         if g["uid"].lower() == uid.lower():
             return g
-    raise ApiError(404, f"there is no tag {uid} in map version {m.get('version')}")
+    raise ApiError(404, f"there is no tag {uid} in the active map")
 
 
 def _active(db) -> dict:

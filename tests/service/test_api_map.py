@@ -18,14 +18,14 @@ def test_get_map_is_the_map_file_with_version_and_etag(svc):
     assert len(m["tables"]) == 12 and m["tables"][0] == {**room_map()["tables"][0]}
 
 
-def test_put_map_needs_if_match_and_makes_a_new_version(svc):
+def test_put_map_makes_a_new_version_and_a_stale_if_match_is_refused(svc):
     body = room_map()
     body["name"] = "renamed"
-    before = svc.snapshot()
-    r = svc.client.put("/api/map", json=body, headers=svc.auth("editor"))
-    assert r.status_code == 428 and "If-Match" in r.json()["detail"]
-    assert svc.snapshot() == before
     v = svc.version()
+    before = svc.snapshot()
+    r = svc.client.put("/api/map", json=body, headers={**svc.auth("editor"), "If-Match": f'"{v - 1}"'})
+    assert r.status_code == 409 and r.json()["current_version"] == v
+    assert svc.snapshot() == before
     r = svc.client.put("/api/map", json=body, headers={**svc.auth("editor"), "If-Match": f'"{v}"'})
     assert r.status_code == 200, r.text
     assert r.json()["version"] == v + 1 and r.headers["etag"] == f'"{v + 1}"'
@@ -35,6 +35,20 @@ def test_put_map_needs_if_match_and_makes_a_new_version(svc):
     exported = svc.client.get("/api/map").json()
     r = svc.client.put("/api/map", json=exported, headers={**svc.auth("editor"), "If-Match": f'"{v + 1}"'})
     assert r.status_code == 200
+
+
+def test_put_map_without_if_match_replaces_the_map_and_keeps_the_old_one_as_a_version(svc):
+    # DESIGN.md's contract: "PUT /api/map replaces it as a new version" — a script written to it
+    # sends no If-Match. Nothing is lost: the replaced version can be re-activated.
+    old = svc.client.get("/api/map").json()
+    body = room_map()
+    body["name"] = "imported by a script"
+    r = svc.client.put("/api/map", json=body, headers=svc.auth("editor"))
+    assert r.status_code == 200, r.text
+    assert r.json()["version"] == old["version"] + 1 and r.json()["name"] == "imported by a script"
+    assert svc.client.get(f"/api/map/versions/{old['version']}").json()["name"] == old["name"]
+    r = svc.client.post(f"/api/map/versions/{old['version']}/activate", headers=svc.auth("editor"))
+    assert r.status_code == 200 and svc.client.get("/api/map").json()["name"] == old["name"]
 
 
 def test_two_editors_second_gets_409_with_both_versions(svc):
@@ -376,3 +390,27 @@ def test_sign_sheet_is_capped_to_a_print_shop_page_and_cached(svc):
     hits = sign_api._cache.hits
     assert svc.client.get("/api/signs/sheet.png?tables=2&dpi=60").status_code == 200
     assert sign_api._cache.hits == hits + 1 and sign_api._cache.used <= sign_api.CACHE_BYTES
+
+
+@pytest.mark.parametrize("given, stored", [(4.0, 4.0 - 2 * math.pi), (-4.0, 2 * math.pi - 4.0),
+                                           (3 * math.pi / 2, -math.pi / 2), (-math.pi, math.pi),
+                                           (0.5, 0.5)])
+def test_angles_are_stored_wrapped_to_minus_pi_pi(svc, given, stored):
+    r = svc.client.patch("/api/tables/3", json={"sign_yaw": given}, headers=svc.auth("editor"))
+    assert r.status_code == 200, r.text
+    assert r.json()["sign_yaw"] == pytest.approx(stored, abs=1e-12)
+    # The pantry turned by a whole number of turns is the same pantry, stored the same way.
+    pantry = svc.client.get("/api/map").json()["pantry"]
+    turns = round((given - stored) / (2 * math.pi))
+    r = svc.client.put("/api/pantry", json={**pantry, "yaw": pantry["yaw"] + 2 * math.pi * turns},
+                       headers=svc.auth("editor"))
+    assert r.status_code == 200, r.text
+    m = svc.client.get("/api/map").json()
+    assert m["pantry"]["yaw"] == pytest.approx(pantry["yaw"], abs=1e-12)
+    assert next(t for t in m["tables"] if t["number"] == 3)["sign_yaw"] == pytest.approx(stored, abs=1e-12)
+
+
+def test_an_unknown_table_or_tag_is_a_404_naming_it(svc):
+    for path, name in [("/api/tables/77", "table 77"), ("/api/tags/ABCDEF", "tag ABCDEF")]:
+        r = svc.client.patch(path, json={"x": 1.0}, headers=svc.auth("editor"))
+        assert r.status_code == 404 and name in r.json()["detail"] and "None" not in r.json()["detail"], r.text
