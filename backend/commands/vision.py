@@ -154,7 +154,10 @@ def cmd_disparity(args) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise CliError(f"directory {out.parent} does not exist")
-    np.save(out, d)
+    # Written to exactly the path given: np.save(path) would append ".npy" to any other name
+    # and the reported file would not exist.
+    with open(out, "wb") as fh:
+        np.save(fh, d)
     valid = float(np.isfinite(d).mean())
     emit({"out": str(out), "shape": list(d.shape), "valid_fraction": round(valid, 4)}, args.json,
          f"wrote {d.shape[1]}x{d.shape[0]} disparity to {out} ({valid:.0%} valid)")
