@@ -18,6 +18,11 @@ Every serial driver is a `transport.PolledSerialDevice`: it opens a URL with
 `serial.serial_for_url` (a device path, a pty, `socket://host:port` through a serial bridge),
 initializes the device, polls it, emits typed `events` and recovers by itself — protocol
 errors are counted and re-initialize the device, a vanished port is reopened with back-off.
+Each request goes through one `request.Exchange` (write, read until the codec yields the
+reply, reject a valid frame answering another command or address, retry where the device
+asks); the codecs themselves stay pure bytes-in/events-out, so each driver only states
+which parsed frame answers its request. Ports are opened exclusively: a second program on
+the same adapter gets "in use by another program", not half of the replies.
 `devices.DeviceSet.from_config` builds a robot's set from a dict of URLs and merges all
 events into one queue; `devices.LogDeviceSet` replays a sensor log (`log`) through the same
 interface. On hardware, give each adapter a stable name with a udev rule, e.g.
