@@ -25,7 +25,22 @@ def _read_image(path: str, what: str = "image"):
     return img
 
 
-def _write_png(path: str, img) -> None:
+def png_with_physical_size(png: bytes, px_per_metre: float) -> bytes:
+    """`png` with a pHYs chunk (pixels per metre), so a print dialog or an image viewer sizes
+    the sign at its real diameter. OpenCV's encoder writes none; the chunk goes right after
+    IHDR, as the PNG specification asks (before IDAT)."""
+    import struct
+    import zlib
+    if png[:8] != b"\x89PNG\r\n\x1a\n" or png[12:16] != b"IHDR":
+        raise ValueError("not a PNG starting with IHDR")
+    ppm = int(round(px_per_metre))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)          # unit 1 = metre
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body))
+    end_of_ihdr = 8 + 4 + 4 + 13 + 4
+    return png[:end_of_ihdr] + chunk + png[end_of_ihdr:]
+
+
+def _write_png(path: str, img, px_per_metre: float | None = None) -> None:
     import cv2
     p = Path(path)
     if p.parent and not p.parent.exists():
@@ -33,7 +48,10 @@ def _write_png(path: str, img) -> None:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise CliError(f"cannot encode {path}")
-    p.write_bytes(buf.tobytes())
+    data = buf.tobytes()
+    if px_per_metre is not None:
+        data = png_with_physical_size(data, px_per_metre)
+    p.write_bytes(data)
 
 
 def _numbers(arg):
@@ -59,13 +77,15 @@ def _load_calib(path):
 def cmd_sign(args) -> int:
     import cv2
     from backend.vision.signs import render_sign
+    if not (0.02 <= args.diameter <= 2.0):
+        raise CliError(f"--diameter is the printed sign's diameter in metres (0.02-2), got {args.diameter}")
     try:
         rgba = render_sign(args.number, args.size)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    _write_png(args.out, cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
-    emit({"number": args.number, "out": args.out, "size_px": args.size}, args.json,
-         f"wrote sign {args.number} to {args.out}")
+    _write_png(args.out, cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA), px_per_metre=args.size / args.diameter)
+    emit({"number": args.number, "out": args.out, "size_px": args.size, "diameter_m": args.diameter}, args.json,
+         f"wrote sign {args.number} to {args.out} ({args.diameter * 100:.0f} cm across when printed at its size)")
     return 0
 
 
@@ -76,7 +96,7 @@ def cmd_sheet(args) -> int:
         sheet = render_sheet(args.numbers, diameter_m=args.diameter, dpi=args.dpi, columns=args.columns)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    _write_png(args.out, cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    _write_png(args.out, cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), px_per_metre=args.dpi / 0.0254)
     emit({"numbers": args.numbers, "out": args.out, "dpi": args.dpi, "diameter_m": args.diameter}, args.json,
          f"wrote {len(args.numbers)} signs at {args.dpi} dpi to {args.out}")
     return 0
@@ -191,6 +211,8 @@ def register(sub) -> None:
     p.add_argument("number", type=int)
     p.add_argument("--out", required=True)
     p.add_argument("--size", type=int, default=1024, help="pixels across (default 1024)")
+    p.add_argument("--diameter", type=float, default=0.30,
+                   help="printed diameter in metres, the map's sign_diameter (default 0.30); stored in the PNG")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_sign)
 
