@@ -339,7 +339,7 @@ function renderSelectionForm() {
       field('sign_yaw', 'Sign faces (°)', Math.round((t.sign_yaw || 0) * DEG), { step: '1' }),
       field('sign_height', 'Sign height (m)', t.sign_height, { min: '0' }),
       field('sign_diameter', 'Sign diameter (m, blank = map default)', t.sign_diameter ?? '', { min: '0.05' }),
-      field('sign_colour', 'Sign colour (blank = default)', t.sign_colour ?? '', { type: 'text', step: null, placeholder: '#d01010' }),
+      field('sign_colour', 'Colour on this map (display only; printed signs are always violet)', t.sign_colour ?? '', { type: 'text', step: null, placeholder: '#7a3cc8' }),
     );
   } else {
     const g = state.draft.tag(s.id);
@@ -371,7 +371,7 @@ function applySelectionForm(form) {
   if (s.kind === 'table') {
     const number = Number(f.number);
     if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return; }
-    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A sign colour is written like #d01010.', 'Leave it blank for the standard sign.'); return; }
+    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.'); return; }
     if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return; }
     const fields = {
       number, x: Number(f.x), y: Number(f.y), radius: Number(f.radius), sign_height: Number(f.sign_height),
