@@ -81,13 +81,11 @@ def test_garbage_bad_checksums_truncation_and_silence_on_every_serial_device(rig
         assert_bounded(during)
     faults = [d["device"] for kind, d in rig.events if kind == "device_fault"]
     assert set(SERIAL) <= set(faults), faults
-    # Nothing corrupt got into the estimate: still on the circle (odometry and gyro both kept).
-    # Known engine bug (issue 8 note, 2026-12-14): gyro readings fused before a wheel silence counts
-    # as an outage turn the heading, and the returning wheel increment adds the same turn again, so
-    # the error after the wheels' silence sometimes exceeds the bound. Everything above stays strict.
+    # Nothing corrupt got into the estimate: still on the circle (odometry and gyro both kept). The
+    # wheels' silence counts as an outage; the increment ending it is replayed under the gyro
+    # readings of the gap, so its turn is applied once (tests/engine/test_outages.py).
     err = position_error(rig, rig.poses[-1])
-    if err >= 0.10:
-        pytest.xfail(f"known: heading double-counted after a wheel silence; position error {err:.3f} m >= 0.10 m")
+    assert err < 0.10, f"position error {err:.3f} m after the faults"
 
 
 def test_wheels_unplugged_and_replugged(rig):
