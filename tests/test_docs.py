@@ -74,3 +74,22 @@ def test_make_targets_named_in_the_readme_exist():
     targets = set(re.findall(r"^([a-z][\w-]*):", makefile, re.M))
     named = set(re.findall(r"make ([a-z][\w-]*)", README))
     assert named and named <= targets, f"README names make targets that do not exist: {sorted(named - targets)}"
+
+
+def test_every_api_route_named_in_the_readme_exists():
+    from backend.app import create_app
+    app = create_app()
+    routes = set(app.openapi()["paths"])
+    named = set(re.findall(r"`(?:[A-Z]+(?:`/`[A-Z]+)? )?(/api/[^`?\s]*)", README))
+    assert len(named) >= 10, named
+    # WebSocket routes are not in OpenAPI: one that accepts a connection exists.
+    from fastapi.testclient import TestClient
+    with TestClient(app) as client:
+        for path in sorted(named - routes):
+            try:
+                with client.websocket_connect(path):
+                    routes.add(path)
+            except Exception:  # noqa: BLE001 — no such WebSocket route
+                pass
+    missing = sorted(p for p in named if p not in routes)
+    assert missing == [], f"README names routes the service does not have: {missing}"
