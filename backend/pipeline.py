@@ -186,8 +186,12 @@ class Localizer:
         k = 2.0 * math.pi * g.wheel_radius / g.ticks_per_rev
         dl, dr = (int(ev.left_ticks) - l0) * k, (int(ev.right_ticks) - r0) * k
         self._last_ticks = (ev.t, int(ev.left_ticks), int(ev.right_ticks))
-        if abs(dl) > 2.0 or abs(dr) > 2.0:      # > 2 m in one step: an encoder reset, not motion
-            log.warning("wheel ticks jumped by %.2f/%.2f m at t=%.3f; ignoring that step", dl, dr, ev.t)
+        # More than the robot could drive in the step (≥ 2 m however short): an encoder reset, not
+        # motion. A step that ends an outage may be long; its ticks are the outage's real motion.
+        limit = max(2.0, 2.0 * self.estimator.config.max_speed * (ev.t - t0))
+        if abs(dl) > limit or abs(dr) > limit:
+            log.warning("wheel ticks jumped by %.2f/%.2f m in %.2f s at t=%.3f; ignoring that step",
+                        dl, dr, ev.t - t0, ev.t)
             self.counters["faults"] += 1
             return
         self.estimator.process(OdometryIncrement(ev.t, t0, dl, dr))

@@ -305,3 +305,38 @@ def test_any_outage_comes_back_to_the_truth(seed, start, length, w, fix, gyro):
     assert pos_err < 0.04
     assert nees(back, world) < 16.27          # χ²₃ 99.9 %: one of twelve random cases
     assert est.pose()["mode"] in (TRACKING, PRECISE)
+
+
+def test_localizer_keeps_the_ticks_of_a_long_outage_and_still_catches_an_encoder_reset():
+    """Through the Localizer (device events): after 7 s without wheel frames the cumulative ticks
+    carry 2.1 m — more than the old fixed 2 m 'reset' bound — and that is motion the robot could
+    have driven, so it is replayed, not dropped. A jump no robot could drive is still a reset."""
+    from backend.pipeline import Localizer
+    from drivers.events import GyroYaw, WheelTicks
+
+    robot = {"wheel_radius": 0.05, "wheel_base": WHEEL_BASE, "ticks_per_rev": 4096,
+             "rfid_readers": {"middle": [0.15, 0.0]},
+             "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
+    ticks_per_m = 4096 / (2 * math.pi * 0.05)
+    world = Circle(v=0.3, w=0.15)
+    loc = Localizer(robot, {"name": "m", "tables": [], "tags": []})
+    p0 = world.pose(0.0)
+    loc.handle(GyroYaw(0.0, wrap(p0[2] + GYRO_OFFSET)))
+    loc.set_pose(0.0, float(p0[0]), float(p0[1]), float(p0[2]), np.diag([1e-4, 1e-4, 1e-4]))
+    outage = (2.0, 9.0)
+    for k in range(0, 551):
+        t = k * DT
+        if not (outage[0] < t < outage[1]):
+            dl, dr = world.wheel_travel(0.0, t)
+            loc.handle(WheelTicks(t, int(round(dl * ticks_per_m)), int(round(dr * ticks_per_m))))
+        loc.handle(GyroYaw(t + GYRO_LAG, wrap(world.pose(t + GYRO_LAG)[2] + GYRO_OFFSET)))
+    est = loc.estimator
+    assert loc.counters["faults"] == 0
+    assert est.accepted["odometry_outage_replayed"] == 1
+    pose = est.pose()
+    pos_err, yaw_err = errors(pose, world)
+    assert pos_err < 0.03 and yaw_err < math.radians(0.5), (pos_err, math.degrees(yaw_err))
+    # An encoder reset (counts back to zero) is still no motion.
+    loc.handle(WheelTicks(11.02, 0, 0))
+    assert loc.counters["faults"] == 1
+    assert math.hypot(est.pose()["x"] - pose["x"], est.pose()["y"] - pose["y"]) < 1e-3
