@@ -124,10 +124,22 @@ class Subscription:
         self._wake()
 
 
+REST_POSE_FIELDS = ("robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources")
+
+
+def rest_pose(pose: dict) -> dict:
+    """DESIGN.md's REST pose and nothing else (a publisher's extra keys stay on the WebSocket)."""
+    mode = pose.get("mode")
+    return {"robot": str(pose["robot"]), "stamp": float(pose["stamp"]), "frame": "map", "x": float(pose["x"]),
+            "y": float(pose["y"]), "yaw": float(pose["yaw"]), "cov": [float(c) for c in pose["cov"]],
+            "mode": None if mode is None else str(mode), "sources": list(pose.get("sources") or [])}
+
+
 class Bus:
     def __init__(self):
         self._lock = threading.Lock()
         self._latest: dict[str, dict] = {}
+        self._latest_rest_json: dict[str, str] = {}     # filled on first ask, per published pose
         self._latest_items: dict[str, tuple[dict, str]] = {}
         self._listeners: dict[str, list[Callable[[dict], None]]] = {}
         self._subs: list[Subscription] = []
@@ -156,6 +168,7 @@ class Bus:
         with self._lock:
             self._latest[robot] = pose
             self._latest_items[robot] = item
+            self._latest_rest_json.pop(robot, None)
             subs = list(self._subs)
         for s in subs:
             s._offer_pose(item)
@@ -187,6 +200,20 @@ class Bus:
     def latest_pose(self, robot: str) -> dict | None:
         with self._lock:
             return self._latest.get(robot)
+
+    def latest_pose_json(self, robot: str) -> str | None:
+        """The latest pose as the REST answer's JSON: serialised once per published pose however many
+        clients ask (the pose endpoint is the service's hottest read)."""
+        with self._lock:
+            pose = self._latest.get(robot)
+            text = self._latest_rest_json.get(robot)
+        if pose is None or text is not None:
+            return text
+        text = _to_json(rest_pose(pose))
+        with self._lock:
+            if self._latest.get(robot) is pose:    # not replaced meanwhile
+                self._latest_rest_json[robot] = text
+        return text
 
     def latest_poses(self) -> dict[str, dict]:
         with self._lock:

@@ -70,6 +70,7 @@ def _publisher(publish, stop: threading.Event) -> None:
 def serve_tableside(port: int, db_dir: str, sim: bool, ready) -> None:
     import uvicorn
 
+    from backend.api.ws_ping import uvicorn_config
     from backend.app import create_app
     from backend.settings import Settings
 
@@ -85,7 +86,8 @@ def serve_tableside(port: int, db_dir: str, sim: bool, ready) -> None:
                 time.sleep(0.01)
             _publisher(runtime.bus.publish_pose, stop)
         threading.Thread(target=start_publisher, daemon=True).start()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
+    # As `tableside serve` runs it: the WebSocket protocol that offers /api/ws its pings (flow control).
+    config = uvicorn_config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     threading.Thread(target=lambda: (time.sleep(0.5), ready.set()), daemon=True).start()
     server.run()
@@ -97,14 +99,14 @@ def serve_peer(port: int, ready) -> None:
     import uvicorn
 
     app = FastAPI()
-    constant = _pose("r1", 0, 0.0)
+    constant = {robot: _pose(robot, 0, 0.0) for robot in ROBOTS}
     latest: dict[str, str] = {}
     clients: set[asyncio.Queue] = set()
     loop_box: dict = {}
 
     @app.get("/api/robots/{robot_id}/pose")
     def pose(robot_id: str) -> dict:
-        return constant
+        return constant[robot_id]
 
     @app.websocket("/api/ws")
     async def ws(websocket: WebSocket) -> None:
@@ -192,38 +194,91 @@ async def _ws_client(url: str, stop: asyncio.Event, slow: float, out: dict) -> N
         out["error"] = repr(exc)
 
 
-async def _rest_load(base: str, rate: float, stop: asyncio.Event, out: dict) -> None:
-    import httpx
+class _KeepAliveConnection:
+    """One HTTP/1.1 keep-alive connection speaking just enough of the protocol for GET + Content-Length.
 
+    The load generator's own cost must stay far below the servers': httpx's AsyncClient spent ~6 ms of CPU
+    per request here (42 % of a core for 68 req/s while the server used 6 %), so the figure it produced
+    was the generator's. This costs a few tens of microseconds per request."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def get(self, path: str, timeout: float) -> tuple[int, bytes]:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.port), timeout)
+        try:
+            self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n\r\n".encode())
+            head = await asyncio.wait_for(self.reader.readuntil(b"\r\n\r\n"), timeout)
+            lines = head.decode("latin-1").split("\r\n")
+            status = int(lines[0].split()[1])
+            length, close = 0, False
+            for line in lines[1:]:
+                name, _, value = line.partition(":")
+                name = name.strip().lower()
+                if name == "content-length":
+                    length = int(value)
+                elif name == "connection" and value.strip().lower() == "close":
+                    close = True
+            body = await asyncio.wait_for(self.reader.readexactly(length), timeout) if length else b""
+        except BaseException:
+            self.close()
+            raise
+        if close:
+            self.close()
+        return status, body
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+
+async def _rest_load(base: str, rate: float, stop: asyncio.Event, out: dict, connections: int = 32) -> None:
+    """Open loop: a request is due every 1/rate s whatever the server does; a free keep-alive connection
+    takes it (they queue when all are busy), and its latency counts from when it was due."""
+    from urllib.parse import urlsplit
+
+    url = urlsplit(base)
     latencies, errors = [], 0
     period = 1.0 / rate
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
-    async with httpx.AsyncClient(base_url=base, timeout=10, limits=limits) as client:
-        pending: set[asyncio.Task] = set()
+    due: asyncio.Queue = asyncio.Queue()
 
-        async def one(scheduled: float, robot: str) -> None:
-            nonlocal errors
-            try:
-                r = await client.get(f"/api/robots/{robot}/pose")
-                if r.status_code != 200:
+    async def worker() -> None:
+        nonlocal errors
+        conn = _KeepAliveConnection(url.hostname, url.port)
+        try:
+            while True:
+                scheduled, robot = await due.get()
+                try:
+                    status, body = await conn.get(f"/api/robots/{robot}/pose", timeout=10)
+                    if status != 200 or json.loads(body).get("robot") != robot:
+                        errors += 1
+                except Exception:  # noqa: BLE001 — a failed request is a figure, not a crash of the bench
                     errors += 1
-            except Exception:  # noqa: BLE001
-                errors += 1
-            latencies.append(time.monotonic() - scheduled)
+                latencies.append(time.monotonic() - scheduled)
+                due.task_done()
+        finally:
+            conn.close()
 
-        start = time.monotonic()
-        i = 0
-        while not stop.is_set():
-            scheduled = start + i * period
-            delay = scheduled - time.monotonic()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            task = asyncio.ensure_future(one(scheduled, ROBOTS[i % len(ROBOTS)]))
-            pending.add(task)
-            task.add_done_callback(pending.discard)
-            i += 1
-        if pending:
-            await asyncio.wait(pending, timeout=10)
+    workers = [asyncio.ensure_future(worker()) for _ in range(connections)]
+    start = time.monotonic()
+    i = 0
+    while not stop.is_set():
+        scheduled = start + i * period
+        delay = scheduled - time.monotonic()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        due.put_nowait((scheduled, ROBOTS[i % len(ROBOTS)]))
+        i += 1
+    try:
+        await asyncio.wait_for(due.join(), timeout=10)
+    except asyncio.TimeoutError:
+        pass
+    for w in workers:
+        w.cancel()
     out.update(latencies=latencies, errors=errors, sent=i)
 
 

@@ -4,5 +4,5 @@ from fastapi import APIRouter
 from backend.api import auth, maps, misc, pantry, robots, signs, tables, tags, ws
 
 api_router = APIRouter(prefix="/api")
-for module in (misc, auth, maps, tables, tags, pantry, robots, signs, ws):
+for module in (robots, ws, misc, auth, maps, tables, tags, pantry, signs):
     api_router.include_router(module.router)

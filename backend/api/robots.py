@@ -116,13 +116,15 @@ def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: F
 
 
 @router.get("/{robot_id}/pose", response_model=Pose)
-async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> dict:
-    pose = bus.latest_pose(robot_id)          # the hot path: a dict under a lock, no thread hop
-    if pose is None:
+async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader) -> Response:
+    # The hot path: JSON the bus serialised once for this pose, no thread hop, no per-request validation
+    # (the bus admitted only finite poses of DESIGN.md's shape; `rest_pose` gives exactly `Pose`'s fields).
+    text = bus.latest_pose_json(robot_id)
+    if text is None:
         await run_in_threadpool(_require, robot_id, db, fleet, bus)
         raise ApiError(503, f"robot {robot_id} is not localized yet: it needs a sign in view, the pantry tags, or "
                             f"POST /api/robots/{robot_id}/set-pose")
-    return pose
+    return Response(text, media_type="application/json")
 
 
 @router.get("/{robot_id}/poses", response_model=list[Pose], summary="Pose history (downsampled) over [since, until]")

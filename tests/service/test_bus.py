@@ -93,3 +93,23 @@ def test_messages_are_serialised_once_and_numpy_values_are_json():
     bus.publish_event("localization", {"residual": object()})   # str() fallback, still JSON
     bus.publish_event("localization", {"residual": float("nan")})  # not JSON: dropped
     assert [json.loads(t)["type"] for t in a.drain_text()] == ["localization"]
+
+
+def test_rest_pose_json_is_the_pose_model_exactly_and_follows_each_publish():
+    import json
+
+    import numpy as np
+
+    from backend.api.schemas import Pose
+
+    bus = Bus()
+    assert bus.latest_pose_json("r1") is None
+    pose = {**make_pose("r1", stamp=5), "x": np.float64(1.25), "seq": 17, "debug": {"k": 1}}
+    bus.publish_pose(pose)
+    first = bus.latest_pose_json("r1")
+    assert json.loads(first) == Pose.model_validate(pose).model_dump()          # no seq, no debug; stamp a float
+    assert bus.latest_pose_json("r1") is first                                   # serialised once per pose
+    bus.publish_pose(make_pose("r1", stamp=6.0, x=2.0))
+    assert json.loads(bus.latest_pose_json("r1"))["x"] == 2.0
+    bus.publish_pose(make_pose("r1", stamp=7.0, x=float("nan")))                 # refused: the last good one stays
+    assert json.loads(bus.latest_pose_json("r1"))["stamp"] == 6.0

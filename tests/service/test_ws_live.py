@@ -167,7 +167,9 @@ def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
     base = f"ws://127.0.0.1:{port}/api/ws"
 
     async def main():
-        async with connect(base + slow_query, max_queue=SLOW_CLIENT_QUEUE) as slow, connect(base + normal_query) as normal:
+        # close_timeout: leaving with frames unread, the slow client's library cannot read the close reply.
+        async with connect(base + slow_query, max_queue=SLOW_CLIENT_QUEUE, close_timeout=0.5) as slow, \
+                connect(base + normal_query) as normal:
             normal_seen = []
 
             async def read_normal():
