@@ -4,12 +4,15 @@ with the same load, a named peer: a minimal FastAPI app (same uvicorn) whose RES
 a constant pose and whose WebSocket broadcasts the same poses without Tableside's bus.
 
 Figures (printed, nothing asserted):
-- REST: p50/p99/max latency of GET /api/robots/{id}/pose at an open-loop 200 req/s (latency counts
-  from the scheduled send time, so a stalled server cannot hide behind a slowed client), errors;
-- WebSocket: pose age at receipt (p50/p99, receive time - publish stamp), poses dropped per client
-  (sequence gaps: the bus coalesces for a client that falls behind), for the 49 normal clients and
-  for the slow one (it reads one message every `--slow-interval` s);
-- server RSS at the start and the end of the phase and its maximum (memory growth);
+- REST: p50/p99/max latency of GET /api/robots/{id}/pose at an open-loop 200 req/s over 32 keep-alive
+  connections (latency counts from the scheduled send time, so a stalled server cannot hide behind a
+  slowed client), achieved rate, errors (a non-200 or another robot's pose);
+- WebSocket: pose age at receipt (p50/p99, receive time - publish stamp) for the 49 normal clients,
+  poses per second per robot they got and the shortfall against what the server offers (Tableside: its
+  per-client rate cap, 20 Hz unless `--ws-rate`; the peer: every pose, 62.5 Hz), sequence gaps; and
+  for the slow client (it reads one message every `--slow-interval` s) what it got and how old;
+- server CPU over the phase, the load average when it began (the machine may be shared), server RSS
+  at the start and the end of the phase and its maximum (memory growth);
 - the ratio of each figure against the peer.
 
 Two robots publish at 62.5 Hz each, the pipelines' schedule, from a thread inside the server process
@@ -17,7 +20,8 @@ Two robots publish at 62.5 Hz each, the pipelines' schedule, from a thread insid
 Tableside with the simulated restaurant instead, and then reports what the real fleet publishes).
 The servers run in their own processes, so the load generator does not share their interpreter lock.
 
-    .venv/bin/python bench/load.py [--seconds 60] [--clients 50] [--rate 200] [--slow-interval 0.5] [--sim]
+    .venv/bin/python bench/load.py [--seconds 60] [--clients 50] [--rate 200] [--slow-interval 0.5]
+                                   [--ws-rate HZ] [--sim]
 """
 from __future__ import annotations
 
@@ -144,6 +148,13 @@ def serve_peer(port: int, ready) -> None:
     server = uvicorn.Server(config)
     threading.Thread(target=lambda: (time.sleep(0.5), ready.set()), daemon=True).start()
     server.run()
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds the process has used."""
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_kb(pid: int) -> int:
@@ -315,22 +326,26 @@ def _rest_process(base: str, rate: float, seconds: float, start_at: float, q) ->
     q.put(("rest", asyncio.run(run())))
 
 
-def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_interval: float) -> dict:
+def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_interval: float,
+           offered_hz: float, ws_query: str = "") -> dict:
+    """One server under the load; `offered_hz` is the pose rate per robot it offers each client."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     warmup = 3.0                          # every client connected and streaming before the REST load begins
     start_at = time.time() + warmup
-    ws_url = base.replace("http://", "ws://") + "/api/ws"
+    ws_url = base.replace("http://", "ws://") + "/api/ws" + ws_query
     procs = [ctx.Process(target=_ws_process, args=(ws_url, clients, slow_interval, seconds, start_at, q)),
              ctx.Process(target=_rest_process, args=(base, rate, seconds, start_at, q))]
     for p in procs:
         p.start()
     time.sleep(max(0.0, start_at - time.time()))
     rss = [rss_kb(pid)]
+    cpu0, load0 = cpu_s(pid), os.getloadavg()[0]
     began = time.monotonic()
     while time.monotonic() - began < seconds:
         time.sleep(min(1.0, seconds))
         rss.append(rss_kb(pid))
+    cpu = (cpu_s(pid) - cpu0) / (time.monotonic() - began)
     got = {}
     import queue as _queue
     for _ in procs:
@@ -353,7 +368,8 @@ def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_
     results, rest = got["ws"], got["rest"]
     normal = results[1:]
     ages = [a for r in normal for a in r.get("ages", [])]
-    expected = PUBLISH_HZ * len(ROBOTS) * (seconds + warmup)
+    streamed_s = seconds + warmup            # the clients stream from connecting until the end
+    received = statistics.mean(r.get("received", 0) for r in normal) if normal else 0.0
     return {
         "rest_p50": pct(rest["latencies"], 0.50), "rest_p99": pct(rest["latencies"], 0.99),
         "rest_max": max(rest["latencies"] or [float("nan")]), "rest_sent": rest["sent"], "rest_errors": rest["errors"],
@@ -361,9 +377,12 @@ def _phase(base: str, pid: int, seconds: float, clients: int, rate: float, slow_
         "ws_clients": sum(1 for r in results if r.get("connected")),
         "ws_errors": [r["error"] for r in results if "error" in r],
         "ws_age_p50": pct(ages, 0.50), "ws_age_p99": pct(ages, 0.99),
-        "ws_received_per_client": statistics.mean(r.get("received", 0) for r in normal),
-        "ws_dropped_per_client": statistics.mean(r.get("gaps", 0) for r in normal),
-        "ws_expected_per_client": expected,
+        "ws_received_per_client": received,
+        "ws_rate_per_robot": received / len(ROBOTS) / streamed_s,
+        # What the server offers (its rate cap, or every pose) and did not deliver, in per cent.
+        "ws_shortfall_pct": max(0.0, 100.0 * (1.0 - received / (offered_hz * len(ROBOTS) * streamed_s))),
+        "ws_skipped_per_client": statistics.mean(r.get("gaps", 0) for r in normal) if normal else 0.0,
+        "server_cpu_pct": 100.0 * cpu, "load_avg": load0,
         "slow_received": results[0].get("received", 0), "slow_age_p50": pct(results[0].get("ages", []), 0.5),
         "slow_age_max": max(results[0].get("ages", []) or [float("nan")]),
         "rss_start_mb": rss[0] / 1024, "rss_end_mb": rss[-1] / 1024, "rss_max_mb": max(rss) / 1024,
@@ -410,15 +429,23 @@ def main(argv=None) -> int:
     ap.add_argument("--clients", type=int, default=50, help="WebSocket clients, one of them slow (default 50)")
     ap.add_argument("--rate", type=float, default=200.0, help="pose queries per second (default 200)")
     ap.add_argument("--slow-interval", type=float, default=0.5, help="the slow client reads one message per this")
+    ap.add_argument("--ws-rate", type=float, default=None,
+                    help="the Tableside clients ask for this rate (?rate=); default: the server's cap")
     ap.add_argument("--sim", action="store_true", help="Tableside with the simulated restaurant as the publisher")
     args = ap.parse_args(argv)
 
+    from backend.settings import Settings
+
+    default_cap = Settings().ws_rate_hz
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, target, extra in (("tableside", serve_tableside, (tmp, args.sim)), ("peer", serve_peer, ())):
             proc, base = _run_server(target, extra)
             try:
-                rows[name] = _phase(base, proc.pid, args.seconds, args.clients, args.rate, args.slow_interval)
+                offered = min(PUBLISH_HZ, args.ws_rate or default_cap) if name == "tableside" else PUBLISH_HZ
+                query = f"?rate={args.ws_rate:g}" if (args.ws_rate and name == "tableside") else ""
+                rows[name] = _phase(base, proc.pid, args.seconds, args.clients, args.rate, args.slow_interval,
+                                    offered, query)
             finally:
                 _stop(proc)
 
@@ -444,10 +471,14 @@ def main(argv=None) -> int:
     row("WS pose age p50 (normal)", "ws_age_p50", 1000, " ms")
     row("WS pose age p99 (normal)", "ws_age_p99", 1000, " ms")
     row("WS poses received / client", "ws_received_per_client")
-    row("WS poses dropped / client", "ws_dropped_per_client")
+    row("WS poses / s per robot (normal)", "ws_rate_per_robot", 1, " Hz")
+    row("WS shortfall vs offered rate", "ws_shortfall_pct", 1, " %")
+    row("WS poses skipped / client (seq)", "ws_skipped_per_client")
     row("slow client: poses received", "slow_received")
     row("slow client: pose age p50", "slow_age_p50", 1000, " ms")
     row("slow client: pose age max", "slow_age_max", 1000, " ms")
+    row("server CPU (one core = 100)", "server_cpu_pct", 1, " %")
+    row("load average at the start", "load_avg")
     row("server RSS start", "rss_start_mb", 1, " MB")
     row("server RSS end", "rss_end_mb", 1, " MB")
     row("server RSS max", "rss_max_mb", 1, " MB")
