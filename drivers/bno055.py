@@ -206,6 +206,10 @@ class BNO055Gyro(PolledSerialDevice):
         self.write(REG_OPR_MODE, bytes([self.mode]))
         time.sleep(0.007)  # 7 ms from CONFIG to a fusion mode
 
+    def silent_hint(self) -> str:
+        # The chip starts in I2C mode unless PS1 is high: then its UART never answers.
+        return "is the BNO055 in UART mode (PS1 high, PS0 low) at 115200 baud?"
+
     def _chip_was_reset(self, port: serial.SerialBase) -> bool:
         """A brown-out leaves the chip in CONFIG mode, where the heading reads 0 for ever:
         check the mode, and if it changed re-initialize and say the heading zero moved."""

@@ -234,6 +234,10 @@ class DynamixelHead(PolledSerialDevice):
             if self._goal is None:
                 self._goal = self._commanded
 
+    def silent_hint(self) -> str:
+        return (f"are the servos set to IDs {self.ids[0]} (pan) and {self.ids[1]} (tilt) at {self.baudrate} baud, "
+                f"and powered (Dynamixel Wizard shows both)?")
+
     def command(self, pan: float, tilt: float) -> None:
         if not (math.isfinite(pan) and math.isfinite(tilt)):
             raise ValueError("head angles must be finite")

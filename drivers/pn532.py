@@ -410,6 +410,10 @@ class PN532Reader(PolledSerialDevice):
         self.client.setup()
         self.firmware = self.client.firmware_version()
 
+    def silent_hint(self) -> str:
+        # Breakout boards select I2C, SPI or HSU with two switches; only HSU talks on a UART.
+        return "is the PN532 set to HSU (UART) mode (SEL0 and SEL1 switches off) at 115200 baud?"
+
     def poll(self, port: serial.SerialBase) -> None:
         assert self.client is not None
         self.count("polls")

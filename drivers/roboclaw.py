@@ -263,16 +263,18 @@ class RoboClawWheels(PolledSerialDevice):
             raise event
         return event
 
-    def read(self, command: int, missing: str = "RoboClaw reply missing or short (dropped packet)") -> Reply:
+    def read(self, command: int) -> Reply:
         return self.link.request(lambda: self.codec.request_read(command), self._reply,
-                                 missing=missing, counter="dropped_packets")
+                                 missing="RoboClaw reply missing or short (dropped packet)", counter="dropped_packets")
 
     def initialize(self, port: serial.SerialBase) -> None:
         self.link = Exchange(port, self.codec, timeout=self.reply_timeout, count=self.count)
-        # A controller set to another address (Motion Studio: 128..135) or baud rate stays silent.
-        reply = self.read(CMD_READ_VERSION, f"no reply from a RoboClaw at address {self.address} "
-                                            f"at {self.baudrate} baud: check its packet serial address and baud rate")
-        self.version = reply.values[0]
+        self.version = self.read(CMD_READ_VERSION).values[0]
+
+    def silent_hint(self) -> str:
+        # A controller set to another address or baud rate ignores the host without a word.
+        return (f"is the RoboClaw in packet serial mode at address {self.address} and {self.baudrate} baud "
+                f"(Motion Studio)?")
 
     def poll(self, port: serial.SerialBase) -> None:
         counts = {}

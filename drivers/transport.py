@@ -153,6 +153,10 @@ class PolledSerialDevice:
         """One polling cycle: exchange frames, emit events, raise ProtocolError on trouble."""
         raise NotImplementedError
 
+    def silent_hint(self) -> str:
+        """What to check when the device never answers at all (usually a setting, not a fault)."""
+        return ""
+
     # -- bookkeeping used by subclasses -----------------------------------------------------
     def count(self, key: str, n: int = 1) -> None:
         self.counters[key] = self.counters.get(key, 0) + n
@@ -256,7 +260,8 @@ class PolledSerialDevice:
                 except ProtocolError as exc:
                     self.count("errors")
                     self.count(exc.counter)
-                    self.fault(f"initialization failed: {exc}")
+                    hint = self.silent_hint() if isinstance(exc, DeviceTimeout) else ""
+                    self.fault(f"initialization failed: {exc}" + (f"; {hint}" if hint else ""))
                     self._consecutive += 1
                     if self._consecutive >= self.reopen_after:
                         self.disconnect()

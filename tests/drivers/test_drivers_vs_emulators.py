@@ -375,3 +375,33 @@ def test_head_servo_overload_is_reported_and_the_command_resent_after_power_cycl
         assert drv.health()["counters"]["hardware_alerts"] >= 1
         emu.inject("replug")  # a power cycle clears the alert; nobody commands the head again
         collector.wait_for(at(0.4, -0.1), timeout=5.0)
+
+
+def _silent_at_start(emu):
+    emu.inject("silence", duration=30.0)  # powered, wired, but never answering
+    return emu
+
+
+MISCONFIGURED = {
+    # RoboClaw at address 129, the driver asks 128: it ignores every request.
+    "roboclaw": (lambda: RoboClawEmulator(address=0x81).start(),
+                 lambda port, emit: RoboClawWheels(port, emit), "address 128"),
+    # The tilt servo's ID is 2, configured as 3.
+    "head": (lambda: HeadEmulator().start(), lambda port, emit: DynamixelHead(port, emit, tilt_id=3),
+             "servo 3 did not answer; are the servos set to IDs 1 (pan) and 3 (tilt)"),
+    "bno055": (lambda: _silent_at_start(BNO055Emulator().start()), lambda port, emit: BNO055Gyro(port, emit),
+               "UART mode (PS1 high"),
+    "pn532": (lambda: _silent_at_start(PN532Emulator().start()), lambda port, emit: PN532Reader(port, emit),
+              "HSU (UART) mode"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(MISCONFIGURED))
+def test_a_device_that_never_answers_gets_a_hint_at_the_likely_setting(name, collector):
+    make_emulator, make_driver, needle = MISCONFIGURED[name]
+    emu = make_emulator()
+    drv = make_driver(emu.port, collector)
+    with emu, drv:
+        fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "initialization failed" in e.message)
+        assert not drv.health()["connected"] and drv.health()["frames"] == 0
+    assert needle in fault.message, fault.message
