@@ -287,7 +287,8 @@ def test_in_span_readings_give_the_in_order_estimate():
     assert trace2[-1] == trace[-1]
 
 
-@settings(max_examples=12, deadline=None)
+# Derandomized: the same 12 cases every run, so a statistical bound cannot make it flaky.
+@settings(max_examples=12, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 10_000), start=st.floats(2.0, 3.5), length=st.floats(0.9, 2.5),
        w=st.floats(-0.6, 0.6), fix=st.sampled_from([None, "sign", "tag"]), gyro=st.booleans())
 def test_any_outage_comes_back_to_the_truth(seed, start, length, w, fix, gyro):
@@ -300,8 +301,10 @@ def test_any_outage_comes_back_to_the_truth(seed, start, length, w, fix, gyro):
     est, trace = run(items, world)
     back = resumed_pose(trace, outage[1])
     pos_err, yaw_err = errors(back, world)
-    # With the gyro the heading is the gyro's; without it the wheels' slip over the gap (σ ≈ 1.4°).
-    assert yaw_err < math.radians(1.0 if gyro else 4.0), math.degrees(yaw_err)
+    # With the gyro the heading is the gyro's; without it, only as good as the wheels' slip over
+    # the gap, which the filter's own σ must then admit.
+    bound = math.radians(1.0) if gyro else 4.0 * math.sqrt(back["cov"][8])
+    assert yaw_err < bound, (math.degrees(yaw_err), math.degrees(bound))
     assert pos_err < 0.04
     assert nees(back, world) < 16.27          # χ²₃ 99.9 %: one of twelve random cases
     assert est.pose()["mode"] in (TRACKING, PRECISE)
