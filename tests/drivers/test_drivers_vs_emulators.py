@@ -405,3 +405,38 @@ def test_a_device_that_never_answers_gets_a_hint_at_the_likely_setting(name, col
         fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "initialization failed" in e.message)
         assert not drv.health()["connected"] and drv.health()["frames"] == 0
     assert needle in fault.message, fault.message
+
+
+@pytest.mark.parametrize("name", ["bno055", "head", "pn532"])
+def test_a_half_duplex_adapter_echoing_requests_is_read_through(name, collector):
+    """The host's own frames coming back (one-wire TTL adapters) are not replies: dropped, uncounted."""
+    world = World()
+    if name == "head":
+        emu = HeadEmulator(speed=50.0, echo=True).start()
+        drv = DynamixelHead(emu.port, collector)
+        drv.command(0.4, 0.25)
+        good = lambda e: isinstance(e, HeadAngles) and abs(e.pan - 0.4) < 2e-3 and abs(e.tilt - 0.25) < 2e-3  # noqa: E731
+    elif name == "pn532":
+        emu = PN532Emulator(lambda: world.tag, echo=True).start()
+        drv = PN532Reader(emu.port, collector, reader="left", map_id=MAP_ID, map_bounds=BOUNDS)
+        good = lambda e: isinstance(e, TagRead) and (e.x, e.y) == (4.25, 3.5)  # noqa: E731
+    else:
+        emu = BNO055Emulator(lambda: world.heading_cw, echo=True).start()
+        drv = BNO055Gyro(emu.port, collector)
+        good = lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.radians(30.0))  # noqa: E731
+    with emu, drv:
+        for _ in range(3):
+            collector.wait_for(good)
+        h = drv.health()
+    assert h["errors"] == 0 and h["counters"].get("mismatched_replies", 0) == 0
+
+
+def test_bno055_that_only_over_runs_gives_up_after_its_retries(collector):
+    emu = BNO055Emulator(lambda: 90.0, overrun_rate=1.0).start()
+    drv = BNO055Gyro(emu.port, collector, retries=3)
+    with emu, drv:
+        fault = collector.wait_for(lambda e: isinstance(e, DeviceFault) and "in a row" in e.message)
+        h = drv.health()
+    assert "BUS_OVER_RUN 4 times in a row" in fault.message
+    assert h["counters"]["over_runs_exhausted"] >= 1 and h["counters"]["over_runs"] >= 4
+    assert not any(isinstance(e, GyroYaw) for e in collector.seen)

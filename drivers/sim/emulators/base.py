@@ -44,11 +44,15 @@ class PtyEmulator:
     name = "device"
     extra_faults: tuple[str, ...] = ()
 
-    def __init__(self, *, link_dir: str | os.PathLike | None = None, seed: int | None = None):
+    def __init__(self, *, link_dir: str | os.PathLike | None = None, seed: int | None = None,
+                 echo: bool = False):
         self._own_dir = link_dir is None
         self._dir = Path(link_dir or tempfile.mkdtemp(prefix=f"tableside-{self.name}-"))
         self.port = str(self._dir / f"tty{self.name}")
         self.rng = random.Random(seed)
+        # A half-duplex adapter (one wire for TX and RX, as on a Dynamixel TTL bus) hands the
+        # host its own bytes back before the device answers.
+        self.echo = echo
         self._master: int | None = None
         self._slave: int | None = None
         self._lock = threading.RLock()
@@ -234,6 +238,8 @@ class PtyEmulator:
                         continue
                     if data:
                         self.requests += 1
+                        if self.echo:
+                            self._write(data)
                         replies = self.handle(data)
                         for reply in ([replies] if isinstance(replies, (bytes, bytearray)) else replies or ()):
                             self.send(bytes(reply))
