@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -126,6 +127,14 @@ class DeviceSet:
             h = _options("head", config["head"], {"url", "pan_id", "tilt_id", "pan_sign", "tilt_sign",
                                                   "pan_offset", "tilt_offset", "baudrate", "rate_hz"}, {"url"})
             devices.add("head", DynamixelHead(h.pop("url"), emit, clock=clock, **h))
+        users: dict[str, str] = {}
+        for name, driver in devices.drivers.items():
+            # Two devices on one port would be refused at open time ("in use"); say which now.
+            key = os.path.realpath(driver.url) if "://" not in driver.url else driver.url
+            if key in users:
+                raise ValueError(f"device config: {users[key]} and {name} both use {driver.url}; "
+                                 f"each device needs its own port")
+            users[key] = name
         if camera is not None:
             devices.add("camera", camera)
         elif "camera" in config:

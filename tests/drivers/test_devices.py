@@ -113,6 +113,8 @@ def test_a_missing_device_is_reported_not_fatal(robot, tmp_path):
     ({"head": {"url": "x", "tilt_id": 254}}, "tilt_id must be an integer 0..252"),
     ({"head": {"url": "x", "pan_sign": 0.5}}, "pan_sign must be 1 or -1"),
     ({"head": {"url": "x", "tilt_offset": float("inf")}}, "tilt_offset must be a finite angle"),
+    ({"rfid": {"left": "/dev/ttyUSB0", "middle": "/dev/ttyUSB0"}}, "rfid_left and rfid_middle both use /dev/ttyUSB0"),
+    ({"gyro": {"url": "socket://h:1"}, "head": {"url": "socket://h:1"}}, "gyro and head both use socket://h:1"),
 ])
 def test_bad_config_is_a_clear_error(config, needle):
     with pytest.raises(ValueError) as info:
