@@ -10,6 +10,7 @@ the stored data is unchanged to the byte.
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 import schemathesis
@@ -34,10 +35,11 @@ def _operations() -> list[tuple[str, str]]:
     return sorted((m.upper(), p) for p, ops in spec["paths"].items() for m in ops)
 
 
-# The print sheet renders up to 400 megapixels for one anonymous GET (minutes of CPU, gigabytes of RAM on
-# this machine): fuzzing it would only measure that. Reported to SERVICE; its bounded cases are in test_security.
-SKIP = {("GET", "/api/signs/sheet.png")}
-OPERATIONS = [op for op in _operations() if op not in SKIP]
+OPERATIONS = _operations()
+# The print sheet is capped (30 signs, an A2 page at 300 dpi: ~35 megapixels), but one request that fits the
+# cap still renders and encodes for seconds here. It is fuzzed like the rest, within a time budget: the
+# examples drawn once the budget is spent are not sent (and say so), the first ones always are.
+TIME_BUDGET_S = {("GET", "/api/signs/sheet.png"): float(os.environ.get("TABLESIDE_FUZZ_SHEET_BUDGET_S", "20"))}
 
 
 @pytest.fixture(scope="module")
@@ -92,17 +94,27 @@ def test_fuzz_operation(service, method, path, who):
     cases = st.one_of(operation.as_strategy(GenerationMode.POSITIVE), operation.as_strategy(GenerationMode.NEGATIVE))
     guarded = method in WRITES and (method, path) not in OPEN and who != "admin"
 
+    budget = TIME_BUDGET_S.get((method, path))
+    began, sent = time.monotonic(), []
+
     @settings(max_examples=EXAMPLES, deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
     @given(case=cases)
     def run(case):
+        if budget is not None and sent and time.monotonic() - began > budget:
+            return
         if who is not None:
             case.headers = {**(case.headers or {}), **headers}
         before = dump(db) if guarded else None
-        response = case.call(base_url=server.base, timeout=30)
+        response = case.call(base_url=server.base, timeout=60)
+        sent.append(response.status_code)
         check_response(case, response, who, db, before)
 
     run()
+    assert sent, f"{method} {path}: no request was sent"
+    if budget is not None and len(sent) < EXAMPLES:
+        print(f"{method} {path} as {who or 'anonymous'}: {len(sent)} of up to {EXAMPLES} examples sent within "
+              f"the {budget:g} s budget; statuses {sorted(set(sent))}")
 
 
 def test_every_operation_is_fuzzed():
