@@ -321,8 +321,8 @@ class Localizer:
         kw = {} if cov is None else {"cov": np.asarray(cov, dtype=float).reshape(3, 3)}
         self.estimator.process(SetPose(t, float(x), float(y), float(yaw), **kw))
 
-    def pose(self) -> dict | None:
-        return self.estimator.pose()
+    def pose(self, now: float | None = None) -> dict | None:
+        return self.estimator.pose(now)
 
     def diagnostics(self) -> dict:
         d = self.estimator.diagnostics()
@@ -388,6 +388,9 @@ class RobotPipeline:
         self._head_search = {"t": -1e9, "pan": 0.0, "dir": 1.0}
         self._latest_frame: dict | None = None
         self.warnings: list[str] = []
+        # The sensors' clock, read off their stamps: the newest stamp and when (monotonic) it came.
+        self._newest_stamp: float | None = None
+        self._newest_arrival = 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -434,8 +437,22 @@ class RobotPipeline:
 
     def pose(self) -> dict | None:
         with self._lock:
-            p = self.localizer.pose()
+            p = self.localizer.pose(self.sensor_now())
         return None if p is None else self._rest_pose(p)
+
+    def sensor_now(self) -> float | None:
+        """Now on the devices' clock: the newest event stamp plus the wall time since it came.
+        With every device silent the estimator's own time stands still; this does not, so the
+        published pose degrades instead of claiming the last moment the robot was tracked."""
+        if self._newest_stamp is None:
+            return None
+        return self._newest_stamp + (time.monotonic() - self._newest_arrival)
+
+    def _note_stamp(self, ev) -> None:
+        t = getattr(ev, "t", None)
+        if isinstance(t, (int, float)) and math.isfinite(t) and (self._newest_stamp is None or t > self._newest_stamp):
+            self._newest_stamp = float(t)
+            self._newest_arrival = time.monotonic()
 
     def diagnostics(self) -> dict:
         with self._lock:
@@ -476,6 +493,7 @@ class RobotPipeline:
                 ev = None
             if ev is not None:
                 self._events_seen += 1
+                self._note_stamp(ev)
                 if type(ev).__name__ == "StereoFrame":
                     with self._frame_ready:
                         if self._pending_frame is not None:
@@ -493,7 +511,7 @@ class RobotPipeline:
                                                        "message": ev.message})
             if schedule.due(time.monotonic()):
                 with self._lock:
-                    p = self.localizer.pose()
+                    p = self.localizer.pose(self.sensor_now())
                 if p is not None:
                     self._published += 1
                     try:

@@ -326,15 +326,31 @@ class Estimator:
         self._prune()
         return ok
 
-    def pose(self) -> dict | None:
-        """The current pose: {t, x, y, yaw, cov[9], mode, sources}, or None while LOST."""
+    def pose(self, now: float | None = None) -> dict | None:
+        """The current pose: {t, x, y, yaw, cov[9], mode, sources}, or None while LOST.
+
+        `now` (the sensors' clock): when nothing at all has arrived for longer than
+        `odometry_stale_s` — every device silent, so no measurement moves the state's time on —
+        the pose is given at `now` with the covariance grown to the robot's reach since the last
+        odometry, DEGRADED, as `_cover_unknown_motion` would once a measurement came. The state
+        itself is not changed.
+        """
         c = self.core
         if not c.localized:
             return None
-        cov = c.P[:3, :3]
+        cov = c.P[:3, :3].copy()
+        t, mode, sources = c.t, self.mode, self.sources()
+        if now is not None and c.t is not None and now > c.t and c.motion_t is not None:
+            dp, dyaw = self._unknown_motion_growth(now - c.motion_t, c.outage_covered)
+            if now - c.motion_t > self.config.odometry_stale_s:
+                cov[0, 0] += dp
+                cov[1, 1] += dp
+                cov[2, 2] += dyaw
+                t, mode = now, DEGRADED
+                sources = sorted((set(sources) - {"odometry"}) | {"unknown_motion"})
         return {
-            "t": c.t, "x": float(c.X[0]), "y": float(c.X[1]), "yaw": wrap_angle(float(c.X[2])),
-            "cov": [float(v) for v in cov.reshape(-1)], "mode": self.mode, "sources": self.sources(),
+            "t": t, "x": float(c.X[0]), "y": float(c.X[1]), "yaw": wrap_angle(float(c.X[2])),
+            "cov": [float(v) for v in cov.reshape(-1)], "mode": mode, "sources": sources,
         }
 
     def sources(self) -> list[str]:
@@ -670,14 +686,21 @@ class Estimator:
         if T <= cfg.odometry_stale_s or T <= c.outage_covered:
             return
         T0 = c.outage_covered
-        dp = cfg.max_speed ** 2 * (T * T - T0 * T0) / 4.0
-        dyaw = cfg.max_yaw_rate ** 2 * (T * T - T0 * T0) / 3.0
+        dp, dyaw = self._unknown_motion_growth(T, T0)
         c.P[0, 0] += dp
         c.P[1, 1] += dp
         c.P[2, 2] += dyaw
         c.outage_covered = T
         if T0 == 0.0:
             self._event(t, "odometry_stale", since=float(c.motion_t))
+
+    def _unknown_motion_growth(self, T: float, T0: float) -> tuple[float, float]:
+        """Variance (per axis, yaw) the reach of T s of unknown motion adds beyond T0 s of it."""
+        cfg = self.config
+        if T <= T0:
+            return 0.0, 0.0
+        return (cfg.max_speed ** 2 * (T * T - T0 * T0) / 4.0,
+                cfg.max_yaw_rate ** 2 * (T * T - T0 * T0) / 3.0)
 
     @staticmethod
     def _arc(pose: np.ndarray, d: float, dth: float) -> np.ndarray:

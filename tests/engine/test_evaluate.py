@@ -15,7 +15,7 @@ from backend.evaluation import aggregate, read_truth, score
 ROBOT = {"wheel_radius": 0.05, "wheel_base": 0.3, "ticks_per_rev": 4096,
          "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
          "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]},
-         "calibration": "calib.yaml", "map": "map.json"}
+         "map": "map.json"}      # no camera on this strip: naming a calibration it lacks is an error
 MAP = {"name": "strip", "sign_diameter": 0.3,
        "tables": [{"number": 1, "x": 0.0, "y": 0.0, "radius": 0.4, "sign_height": 1.2, "sign_yaw": 0.0}],
        "tags": [{"uid": f"04{i:012X}", "x": 4.0 + 0.05 * i, "y": 0.0} for i in range(21)],

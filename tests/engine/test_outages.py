@@ -343,3 +343,32 @@ def test_localizer_keeps_the_ticks_of_a_long_outage_and_still_catches_an_encoder
     loc.handle(WheelTicks(11.02, 0, 0))
     assert loc.counters["faults"] == 1
     assert math.hypot(est.pose()["x"] - pose["x"], est.pose()["y"] - pose["y"]) < 1e-3
+
+
+def test_every_device_silent_degrades_the_pose_at_now_without_touching_the_state():
+    """No measurement at all (the USB hub gone): the estimator's time stands still, so the pose
+    asked for at the sensors' `now` must say DEGRADED with the reach of the robot since, and
+    hold the truth; the state itself is untouched and the wheels' return replays as usual."""
+    world = Circle()
+    items = Feed(world, 7).stream(2.0, fixes_every=None)
+    est, trace = run(items, world)
+    last = est.pose()
+    t_last = last["t"]
+    assert last["mode"] == TRACKING
+    assert est.pose(now=t_last + 0.5) == last          # within the stale time: nothing to say yet
+    silent = est.pose(now=t_last + 2.0)
+    assert silent["mode"] == DEGRADED and silent["t"] == t_last + 2.0
+    assert "unknown_motion" in silent["sources"] and "odometry" not in silent["sources"]
+    assert silent["cov"][0] > 10 * last["cov"][0]
+    assert nees(silent, world) < 11.34                 # the robot drove on 0.6 m: still inside
+    assert math.sqrt(silent["cov"][0]) <= 0.5 * 2.0 + math.sqrt(last["cov"][0])   # bounded by v_max·T/2
+    assert est.pose() == last                          # asking changed nothing
+    # Devices back: the increment spanning the silence and the gyro after it.
+    t_back = round(t_last + 2.0, 6)
+    dl, dr = world.wheel_travel(2.0, t_back)
+    est.process(OdometryIncrement(t_back, 2.0, dl, dr))
+    est.process(Feed(world, 8).gyro(t_back + GYRO_LAG))
+    back = est.pose(now=t_back + GYRO_LAG)
+    assert back["mode"] == TRACKING
+    pos_err, _ = errors(back, world)
+    assert pos_err < 0.03

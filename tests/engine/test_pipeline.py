@@ -321,3 +321,43 @@ def test_head_search_sweeps_the_whole_pan_range_in_field_of_view_steps():
     assert all(abs(p) <= HEAD_SEARCH_LIMIT + 1e-9 for p in pans)
     # Never faster than one settled frame per bearing.
     assert len(pans) <= 6.0 / HEAD_SETTLE_S + 1
+
+
+def test_all_devices_silent_the_published_pose_degrades_with_time(tmp_path):
+    """The log ends (every device silent) while the pipeline keeps publishing: the stamps move
+    on with the sensors' clock, the mode turns DEGRADED and the covariance grows — the pose does
+    not keep claiming the last tracked moment."""
+    run = synthetic_log(tmp_path / "log", seconds=1.0)
+    devices = LogDeviceSet(tmp_path / "log", realtime=True, speed=1.0, load_images=False)
+    published: list[dict] = []
+    lock = threading.Lock()
+
+    def publish(p):
+        with lock:
+            published.append(p)
+
+    pipe = RobotPipeline("r1", ROBOT, MAP, None, devices, publish)
+    start = run.truth[0][1]
+    pipe.start()
+    try:
+        time.sleep(0.1)
+        pipe.set_pose(float(start[0]), float(start[1]), float(start[2]), np.diag([1e-4, 1e-4, 1e-4]))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:      # until the log has ended and 1.2 s more passed
+            time.sleep(0.1)
+            with lock:
+                if published and published[-1]["mode"] == "DEGRADED" and \
+                        published[-1]["stamp"] > run.t + 1.2:
+                    break
+        with lock:
+            poses = list(published)
+    finally:
+        pipe.close()
+    tracked = [p for p in poses if p["mode"] == "TRACKING"]
+    degraded = [p for p in poses if p["mode"] == "DEGRADED"]
+    assert tracked and degraded, {p["mode"] for p in poses}
+    assert max(p["stamp"] for p in tracked) <= run.t + 1e-9 < degraded[0]["stamp"]
+    assert degraded[-1]["stamp"] > run.t + 1.2
+    assert degraded[-1]["cov"][0] > degraded[0]["cov"][0] > tracked[-1]["cov"][0]
+    assert "unknown_motion" in degraded[-1]["sources"]
+    assert np.diff([p["stamp"] for p in degraded]).min() >= 0
