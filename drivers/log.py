@@ -3,7 +3,8 @@
 Format (DESIGN.md): a directory holding `robot.json`, the files it names, and `log.jsonl`, one
 JSON object a line ordered by `t` (seconds). Line types: `wheels`, `gyro`, `head`, `rfid`,
 `stereo` (image paths relative to the log directory, under `frames/`), `truth`. Lines of an
-unknown type are ignored; a malformed line raises `LogFormatError` naming its line number.
+unknown type are ignored; a malformed line raises `LogFormatError` naming its line number,
+except a last line cut off mid-write (no newline, not JSON): a warning, and the log ends there.
 A stereo line whose image is missing or unreadable yields a `DeviceFault` (the camera's
 fault, not the log's), so one lost frame does not end a replay.
 """
@@ -141,6 +142,11 @@ def read_log(logdir: str | os.PathLike, load_images: bool = True) -> Iterator:
             try:
                 obj = json.loads(text)
             except json.JSONDecodeError as exc:
+                if not raw.endswith(b"\n"):
+                    # Only the file's last line lacks a newline: the recorder stopped mid-line
+                    # (power cut, kill -9). Everything before it is a good log.
+                    log.warning("%s:%d: last line cut off (%d bytes, no newline): ignored", path, number, len(raw))
+                    return
                 raise LogFormatError(path, number, f"not JSON ({exc.msg})") from None
             try:
                 event = parse_line(obj, logdir, load_images)
