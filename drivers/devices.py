@@ -217,13 +217,14 @@ class LogDeviceSet:
     """
 
     def __init__(self, logdir: str | Path, realtime: bool = False, speed: float = 1.0,
-                 load_images: bool = True):
+                 load_images: bool = True, cut_tail_ok: bool = False):
         self.logdir = Path(logdir)
         if not (self.logdir / "log.jsonl").is_file():
             raise FileNotFoundError(f"{self.logdir} is not a sensor log (no log.jsonl)")
         self.realtime = realtime
         self.speed = speed
         self.load_images = load_images
+        self.cut_tail_ok = cut_tail_ok  # see read_log: a recording cut off by a power loss
         self.robot_file = read_robot_file(self.logdir)
         self._events: Iterator | None = None
         self._next = None
@@ -238,7 +239,7 @@ class LogDeviceSet:
     def start(self) -> None:
         with self._lock:
             if self._events is None:
-                self._events = read_log(self.logdir, load_images=self.load_images)
+                self._events = read_log(self.logdir, load_images=self.load_images, cut_tail_ok=self.cut_tail_ok)
                 self._t0_wall = time.monotonic()
 
     def close(self) -> None:

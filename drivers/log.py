@@ -3,8 +3,8 @@
 Format (DESIGN.md): a directory holding `robot.json`, the files it names, and `log.jsonl`, one
 JSON object a line ordered by `t` (seconds). Line types: `wheels`, `gyro`, `head`, `rfid`,
 `stereo` (image paths relative to the log directory, under `frames/`), `truth`. Lines of an
-unknown type are ignored; a malformed line raises `LogFormatError` naming its line number,
-except a last line cut off mid-write (no newline, not JSON): a warning, and the log ends there.
+unknown type are ignored; a malformed line raises `LogFormatError` naming its line number
+(with `cut_tail_ok=True`, a last line cut off mid-write is a warning and the log ends there).
 A stereo line whose image is missing or unreadable yields a `DeviceFault` (the camera's
 fault, not the log's), so one lost frame does not end a replay.
 """
@@ -120,11 +120,13 @@ def parse_line(obj: Any, logdir: Path, load_images: bool = True):
     return None  # unknown type: ignored by contract
 
 
-def read_log(logdir: str | os.PathLike, load_images: bool = True) -> Iterator:
+def read_log(logdir: str | os.PathLike, load_images: bool = True, cut_tail_ok: bool = False) -> Iterator:
     """Yield the events of a sensor log in file order (DESIGN.md sensor-log format).
 
     Raises LogFormatError (with `.line`) on the first malformed line: bad JSON, a missing or
     mistyped field, a non-finite number, an unknown reader, or `t` going backwards.
+    `cut_tail_ok`: a last line that is not JSON and has no newline (the recorder lost power
+    mid-line) is logged as a warning and ends the log, instead of raising.
     """
     logdir = Path(logdir)
     path = logdir / LOG_NAME
@@ -142,7 +144,7 @@ def read_log(logdir: str | os.PathLike, load_images: bool = True) -> Iterator:
             try:
                 obj = json.loads(text)
             except json.JSONDecodeError as exc:
-                if not raw.endswith(b"\n"):
+                if cut_tail_ok and not raw.endswith(b"\n"):
                     # Only the file's last line lacks a newline: the recorder stopped mid-line
                     # (power cut, kill -9). Everything before it is a good log.
                     log.warning("%s:%d: last line cut off (%d bytes, no newline): ignored", path, number, len(raw))

@@ -153,11 +153,14 @@ def test_writer_never_mixes_two_runs(tmp_path):
     assert np.array_equal(frames[0].left, left) and np.array_equal(frames[1].left, right)
 
 
-def test_a_last_line_cut_off_by_a_power_cut_ends_the_log_with_a_warning(tmp_path, caplog):
+def test_a_last_line_cut_off_by_a_power_cut_can_end_the_log_with_a_warning(tmp_path, caplog):
     good = '{"t": 1, "type": "head", "pan": 0.5, "tilt": 0}\n{"t": 2, "type": "gyro", "yaw": 0.25}\n'
     (tmp_path / "log.jsonl").write_text(good + '{"t": 3, "type": "wheels", "left_ti')
+    with pytest.raises(LogFormatError) as info:  # by default the contract holds: a line-numbered error
+        list(read_log(tmp_path))
+    assert info.value.line == 3
     with caplog.at_level("WARNING", logger="drivers.log"):
-        events = list(read_log(tmp_path))
+        events = list(read_log(tmp_path, cut_tail_ok=True))
     assert events == [HeadAngles(1.0, 0.5, 0.0), GyroYaw(2.0, 0.25)]
     assert "log.jsonl:3: last line cut off" in caplog.text
 
@@ -166,10 +169,17 @@ def test_a_broken_line_that_was_written_whole_is_still_an_error(tmp_path):
     # With its newline the line was written completely: it is corrupt, not cut off.
     (tmp_path / "log.jsonl").write_text('{"t": 1, "type": "gyro", "yaw": 0}\n{"t": 2, "type": "gyro", "ya\n')
     with pytest.raises(LogFormatError) as info:
-        list(read_log(tmp_path))
+        list(read_log(tmp_path, cut_tail_ok=True))
     assert info.value.line == 2
     # A complete but invalid last line without a newline is no power cut either.
     (tmp_path / "log.jsonl").write_text('{"t": 1, "type": "gyro", "yaw": 0}\n{"t": 2, "type": "gyro"}')
     with pytest.raises(LogFormatError) as info:
-        list(read_log(tmp_path))
+        list(read_log(tmp_path, cut_tail_ok=True))
     assert info.value.line == 2 and "'yaw'" in str(info.value)
+
+
+def test_log_device_set_can_replay_a_recording_cut_off_mid_line(tmp_path):
+    (tmp_path / "log.jsonl").write_text('{"t": 1, "type": "gyro", "yaw": 0.5}\n{"t": 1.02, "type": "gy')
+    assert list(LogDeviceSet(tmp_path, cut_tail_ok=True)) == [GyroYaw(1.0, 0.5)]
+    with pytest.raises(LogFormatError):
+        list(LogDeviceSet(tmp_path))
