@@ -232,11 +232,12 @@ class PolledSerialDevice:
                 self._serve()
             except Exception as exc:  # a driver bug must not silently end the device's thread
                 message = f"driver error ({type(exc).__name__}: {exc}); reconnecting"
-                if message != self.last_error:  # the traceback once, not at every retry
+                new = message != self.last_error
+                if new:  # the traceback once, not at every retry
                     log.exception("%s (%s at %s): %s", self.name, self.device, self.url, message)
                 self.count("errors")
                 self.count("driver_errors")
-                self.fault(message, force=True)
+                self.fault(message, force=new)
                 self.count("reconnects")
                 self.disconnect()
                 self._stop.wait(0.1)
