@@ -2,7 +2,7 @@
 against OpenCV StereoSGBM's dense disparity on the same pairs in the same run.
 
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
-    .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234] [--zmin 0.5 --zmax 6]
+    .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234 --seeds 1] [--zmin 0.5 --zmax 6]
 
 The second form is the λ/μ calibration procedure documented in backend/vision/ocr.py: it prints the
 misreads and read rates of candidate rules on freshly rendered signs.
@@ -78,7 +78,9 @@ def bench(n_pairs: int, seed: int) -> None:
         print(f"{name:30s} {ms:9.2f} {sgbm / ms:10.2f}x")
 
 
-def calibrate_reader(samples: int, seed: int, zmin: float = 0.5, zmax: float = 6.0) -> None:
+def _reader_samples(samples: int, seed: int, zmin: float, zmax: float):
+    """Single signs with a random number 1–999 under random (half of them harsh) conditions, read by
+    both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails)."""
     rng = np.random.default_rng(seed)
     rows = []
     for _ in range(samples):
@@ -87,30 +89,58 @@ def calibrate_reader(samples: int, seed: int, zmin: float = 0.5, zmax: float = 6
         p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
         yaw = rng.uniform(-1.05, 1.05) + (np.pi if rng.random() < 0.3 else 0.0)
         n = int(rng.integers(1, 1000))
-        cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
-                    noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
+        if rng.random() < 0.5:
+            cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
+                        noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
+        else:  # harsh: the conditions of tests/vision's hard scenes and beyond
+            cond = dict(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6),
+                        white_balance=tuple(rng.uniform(0.8, 1.2, 3)), gradient=rng.uniform(0, 0.4),
+                        gradient_angle=rng.uniform(0, 2 * np.pi), blur_sigma=rng.uniform(0.3, 1.6),
+                        noise_sigma=rng.uniform(1, 7), jpeg_quality=int(rng.integers(45, 85)))
         left, _ = render_stereo_pair(CALIB, [(n, facing_camera(p, yaw=yaw, roll=rng.uniform(-0.08, 0.08), aim=True), 0.3)],
                                      rng=rng, conditions=cond)
         uv = project_point(CALIB, p)
         g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
         for d in detect(left):
-            if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5:
-                c, s, m = ocr.best_candidate(g, d.center_px, d.shape_matrix(), d.radius_px)
-                rows.append((z, d.radius_px, c == n, s, m, ocr.wholly_visible(d)))
-    a = np.array(rows, float)
-    ok = a[:, 2] == 1
-    print(f"# {len(a)} detected signs of {samples}; top-1 correct {ok.mean():.3f}")
-    print("wrong top-1 reads (Z m, radius px, S, t), highest t first:")
-    for r in a[~ok][np.argsort(-a[~ok][:, 4])][:10]:
-        print(f"  {r[0]:.2f} {r[1]:.1f} {r[3]:.3f} {r[4]:.3f}")
-    round1 = 0.30 + 0.30 * np.clip((26.0 - a[:, 1]) / 8.0, 0, 1)
-    for name, mu in (("t >= 0.30", np.full(len(a), 0.30)), ("t >= round-1 mu(r)", round1),
-                     ("t >= mu(r) (shipped)", np.array([ocr.required_margin(r) for r in a[:, 1]]))):
-        acc = ((a[:, 3] >= np.array([ocr.required_score(r) for r in a[:, 1]])) & (a[:, 4] >= mu) & (a[:, 1] >= ocr.READ_MIN_RADIUS_PX)
-               & (a[:, 5] == 1))
-        z = a[:, 0]
-        print(f"{name:22s} misreads {int((acc & ~ok).sum())}  read<2m {(acc & ok)[z < 2].mean():.3f}  "
-              f"read2-4m {(acc & ok)[(z >= 2) & (z < 4)].mean():.3f}")
+            if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5 and ocr.wholly_visible(d):
+                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px)))
+    return rows
+
+
+def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None) -> None:
+    rows = []
+    for seed in seeds:
+        rows += _reader_samples(samples, seed, zmin, zmax)
+    if dump:
+        import pickle
+        with open(dump, "wb") as f:
+            pickle.dump(rows, f)
+    z = np.array([r[0] for r in rows])
+    truth = np.array([r[1] for r in rows])
+    D = [r[2] for r in rows]
+    radius = np.array([d.radius_px for d in D])
+    whole_ok = np.array([d.whole == t for d, t in zip(D, truth)])
+    digit_ok = np.array([d.digit_number == t for d, t in zip(D, truth)])
+    seg_ok = np.array([d.seg_count == len(str(t)) for d, t in zip(D, truth)])
+    agree = np.array([d.whole is not None and d.whole == d.digit_number and d.seg_count == len(str(d.whole))
+                      for d in D])
+    dm = np.array([d.digit_margin for d in D])
+    ds = np.array([d.digit_score for d in D])
+    print(f"# {len(D)} wholly visible detected signs (seeds {list(seeds)}, {samples} renders each, Z {zmin}-{zmax} m)")
+    print(f"top-1 correct: whole sign {whole_ok.mean():.3f}, digit reader {digit_ok.mean():.3f}; "
+          f"segmentation count right {seg_ok.mean():.3f}; both readers agree and wrong: {int((agree & ~whole_ok).sum())}")
+    wrong = ~digit_ok & (radius >= ocr.READ_MIN_RADIUS_PX)
+    print("wrong digit readings (Z m, radius px, true, read, min digit S, min digit t, agree), highest t first:")
+    for i in np.flatnonzero(wrong)[np.argsort(-dm[wrong])][:10]:
+        print(f"  {z[i]:.2f} {radius[i]:5.1f} {truth[i]:4d} {D[i].digit_number} {ds[i]:.3f} {dm[i]:.3f} {int(agree[i])}")
+    mid = (z >= 2) & (z < 4)
+    rules = [("whole sign only (round 2)", np.array([ocr.decide_whole(d) is not None for d in D])),
+             ("shipped (ocr.decide)", np.array([ocr.decide(d) is not None for d in D]))]
+    for mu in (0.0, 0.05, 0.1, 0.15, 0.2, 0.3):
+        rules.append((f"agree, digit t >= {mu:.2f}", agree & (dm >= mu) & (radius >= ocr.READ_MIN_RADIUS_PX)))
+    for name, acc in rules:
+        print(f"{name:28s} misreads {int((acc & ~whole_ok).sum()):3d}  read<2m {(acc & whole_ok)[z < 2].mean():.3f}  "
+              f"read2-4m {(acc & whole_ok)[mid].mean():.3f}  read>4m {(acc & whole_ok)[z >= 4].mean():.3f}")
 
 
 def main() -> None:
@@ -121,9 +151,12 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=400)
     ap.add_argument("--zmin", type=float, default=0.5)
     ap.add_argument("--zmax", type=float, default=6.0)
+    ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
+    ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
     args = ap.parse_args()
     if args.calibrate_reader:
-        calibrate_reader(args.samples, args.seed if args.seed != 3 else 1234, args.zmin, args.zmax)
+        seed = args.seed if args.seed != 3 else 1234
+        calibrate_reader(args.samples, range(seed, seed + args.seeds), args.zmin, args.zmax, args.dump)
     else:
         bench(args.pairs, args.seed)
 

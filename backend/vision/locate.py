@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs
@@ -34,6 +35,8 @@ except ImportError:  # pragma: no cover - only before geometry lands
         return np.array([x, y, z]), J @ C @ J.T
 
 MIN_NCC = 0.6         # a weaker peak is not the same sign
+COARSE_PEAKS = 3      # coarse (unmasked) NCC peaks refined with the disk mask
+REFINE_HALF_WIDTH = 3 # px either side of a coarse peak searched with the mask
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
 
 
@@ -87,17 +90,57 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
     strip = right_grey[y0:y1, x0 - dmax:x1]
     if strip.shape[1] < templ.shape[1] + 2:
         return None, 0.0
-    res = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED, mask=mask)[0]
-    res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
-    k = int(np.argmax(res))
-    peak = float(res[k])
-    if peak < MIN_NCC or k == 0 or k == res.size - 1:
+    # Coarse: the unmasked square patch over the whole range (OpenCV's fast FFT path); the masked
+    # NCC, which ignores the background at another depth, then decides among the coarse peaks only.
+    coarse = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED)[0]
+    coarse = np.nan_to_num(coarse, nan=-1.0, posinf=-1.0, neginf=-1.0)
+    peaks = _local_maxima(coarse, COARSE_PEAKS)
+    best = None
+    tw = templ.shape[1]
+    for k0 in peaks:
+        a0, a1 = max(0, k0 - REFINE_HALF_WIDTH), min(coarse.size, k0 + REFINE_HALF_WIDTH + 1)
+        res = _masked_ncc(strip[:, a0:a1 + tw - 1], templ, mask)
+        k = int(np.argmax(res))
+        if best is None or res[k] > best[1]:
+            best = (a0 + k, float(res[k]), res, k, a0, a1)
+    k_abs, peak, res, k, a0, a1 = best
+    if peak < MIN_NCC or k_abs == 0 or k_abs == coarse.size - 1:
         return None, peak
+    if k == 0 or k == res.size - 1:  # the peak sits on the refinement window's edge: widen once
+        a0, a1 = max(0, k_abs - 2), min(coarse.size, k_abs + 3)
+        res = _masked_ncc(strip[:, a0:a1 + tw - 1], templ, mask)
+        k = k_abs - a0
+        if not 0 < k < res.size - 1 or res[k] < res.max():
+            return None, peak
     a, b, c = res[k - 1], res[k], res[k + 1]
     den = a - 2 * b + c
     off = 0.5 * (a - c) / den if den < 0 else 0.0
-    # res index k ↔ right x offset (x0 − dmax + k) ↔ disparity dmax − k
-    return float(dmax - (k + off)), peak
+    # res index k ↔ right x offset (x0 − dmax + a0 + k) ↔ disparity dmax − (a0 + k)
+    return float(dmax - (a0 + k + off)), peak
+
+
+def _masked_ncc(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Zero-mean NCC over the mask's pixels of `templ` at each horizontal offset in `strip` (same
+    rows): TM_CCOEFF_NORMED with a mask, for the few offsets of a refinement window."""
+    m = mask.astype(bool)
+    t = templ[m].astype(np.float32)
+    t = t - t.mean()
+    windows = sliding_window_view(strip, templ.shape)[0]          # (offsets, h, w)
+    W = windows[:, m].astype(np.float32)                          # (offsets, mask pixels)
+    W = W - W.mean(axis=1, keepdims=True)
+    den = np.linalg.norm(W, axis=1) * max(float(np.linalg.norm(t)), 1e-6)
+    return np.where(den > 1e-6, (W @ t) / np.maximum(den, 1e-6), -1.0)
+
+
+def _local_maxima(x: np.ndarray, count: int) -> list[int]:
+    """Indices of the `count` highest local maxima of a 1-D curve."""
+    if x.size < 3:
+        return [int(np.argmax(x))]
+    inner = (x[1:-1] >= x[:-2]) & (x[1:-1] >= x[2:])
+    idx = np.flatnonzero(inner) + 1
+    edges = [i for i in (0, x.size - 1) if x[i] >= x[min(max(i + (1 if i == 0 else -1), 0), x.size - 1)]]
+    idx = np.concatenate([idx, np.array(edges, int)])
+    return [int(i) for i in idx[np.argsort(-x[idx])][:count]]
 
 
 def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration, numbers=None,

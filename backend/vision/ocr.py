@@ -43,15 +43,40 @@ visible (`wholly_visible`). On that data: 0 misreads (λ = 0.60 with this μ: 1)
 67 % → 77 % under these harsh conditions, < 2 m unchanged at 99 %. The top-1 itself is right for
 only 91–97 % of the 2–4 m signs with all 999 candidates, so the 90 % target needs a better
 reader (digit-level templates), not a looser rule. The tests check the targets on other seeds and conditions.
+
+Round 3: the digit-level reader (`digits`). The centred canonical view is binarised (Otsu inside
+the white disk) and segmented: the ink's horizontal extent gives the digit count (printed ink
+widths 12–14, 27–29, 36–38 canonical px for 1, 2, 3 digits; none within 4 px: no count). Each
+digit's cell is then matched on its own (its own in-plane rotation, ±2 canonical px of shift and
+template blur) against the ten digits' templates, `signs.render_digit_sign`: exactly that digit's
+ink on the printed sign. Its margin t_d is the relative margin of the whole-sign rule over the
+other nine digits. `decide`: a number is reported only if the readers agree (digit reading =
+whole-sign top-1, digit count = segmentation) and then either the round-2 whole-sign rule or the
+digit rule (every digit t_d ≥ μ_d(r) = 0.20 + 0.02·clip(22 − r, 0, 10), radius ≥ 12 px) accepts.
+Why agreement always: all five misreads the round-2 rule makes on the round-3 calibration data
+disagree with the digit reader.
+Calibration (`bench/vision.py --calibrate-reader --samples 300 --seeds 2 --dump F`, seed 1234 at
+0.5–6 m and seed 4321 at 1.5–4.5 m: 1095 wholly visible signs, all 999 candidates, half of them
+under harsh conditions: gain 0.5–1.5, gamma 0.6–1.6, white balance ±20 %, gradient ≤ 40 %, blur
+0.3–1.6 px, noise 1–7, JPEG 45–85): digit top-1 98 % right on test-like scenes but only 70–80 %
+under these conditions; 26 agreeing wrong reads, t_d ≤ 0.27 (at 16.7 px), ≤ 0.24 (13.5 px),
+≤ 0.17 (22.8 px). A constant μ_d = 0.20 keeps 1–2 of them; the ramp keeps none (0 misreads,
+< 2 m 98.8 %, 2–4 m 72 % under those harsh conditions). λ_d: no digit-S floor separated the wrong
+reads from the right ones, so λ_d = 0 and the margin decides.
+Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene`, the 150-number
+map): development seeds 8001–8003 2–4 m read 92.1 %, held-out 9001–9003 87.8 % (229 signs), 0
+misreads; harsh scenes 0.6–5 m, seeds 9101–9102: 0 misreads in 144 signs (52 % read).
 """
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
 import numpy as np
 
+from backend.vision import digits as _digits
 from backend.vision import signs as _signs
 from backend.vision.signs import MAX_NUMBER, MIN_NUMBER, check_number, render_sign, text_box
 
@@ -66,6 +91,12 @@ READ_MARGIN = 0.30
 READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − span)
 READ_SMALL_RADIUS_PX = 22.0
 READ_SMALL_SPAN_PX = 6.0
+DIGIT_LAMBDA = 0.0            # per-digit S floor: the margin decides (calibration: no λ_d separated misreads)
+DIGIT_MARGIN = 0.20           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX
+DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
+DIGIT_MARGIN_RADIUS_PX = 22.0
+DIGIT_MARGIN_SPAN_PX = 10.0
+DIGIT_IMAGE_SIGMAS = (0.45, 0.8, 1.2)  # candidate camera blurs, image px (as for whole signs); each digit takes its own
 READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
 # Occlusion-aware reading: a sign is read only when it is wholly visible. A partly covered sign can
 # look exactly like another number (a "9" whose lower arc is hidden by a nearer sign is a "6"'s
@@ -206,19 +237,110 @@ def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: f
                 numbers=None) -> tuple[int | None, float, float]:
     """(number or None, S_best, margin) of one detected sign in a grey image (float32 or uint8).
 
-    The number is None (rejected) unless S_best ≥ λ(r) and the relative margin ≥ μ(r).
+    The number is None (rejected) unless `decide` accepts what the two readers say.
     """
     if radius_px < READ_MIN_RADIUS_PX:
         return None, 0.0, 0.0
-    candidate, best, margin = best_candidate(grey, center, shape_matrix, radius_px, numbers)
-    if candidate is None or best < required_score(radius_px) or margin < required_margin(radius_px):
-        return None, best, margin
-    return candidate, best, margin
+    details = read_details(grey, center, shape_matrix, radius_px, numbers)
+    number = decide(details)
+    margin = details.whole_margin
+    if number is not None and details.digit_number == number:
+        margin = max(margin, details.digit_margin)
+    return number, details.whole_score, margin
+
+
+def decide_whole(d: "ReadDetails") -> int | None:
+    """The round-2 whole-sign rule: S_best ≥ λ(r) and relative margin ≥ μ(r)."""
+    if d.whole is None or d.radius_px < READ_MIN_RADIUS_PX:
+        return None
+    if d.whole_score < required_score(d.radius_px) or d.whole_margin < required_margin(d.radius_px):
+        return None
+    return d.whole
+
+
+def readers_agree(d: "ReadDetails") -> bool:
+    """The digit reading is the whole-sign top-1 and its digit count is the segmentation's."""
+    return (d.whole is not None and bool(d.digits) and d.digit_number == d.whole
+            and d.seg_count == len(str(d.whole)))
+
+
+def required_digit_margin(radius_px: float) -> float:
+    """μ_d(r): the margin every digit needs over the other nine, larger for small (far) signs."""
+    return DIGIT_MARGIN + DIGIT_MARGIN_SLOPE * float(np.clip(DIGIT_MARGIN_RADIUS_PX - radius_px, 0.0,
+                                                             DIGIT_MARGIN_SPAN_PX))
+
+
+def decide_digits(d: "ReadDetails") -> int | None:
+    """Both readers agree and every digit clears λ_d and its margin over the other nine clears μ_d(r)."""
+    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d):
+        return None
+    if d.digit_score < DIGIT_LAMBDA or d.digit_margin < required_digit_margin(d.radius_px):
+        return None
+    return d.whole
+
+
+def decide(d: "ReadDetails") -> int | None:
+    """The number reported for a sign, or None. The readers must agree (number and digit count);
+    then either the whole-sign rule (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts."""
+    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d):
+        return None
+    if decide_whole(d) is not None or decide_digits(d) is not None:
+        return d.whole
+    return None
 
 
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
                    numbers=None) -> tuple[int | None, float, float]:
     """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
+    number, best, margin, _views, _sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers)
+    return number, best, margin
+
+
+@dataclass
+class ReadDetails:
+    """Everything both readers say about one sign, before the decision (`decide`)."""
+    radius_px: float
+    whole: int | None           # whole-sign top-1
+    whole_score: float
+    whole_margin: float
+    seg_count: int | None       # digit count from segmentation
+    seg_width: float
+    digits: list                # digits.DigitRead per digit of the whole-sign number's layout (or seg's)
+    sigma: float = 0.0          # the whole-sign template blur that fitted best, canonical px
+
+    @property
+    def digit_number(self) -> int | None:
+        if not self.digits:
+            return None
+        return int("".join(d.digit for d in self.digits))
+
+    @property
+    def digit_score(self) -> float:
+        return min((d.score for d in self.digits), default=0.0)
+
+    @property
+    def digit_margin(self) -> float:
+        return min((d.margin for d in self.digits), default=0.0)
+
+
+def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
+                 numbers=None) -> ReadDetails:
+    """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
+    if grey.dtype != np.float32:
+        grey = grey.astype(np.float32)
+    number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers)
+    if views is None:
+        return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0)
+    centred = views[len(views) // 2]
+    seg, width = _digits.segment(centred)
+    k = seg if seg is not None else (len(str(number)) if number is not None else None)
+    to_canon = CANON_RADIUS / max(radius_px, 1.0)
+    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in DIGIT_IMAGE_SIGMAS]
+    reads = _digits.read_digits(np.stack(views), k, sigmas) if k is not None else []
+    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma)
+
+
+def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
@@ -231,7 +353,7 @@ def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px
         s1_obs.append(v.ravel()[_MASK_IDX])
     O1 = np.stack(s1_obs)
     if np.max(O1.std(axis=1)) < 2.0:
-        return None, 0.0, 0.0  # a blank disk: nothing printed to read
+        return None, 0.0, 0.0, None, None  # a blank disk: nothing printed to read
     O1 = _normalise_rows(O1).astype(np.float32)
     s1 = _mm(bank.stage1, O1).max(axis=1)
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
@@ -269,13 +391,13 @@ def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px
             break
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
-            return number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), 1e-3))
+            return number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), 1e-3)), views, sigma
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
     t = (S[0] - S[1:]) / np.maximum(1.0 - sim, 1e-3)
     margin = float(np.min(t)) if t.size else 1.0
-    return number, best, margin
+    return number, best, margin, views, sigma
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):

@@ -102,7 +102,23 @@ def text_box(n_digits: int, radius_px: float) -> tuple[float, float]:
 
 def render_sign(number: int, size_px: int) -> np.ndarray:
     """The printable sign of table `number` as an (size_px, size_px, 4) uint8 RGBA image."""
-    n = check_number(number)
+    return _render_text_sign(str(check_number(number)), size_px)
+
+
+def render_digit_sign(n_digits: int, position: int, digit: str, size_px: int) -> np.ndarray:
+    """The sign of an `n_digits` number with only the digit at `position` (0 = leftmost) printed:
+    the same layout, glyph and resampling as `render_sign`, so a digit template is exactly that
+    digit's ink on the printed sign (the digit-level reader's templates, see `ocr`)."""
+    if not 1 <= int(n_digits) <= len(str(MAX_NUMBER)) or not 0 <= int(position) < int(n_digits):
+        raise ValueError(f"no digit {position} in a {n_digits}-digit number")
+    if len(digit) != 1 or digit not in "0123456789":
+        raise ValueError(f"a digit is one of 0-9, got {digit!r}")
+    text = [" "] * int(n_digits)
+    text[int(position)] = digit
+    return _render_text_sign("".join(text), size_px)
+
+
+def _render_text_sign(text: str, size_px: int) -> np.ndarray:
     size = int(size_px)
     if size < 16:
         raise ValueError("a sign needs at least 16 pixels")
@@ -119,7 +135,6 @@ def render_sign(number: int, size_px: int) -> np.ndarray:
     cv2.circle(rgb, centre, int(round(RING_INNER_RATIO * radius * (1 << shift))), (255, 255, 255), -1,
                cv2.LINE_AA, shift)
 
-    text = str(n)
     ink = _text_canvas(text)
     tw, th = text_box(len(text), radius)
     tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))

@@ -1,6 +1,7 @@
 """Detection, reading and stereo location on rendered scenes with known truth (issue 3 targets).
 
-Seeds here are not the ones λ/μ were calibrated on (1234, see backend.vision.ocr).
+Seeds here are not the ones λ/μ and λ_d/μ_d were calibrated on (1234–1235, 4321–4322, see
+backend.vision.ocr), nor the development seeds (8001–8003).
 """
 from __future__ import annotations
 
@@ -80,7 +81,7 @@ def _match(obs, truth):
 def scenes():
     rng = np.random.default_rng(777)
     rows = []  # (Z, true number, read number or -1 (missed), 3D error or nan)
-    for z_range, count in (((0.5, 2.0), 16), ((2.0, 4.0), 16), ((4.0, 6.0), 8)):
+    for z_range, count in (((0.5, 2.0), 16), ((2.0, 4.0), 24), ((4.0, 6.0), 8)):
         for _ in range(count):
             left, right, truth = _scene(rng, z_range, int(rng.integers(1, 4)))
             obs = locate(left, right, CALIB, numbers=NUMBERS)
@@ -109,9 +110,9 @@ def test_position_2_to_4m_median_under_3cm_and_most_read(scenes):
     assert (mid[:, 2] == mid[:, 1]).mean() >= 0.65  # regression guard; the target is below
 
 
-@pytest.mark.xfail(reason="issue target 2-4 m >= 90 % read is not met: the zero-misread rule "
-                          "calibrated in backend.vision.ocr (round 2) still rejects ~20 % of signs at 16-20 px "
-                          "radius, where the whole-sign top-1 is itself wrong for 3-9 %: needs a digit-level reader",
+@pytest.mark.xfail(reason="issue target 2-4 m >= 90 % read is not quite met: with the digit-level reader "
+                          "(round 3, backend.vision.ocr) this fixture reads 44/49 = 89.8 % (77 % before), held-out "
+                          "seed ranges 88-92 %; the misses are 16-19 px signs whose digit margin is under mu_d(r)",
                    strict=True)
 def test_reads_2_to_4m_meet_target(scenes):
     mid = scenes[(scenes[:, 0] >= 2.0) & (scenes[:, 0] < 4.0)]

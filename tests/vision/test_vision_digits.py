@@ -1,0 +1,114 @@
+"""The digit-level reader: digit templates from the printed sign, segmentation, per-digit matching, the decision."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from backend.vision import digits, ocr
+from backend.vision.calibration import StereoCalibration
+from backend.vision.detect import detect
+from backend.vision.signs import render_digit_sign, render_sign
+from backend.vision.synth import Conditions, facing_camera, project_point, render_stereo_pair
+
+CALIB = StereoCalibration.ideal()
+
+
+@pytest.mark.parametrize("number,size", [(7, 64), (40, 64), (918, 64), (306, 200), (11, 97)])
+def test_digit_layers_are_exactly_the_printed_ink(number, size):
+    """What is printed is what is read: the digit templates' ink adds up to the sign's ink."""
+    text = str(number)
+    ink = lambda rgba: 255 - rgba[..., 1].astype(int)  # the ring has no green; white paper and black ink do
+    yy, xx = np.mgrid[0:size, 0:size]
+    inner = np.hypot(xx - (size - 1) / 2, yy - (size - 1) / 2) < 0.68 * size / 2
+    layers = sum(ink(render_digit_sign(len(text), j, d, size)) for j, d in enumerate(text))
+    assert np.abs(ink(render_sign(number, size)) - layers)[inner].max() <= 1
+    assert layers[inner].max() > 200  # and there is ink
+
+
+@pytest.mark.parametrize("args", [(0, 0, "1", 64), (4, 0, "1", 64), (2, 2, "1", 64), (2, 0, "x", 64), (1, 0, "12", 64)])
+def test_digit_sign_rejects_impossible_requests(args):
+    with pytest.raises(ValueError):
+        render_digit_sign(*args)
+
+
+def _view(number, z, yaw, rng, cond=None):
+    p = np.array([0.05, -0.03, z])
+    left, _ = render_stereo_pair(CALIB, [(number, facing_camera(p, yaw=yaw, aim=True), 0.3)], rng=rng,
+                                 conditions=cond or Conditions(noise_sigma=2, jpeg_quality=90))
+    uv = project_point(CALIB, p)
+    (d,) = [d for d in detect(left) if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5]
+    g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return g, d
+
+
+@pytest.mark.parametrize("z", [0.8, 1.8, 3.0])
+@pytest.mark.parametrize("yaw", [0.0, 0.9, -1.0])
+def test_segmentation_counts_the_digits(z, yaw):
+    rng = np.random.default_rng(int(100 * z + 10 * yaw) + 5)
+    for number in (1, 8, 47, 10, 111, 908):
+        g, d = _view(number, z, yaw, rng)
+        view = ocr.rectify_sign(g, d.center_px, d.shape_matrix())
+        count, width = digits.segment(view)
+        assert count == len(str(number)), (number, z, yaw, width)
+
+
+def test_segmentation_of_a_blank_disk_gives_no_count():
+    assert digits.segment(np.full((52, 52), 200.0, np.float32)) == (None, 0.0)
+    noise = np.random.default_rng(3).normal(200, 2, (52, 52)).astype(np.float32)
+    assert digits.segment(noise)[0] is None
+
+
+@pytest.mark.parametrize("number", [5, 38, 60, 404, 871, 999])
+def test_digit_reader_reads_each_digit_and_the_decision_agrees(number):
+    rng = np.random.default_rng(number)
+    g, d = _view(number, 1.6, 0.5, rng)
+    details = ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px)
+    assert details.seg_count == len(str(number))
+    assert details.digit_number == number
+    assert all(r.margin > 0 for r in details.digits)
+    assert ocr.readers_agree(details)
+    assert ocr.decide(details) == number
+
+
+def _details(**kw):
+    good = [digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("2", 0.95, 0.6, "7")]
+    base = dict(radius_px=30.0, whole=42, whole_score=0.97, whole_margin=0.8, seg_count=2, seg_width=28.0,
+                digits=good, sigma=0.8)
+    base.update(kw)
+    return ocr.ReadDetails(**base)
+
+
+def test_decision_needs_both_readers_to_agree():
+    assert ocr.decide(_details()) == 42
+    # the whole-sign rule alone is not enough: the digit reading or the digit count disagrees
+    assert ocr.decide(_details(digits=[digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("7", 0.95, 0.6, "2")])) is None
+    assert ocr.decide(_details(seg_count=3)) is None
+    assert ocr.decide(_details(seg_count=None)) is None
+    # nor is an agreeing digit reading whose weakest digit is unsure while the whole-sign margin is small
+    weak = [digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("2", 0.95, 0.1, "7")]
+    assert ocr.decide(_details(digits=weak, whole_margin=0.05)) is None
+    # an agreeing sure digit reading is enough even when the whole-sign margin is small
+    assert ocr.decide(_details(whole_margin=0.05)) == 42
+    # far signs need a larger digit margin
+    small = _details(radius_px=14.0, whole_margin=0.05,
+                     digits=[digits.DigitRead("4", 0.95, 0.3, "9"), digits.DigitRead("2", 0.95, 0.3, "7")])
+    assert ocr.required_digit_margin(14.0) > 0.3 and ocr.decide(small) is None
+    assert ocr.decide(_details(radius_px=11.0)) is None  # below the reading radius: never
+
+
+def test_far_blurred_signs_are_refused_rather_than_guessed():
+    """Harsh blur, noise and JPEG at 4-5.5 m on seeds no threshold saw: whatever is read is right."""
+    rng = np.random.default_rng(6061)
+    wrong = 0
+    for _ in range(14):
+        n = int(rng.integers(1, 1000))
+        cond = Conditions(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6), blur_sigma=rng.uniform(0.8, 1.6),
+                          noise_sigma=rng.uniform(3, 7), jpeg_quality=int(rng.integers(45, 70)))
+        try:
+            g, d = _view(n, rng.uniform(4.0, 5.5), rng.uniform(-1.0, 1.0), rng, cond)
+        except ValueError:
+            continue  # not detected at all: nothing to misread
+        read = ocr.read_number(g, d.center_px, d.shape_matrix(), d.radius_px)[0]
+        wrong += read is not None and read != n
+    assert wrong == 0
