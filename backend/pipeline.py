@@ -23,7 +23,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -51,6 +51,9 @@ HEAD_SEARCH_LIMIT = math.radians(150.0)
 # taken at the new bearing (a smeared frame in between reads nothing and is not counted).
 HEAD_SETTLE_S = 0.35
 HEAD_SEARCH_OVERLAP = 0.8          # step = 80 % of the field of view: a sign at one edge is whole in the next
+
+
+_DEVICE_OF_EVENT = {"WheelTicks": "wheels", "GyroYaw": "gyro", "HeadAngles": "head", "StereoFrame": "camera"}
 
 
 @dataclass
@@ -128,7 +131,10 @@ class Localizer:
         self._tag_pass: dict[str, dict] = {}                    # reader -> current pass
         self.counters = {"frames": 0, "frames_dropped": 0, "signs_seen": 0, "signs_unknown": 0,
                          "signs_unreadable": 0, "signs_no_range": 0, "signs_wrong_height": 0, "signs_duplicated": 0,
-                         "vision_errors": 0, "tag_reads": 0, "tag_unknown_reader": 0, "faults": 0}
+                         "vision_errors": 0, "tag_reads": 0, "tag_unknown_reader": 0, "faults": 0,
+                         "clock_steps": 0}
+        self._stamps: dict[str, tuple[float, float]] = {}      # device -> (last stamp, last interval)
+        self._clock_offset: dict[str, float] = {}              # device -> s added to its stamps
         self.last_signs_in_view = 0
         self.last_observations: list[dict] = []
         self.last_frame_t: float | None = None
@@ -151,10 +157,55 @@ class Localizer:
         # What vision may read: only the numbers on this map (rebuilt with every map edit).
         self.numbers = tuple(sorted(tables))
 
+    # ------------------------------------------------------------------ clock
+    @staticmethod
+    def device_key(event) -> str | None:
+        """Which device's stamps an event continues (one device's events come in order)."""
+        name = type(event).__name__
+        if name == "TagRead":
+            return f"rfid:{event.reader}"
+        return _DEVICE_OF_EVENT.get(name)
+
+    def clock_offset(self, device: str) -> float:
+        return self._clock_offset.get(device, 0.0)
+
+    def device_time(self, device: str, t: float) -> float:
+        """A device's stamp on one continuous timeline.
+
+        The drivers stamp with the host's wall clock, which an NTP step can set back. One
+        device's events come in order, so a stamp earlier than that device's previous one is
+        such a step: from then on its stamps are shifted to continue where they were (by its
+        last interval). Otherwise wheel ticks would be dropped as out of order until the clock
+        caught up, and gyro readings and fixes inserted into the past as if late.
+        """
+        if not math.isfinite(t):
+            return t
+        off = self._clock_offset.get(device, 0.0)
+        tc = t + off
+        last = self._stamps.get(device)
+        if last is not None and tc < last[0]:
+            step = last[0] - tc
+            off += step + last[1]
+            tc = t + off
+            self._clock_offset[device] = off
+            self.counters["clock_steps"] += 1
+            self.faults.append({"t": tc, "device": device, "message": f"clock stepped back {step:.3f} s"})
+            del self.faults[:-20]
+            log.warning("%s: stamps stepped back by %.3f s (host clock set back?); continuing its timeline",
+                        device, step)
+        interval = 0.0 if last is None else min(max(tc - last[0], 0.0), 0.1)
+        self._stamps[device] = (tc, interval)
+        return tc
+
     # ------------------------------------------------------------------ events
     def handle(self, event) -> None:
         """Feed one device event (any type of `drivers.events`)."""
         name = type(event).__name__
+        device = self.device_key(event) if name != "StereoFrame" else None     # frames: in observe()
+        if device is not None:
+            t = self.device_time(device, float(event.t))
+            if t != event.t:
+                event = replace(event, t=t)
         if name == "WheelTicks":
             self.on_wheels(event)
         elif name == "GyroYaw":
@@ -171,7 +222,7 @@ class Localizer:
             del self.faults[:-20]
             if "heading zero changed" in str(event.message):
                 # DEVICES' BNO055 driver says so after a chip reset: the old gyro zero is void.
-                self.estimator.process(GyroZeroReset(float(event.t)))
+                self.estimator.process(GyroZeroReset(float(event.t) + self.clock_offset("gyro")))
         # Truth, TagRejected and unknown events carry nothing for the estimator.
 
     def on_wheels(self, ev) -> None:
@@ -261,6 +312,7 @@ class Localizer:
 
     def observe(self, t: float, signs) -> None:
         """Sign observations of the stereo pair captured at t → a landmark fix (possibly late)."""
+        t = self.device_time("camera", float(t))
         self.last_frame_t = t
         head = self.head_at(t)
         if head is None:
@@ -450,7 +502,12 @@ class RobotPipeline:
 
     def _note_stamp(self, ev) -> None:
         t = getattr(ev, "t", None)
-        if isinstance(t, (int, float)) and math.isfinite(t) and (self._newest_stamp is None or t > self._newest_stamp):
+        if not isinstance(t, (int, float)):
+            return
+        device = self.localizer.device_key(ev)
+        if device is not None:
+            t = t + self.localizer.clock_offset(device)     # on the timeline the estimator sees
+        if math.isfinite(t) and (self._newest_stamp is None or t > self._newest_stamp):
             self._newest_stamp = float(t)
             self._newest_arrival = time.monotonic()
 

@@ -372,3 +372,40 @@ def test_every_device_silent_degrades_the_pose_at_now_without_touching_the_state
     assert back["mode"] == TRACKING
     pos_err, _ = errors(back, world)
     assert pos_err < 0.03
+
+
+@pytest.mark.parametrize("step", [0.5, 5.0], ids=["within-history", "beyond-history"])
+def test_host_clock_set_back_mid_run_keeps_every_device_on_one_timeline(step):
+    """An NTP step sets the host clock back while the robot drives: every device's stamps jump
+    back by `step`. The wheel ticks must not be dropped as out of order until the clock catches
+    up (5 s of dead reckoning lost), nor gyro readings inserted into the past as if late."""
+    from backend.pipeline import Localizer
+    from drivers.events import GyroYaw, WheelTicks
+
+    robot = {"wheel_radius": 0.05, "wheel_base": WHEEL_BASE, "ticks_per_rev": 4096,
+             "rfid_readers": {"middle": [0.15, 0.0]},
+             "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
+    ticks_per_m = 4096 / (2 * math.pi * 0.05)
+    world = Circle(v=0.3, w=0.3)
+    loc = Localizer(robot, {"name": "m", "tables": [], "tags": []})
+    p0 = world.pose(0.0)
+    loc.handle(GyroYaw(0.0, wrap(p0[2] + GYRO_OFFSET)))
+    loc.set_pose(0.0, float(p0[0]), float(p0[1]), float(p0[2]), np.diag([1e-4, 1e-4, 1e-4]))
+    t_step = 3.0
+    for k in range(0, 301):
+        t = k * DT                       # true time
+        stamp = t if t < t_step else t - step
+        dl, dr = world.wheel_travel(0.0, t)
+        loc.handle(WheelTicks(stamp, int(round(dl * ticks_per_m)), int(round(dr * ticks_per_m))))
+        tg = t + GYRO_LAG
+        loc.handle(GyroYaw(tg if tg < t_step else tg - step, wrap(world.pose(tg)[2] + GYRO_OFFSET)))
+    est = loc.estimator
+    assert loc.counters["clock_steps"] == 2                  # seen once by each device
+    assert any("clock stepped back" in f["message"] for f in loc.faults)
+    pose = est.pose()
+    assert pose["mode"] == TRACKING and "odometry" in pose["sources"]
+    assert abs(pose["t"] - (6.0 + GYRO_LAG)) < 0.05          # the timeline went on, not back
+    truth = world.pose(6.0 + GYRO_LAG)
+    assert math.hypot(pose["x"] - truth[0], pose["y"] - truth[1]) < 0.03
+    assert abs(wrap(pose["yaw"] - truth[2])) < math.radians(0.5)
+    assert est.rejected.get(("odometry", "out_of_order"), 0) == 0 and est.rejected.get(("gyro", "too_late"), 0) == 0
