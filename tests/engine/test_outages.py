@@ -409,3 +409,25 @@ def test_host_clock_set_back_mid_run_keeps_every_device_on_one_timeline(step):
     assert math.hypot(pose["x"] - truth[0], pose["y"] - truth[1]) < 0.03
     assert abs(wrap(pose["yaw"] - truth[2])) < math.radians(0.5)
     assert est.rejected.get(("odometry", "out_of_order"), 0) == 0 and est.rejected.get(("gyro", "too_late"), 0) == 0
+
+
+def test_outage_beyond_the_replay_bound_keeps_memory_bounded_and_the_covariance_honest():
+    """25 s without wheels (beyond `outage_replay_s`): the history stops growing at the bound, the
+    spanning increment cannot be replayed and is applied on the grown covariance (σ of metres,
+    the robot's reach), which must still hold the truth; the gyro after it gives the heading."""
+    world = Circle(v=0.2, w=0.05)
+    outage = (2.0, 27.0)
+    items = Feed(world, 9).stream(29.0, outage=outage, fixes_every=None)
+    est = start_estimator(world)
+    longest = 0
+    for m in items:
+        est.process(m)
+        longest = max(longest, len(est._history))
+    cfg = est.config
+    # Entries per second of history: ~100 (wheels and gyro at 50 Hz each) over the replay bound.
+    assert longest <= (cfg.outage_replay_s + 1.0) * 2.0 / DT
+    assert est.accepted["odometry_outage_replayed"] == 0
+    pose = est.pose()
+    assert pose["mode"] == TRACKING
+    assert nees(pose, world) < 11.34
+    assert errors(pose, world)[1] < math.radians(1.0)
