@@ -25,11 +25,12 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 
 from backend.api.deps import websocket_allowed
-from backend.api.ws_ping import PING_EXTENSION
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["stream"])
 WS_MIN_RATE_HZ = 0.5
+# The ASGI extension by which a server lets the app ping (backend/api/ws_ping.py offers it on uvicorn).
+PING_EXTENSION = "tableside.websocket.ping"
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
 _warned_no_ping = False
 

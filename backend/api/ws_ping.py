@@ -22,7 +22,7 @@ from typing import Any
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.exceptions import InvalidState
 
-PING_EXTENSION = "tableside.websocket.ping"
+from backend.api.ws import PING_EXTENSION   # noqa: F401  (the extension's name; the app needs no uvicorn)
 # Our pings' payloads: a prefix uvicorn's 4-byte random keepalive payloads never have, then a counter.
 _PAYLOAD_PREFIX = b"tsfc"
 

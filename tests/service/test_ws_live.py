@@ -18,13 +18,14 @@ from backend.settings import Settings
 from service_support import make_pose
 
 
-def _serve(tmp_path, **overrides):
+def _serve(tmp_path, uvicorn_options=None, **overrides):
     app = create_app(Settings(db_path=tmp_path / "live.db", sim=False, viz_enabled=False, seed_demo=False,
                               **overrides))
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    server = uvicorn.Server(uvicorn_config(app, host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn_config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           **(uvicorn_options or {})))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.time() + 10
@@ -273,3 +274,70 @@ def test_rate_query_parameter_paces_one_client_and_bad_values_are_refused(live_s
                          ("?rate=fast", "must be a number"), ("?sync=maybe", "sync must be 1 or 0")):
         status, detail = asyncio.run(refused(query))
         assert status == 422 and words in detail, (query, detail)
+
+
+def _raw_handshake(port: int) -> socket.socket:
+    import base64
+    import os
+
+    sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+    key = base64.b64encode(os.urandom(16)).decode()
+    sock.sendall(f"GET /api/ws HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                 f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n".encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += sock.recv(1)
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return sock
+
+
+def _recv_exactly(sock: socket.socket, n: int) -> bytes:
+    data = b""
+    while len(data) < n:
+        chunk = sock.recv(n - len(data))
+        if not chunk:
+            raise ConnectionError("closed")
+        data += chunk
+    return data
+
+
+def _read_frame(sock: socket.socket) -> tuple[int, bytes]:
+    """(opcode, payload) of one unmasked server frame (RFC 6455 5.2)."""
+    b0, b1 = _recv_exactly(sock, 2)
+    length = b1 & 0x7F
+    if length == 126:
+        length = int.from_bytes(_recv_exactly(sock, 2), "big")
+    elif length == 127:
+        length = int.from_bytes(_recv_exactly(sock, 8), "big")
+    return b0 & 0x0F, _recv_exactly(sock, length)
+
+
+def _send_pong(sock: socket.socket, payload: bytes) -> None:
+    import os
+
+    mask = os.urandom(4)
+    sock.sendall(bytes([0x8A, 0x80 | len(payload)]) + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
+
+
+def test_a_client_that_answers_only_a_later_ping_still_gets_poses(live_server_with):
+    """RFC 6455 5.5.3 lets a client answer only the most recent of several pings. This raw client answers
+    uvicorn's keepalive pings (every 0.25 s here) and never the flow-control ones: the keepalive's pong,
+    coming after the flow ping, confirms it, so batches keep coming at the keepalive's pace instead of
+    stopping after the first."""
+    app, port = live_server_with(uvicorn_options={"ws_ping_interval": 0.25, "ws_ping_timeout": 5.0})
+    sock = _raw_handshake(port)
+    poses, flow_pings, answered = 0, 0, 0
+    with Publisher(app.state.runtime.bus):
+        end = time.time() + 2.5
+        while time.time() < end:
+            opcode, payload = _read_frame(sock)
+            if opcode == 0x1:
+                poses += json.loads(payload)["type"] == "pose"
+            elif opcode == 0x9 and len(payload) == 4:        # uvicorn's keepalive: 4 random bytes
+                _send_pong(sock, payload)
+                answered += 1
+            elif opcode == 0x9:
+                flow_pings += 1                              # ignored, as the RFC allows
+    sock.close()
+    assert answered >= 5 and flow_pings >= 5, (answered, flow_pings)
+    assert poses >= 2 * 5, poses       # one batch per answered keepalive, not one batch in all
