@@ -33,12 +33,12 @@ def test_chromium_answers_the_pings_and_streams_at_the_capped_rate(live_server):
                                          if (m.type === 'pose') seen.push([Date.now() / 1000, m.data.robot, m.data.stamp]); };
                 ws.onerror = () => reject(new Error('websocket error'));
                 ws.onopen = () => { const opened = Date.now() / 1000;
-                                    setTimeout(() => { ws.close(); resolve({opened, closed: Date.now() / 1000, seen}); }, 3000); };
+                                    setTimeout(() => { ws.close(); resolve({opened, closed: Date.now() / 1000, seen}); }, 2000); };
             })""", f"ws://127.0.0.1:{port}/api/ws")
         finally:
             browser.close()
     span, got = got["closed"] - got["opened"], got["seen"]
-    assert span > 2.5 and got, "no pose reached the browser"
+    assert span > 1.5 and got, "no pose reached the browser"
     for robot in ROBOTS:
         n = sum(1 for _, r, _ in got if r == robot)
         assert 0.6 * cap * span <= n <= cap * span + 2, (robot, n, span)

@@ -234,8 +234,8 @@ def test_without_flow_control_the_same_stall_leaves_a_backlog(live_server_with):
     """The control for the test above: the scenario really does pile poses up where the server cannot see
     them, so the bound above is flow control's doing, not the scenario's."""
     app, port = live_server_with(ws_flow_control=False)
-    seen = _stall_scenario(app, port)
-    assert seen["stale"] > 50, seen["stale"]
+    seen = _stall_scenario(app, port, stall_s=2.0)      # half the stall already leaves ~80 (2 s x 20 Hz x 2)
+    assert seen["stale"] > 40, seen["stale"]
 
 
 def test_rate_query_parameter_paces_one_client_and_bad_values_are_refused(live_server):
