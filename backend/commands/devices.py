@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import signal
 import sys
@@ -10,6 +11,8 @@ import time
 from pathlib import Path
 
 from backend.commands import CliError, emit
+
+log = logging.getLogger(__name__)
 
 
 def register(subparsers) -> None:
@@ -33,7 +36,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-camera", action="store_true", help="with --sim: serial devices only (no rendering)")
     p.add_argument("--out", required=True, help="log directory to create")
     p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
-    p.add_argument("--robot", default=None, help="robot.json to store with the log")
+    p.add_argument("--robot", default=None,
+                   help="robot.json to store with the log, with the calibration and map it names "
+                        "(required with --config)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_record)
 
@@ -128,19 +133,51 @@ def cmd_record(args) -> int:
         raise CliError(f"cannot read {args.config}: {exc}") from None
     except json.JSONDecodeError as exc:
         raise CliError(f"{args.config} is not JSON: {exc}") from None
-    robot = None
-    if args.robot:
-        try:
-            robot = json.loads(Path(args.robot).read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise CliError(f"cannot read robot file {args.robot}: {exc}") from None
     try:
         devices = DeviceSet.from_config(config)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if not devices.drivers:
         raise CliError(f"{args.config} configures no devices")
-    return _run_recording(args, out, devices, robot)
+    if not args.robot:
+        raise CliError("--robot ROBOT.json is needed with --config: a sensor log holds the robot file "
+                       "(and the calibration and map it names) so that it can be replayed")
+    robot, files = _robot_with_its_files(Path(args.robot))
+    return _run_recording(args, out, devices, robot, files=files)
+
+
+def _robot_with_its_files(path: Path) -> tuple[dict, dict[str, bytes]]:
+    """The robot file and copies of the files it names (`calibration`, `map`), stored beside
+    robot.json in the log (DESIGN.md: "a directory holding robot.json, its files, and
+    log.jsonl"). Names resolve against the robot file's folder; in the log each file keeps
+    its own name and robot.json is rewritten to it. A named file that is missing is refused
+    now, not discovered at replay after an hour of recording."""
+    try:
+        robot = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CliError(f"cannot read robot file {path}: {exc}") from None
+    if not isinstance(robot, dict):
+        raise CliError(f"robot file {path} must hold a JSON object")
+    files: dict[str, bytes] = {}
+    for key in ("calibration", "map"):
+        name = robot.get(key)
+        if not name:
+            log.warning("robot file %s names no %s: the log will replay without it", path, key)
+            continue
+        if not isinstance(name, str):
+            raise CliError(f"robot file {path}: {key!r} must be a file name, got {name!r}")
+        source = (path.parent / name)
+        try:
+            content = source.read_bytes()
+        except OSError as exc:
+            raise CliError(f"robot file {path} names {key} {name!r}, which cannot be read: "
+                           f"{exc.strerror or exc}") from None
+        stored = Path(name).name
+        if stored in files or stored in ("robot.json", "log.jsonl"):
+            raise CliError(f"robot file {path}: {key} file name {stored!r} clashes with another file of the log")
+        files[stored] = content
+        robot[key] = stored
+    return robot, files
 
 
 def _record_sim(args, out: Path) -> int:

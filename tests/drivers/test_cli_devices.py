@@ -114,8 +114,10 @@ def test_record_warns_about_a_device_that_delivered_nothing(tmp_path, capsys):
     with BNO055Emulator(lambda: 180.0) as emu:
         config = tmp_path / "devices.json"
         config.write_text(json.dumps({"gyro": {"url": emu.port}, "wheels": {"url": str(tmp_path / "ttyACM9")}}))
+        robot = tmp_path / "robot.json"
+        robot.write_text(json.dumps({"wheel_radius": 0.08}))
         code = main(["record", "--config", str(config), "--out", str(tmp_path / "log"), "--duration", "0.5",
-                     "--json"])
+                     "--robot", str(robot), "--json"])
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     assert code == 0 and summary["lines"]["gyro"] > 5 and "wheels" not in summary["lines"]
