@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 from backend.api import api_router
 from backend.api.deps import ApiError, api_error_response, jsonable
 from backend.api.throttle import LoginThrottle
+from backend.api.ws import StreamRegistry
 from backend.bus import Bus
 from backend.settings import Settings
 from backend.store import maps as map_repo
@@ -298,6 +299,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.runtime = runtime
     app.state.login_throttle = LoginThrottle(burst=settings.login_burst, refill_s=settings.login_refill_s)
+    app.state.ws_streams = StreamRegistry()
 
     if settings.cors_origins:  # closed unless origins are configured
         app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_credentials=True,

@@ -4,6 +4,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 
 from backend.api.deps import ApiError, FleetDep, Reader, jsonable
+from backend.api.ws import registry_of
 
 router = APIRouter(tags=["health"])
 
@@ -26,7 +27,8 @@ def health(request: Request, fleet: FleetDep) -> dict:
         degraded = True
         problems.append(f"no robots are running: {runtime.fleet_error}")
     return {"status": "degraded" if degraded else "ok", "version": request.app.version, "robots": robots,
-            "problems": problems, "schema_version": runtime.schema_version}
+            "problems": problems, "schema_version": runtime.schema_version,
+            "streams": registry_of(request.app).snapshot()}
 
 
 @router.get("/viz", tags=["viz"])

@@ -20,6 +20,8 @@ import asyncio
 import json
 import logging
 import math
+import threading
+import time
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
@@ -33,6 +35,56 @@ WS_MIN_RATE_HZ = 0.5
 PING_EXTENSION = "tableside.websocket.ping"
 _TRUE, _FALSE = {"1", "true", "yes", "on"}, {"0", "false", "no", "off", ""}
 _warned_no_ping = False
+
+
+class StreamRegistry:
+    """The open /api/ws connections, how each is paced and how long each has waited for its client to
+    confirm (for /api/health: a client stuck on a poor link shows here, and only there)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()        # /api/health reads it from a worker thread
+        self._open: dict[int, dict] = {}
+        self._ids = iter(range(1, 2 ** 62))
+
+    def open(self, flow: str, rate_hz: float) -> int:
+        with self._lock:
+            key = next(self._ids)
+            self._open[key] = {"flow": flow, "rate_hz": rate_hz, "batches": 0, "waiting_since": None}
+        return key
+
+    def sent(self, key: int) -> None:
+        with self._lock:
+            entry = self._open[key]
+            entry["batches"] += 1
+            entry["waiting_since"] = time.monotonic()
+
+    def confirmed(self, key: int) -> None:
+        with self._lock:
+            self._open[key]["waiting_since"] = None
+
+    def close(self, key: int) -> None:
+        with self._lock:
+            self._open.pop(key, None)
+
+    def snapshot(self, slow_after_s: float = 1.0) -> dict:
+        now = time.monotonic()
+        with self._lock:
+            entries = list(self._open.values())
+        waits = [now - e["waiting_since"] for e in entries if e["waiting_since"] is not None]
+        by_flow: dict[str, int] = {}
+        for e in entries:
+            by_flow[e["flow"]] = by_flow.get(e["flow"], 0) + 1
+        return {"clients": len(entries), "by_flow": by_flow,
+                "waiting_over_1s": sum(1 for w in waits if w > slow_after_s),
+                "longest_wait_s": round(max(waits), 3) if waits else 0.0}
+
+
+def registry_of(app) -> StreamRegistry:
+    """The app's registry (create_app makes it; an app assembled without it gets one on first use)."""
+    registry = getattr(app.state, "ws_streams", None)
+    if registry is None:
+        registry = app.state.ws_streams = StreamRegistry()
+    return registry
 
 
 class StreamRequestError(ValueError):
@@ -143,9 +195,12 @@ async def stream(ws: WebSocket) -> None:
         return
     await ws.accept()
     flow = _flow_for(ws, sync, settings.ws_flow_control)
+    registry = registry_of(ws.app)
+    key = registry.open(flow.mode, rate)
     sub = ws.app.state.runtime.bus.subscribe()
     # Reading is how a disconnect (and a sync echo) is noticed while the sender waits.
-    tasks = {asyncio.ensure_future(_read_incoming(ws, flow)), asyncio.ensure_future(_send_paced(ws, sub, rate, flow))}
+    tasks = {asyncio.ensure_future(_read_incoming(ws, flow)),
+             asyncio.ensure_future(_send_paced(ws, sub, rate, flow, registry, key))}
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for task in done:
@@ -157,9 +212,10 @@ async def stream(ws: WebSocket) -> None:
         for task in tasks:
             task.cancel()
         sub.close()
+        registry.close(key)
 
 
-async def _send_paced(ws: WebSocket, sub, rate_hz: float, flow) -> None:
+async def _send_paced(ws: WebSocket, sub, rate_hz: float, flow, registry: StreamRegistry, key: int) -> None:
     loop = asyncio.get_running_loop()
     period = 1.0 / rate_hz
     due = loop.time()
@@ -169,12 +225,14 @@ async def _send_paced(ws: WebSocket, sub, rate_hz: float, flow) -> None:
             await ws.send_text(text)
         # Batches start at least a period apart (a late one does not earn a burst after it).
         due = max(due + period, loop.time())
+        registry.sent(key)
         confirmed = asyncio.ensure_future(flow.confirm())
         try:
             await asyncio.sleep(max(0.0, due - loop.time()))
             await confirmed              # the pong's round trip overlaps the rate cap's wait
         finally:
             confirmed.cancel()
+        registry.confirmed(key)
 
 
 async def _read_incoming(ws: WebSocket, flow) -> None:

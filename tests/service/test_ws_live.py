@@ -9,6 +9,7 @@ import socket
 import threading
 import time
 
+import httpx
 import pytest
 import uvicorn
 
@@ -184,7 +185,9 @@ def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
             while time.time() < warm_until:
                 await asyncio.wait_for(slow.recv(), timeout=5)
             stalled = time.time()
-            await asyncio.sleep(stall_s)               # the slow client reads nothing
+            await asyncio.sleep(stall_s / 2)           # the slow client reads nothing
+            health = await asyncio.to_thread(lambda: httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=5).json())
+            await asyncio.sleep(stall_s / 2)
             resumed = time.time()
             stale, fresh_after = 0, None
             while fresh_after is None:
@@ -199,6 +202,7 @@ def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
             normal_reader.cancel()
             return {"stale": stale, "fresh_after": fresh_after, "fresh_age": fresh_age,
                     "normal": [e for e in normal_seen if stalled <= e[0] <= resumed], "stalled": stalled,
+                    "streams": health["streams"],
                     "resumed": resumed}
 
     bus = app.state.runtime.bus
@@ -219,6 +223,10 @@ def test_a_stalled_client_gets_a_current_pose_once_it_reads_again_and_others_kee
     # and the one batch the server sent on that ping's pong. A batch is at most a pose per robot.
     assert seen["stale"] <= SLOW_CLIENT_QUEUE + 2 * len(ROBOTS), seen["stale"]
     assert seen["fresh_after"] < 0.5 and seen["fresh_age"] < 0.5, seen
+    # Mid-stall, /api/health shows both clients paced by pings and the slow one waiting for its pong.
+    streams = seen["streams"]
+    assert streams["clients"] == 2 and streams["by_flow"] == {"ping": 2}, streams
+    assert streams["waiting_over_1s"] == 1 and streams["longest_wait_s"] > 1.0, streams
     # The normal client kept the capped rate (20 Hz per robot) through the stall, with no pause.
     span = seen["resumed"] - seen["stalled"]
     cap = app.state.settings.ws_rate_hz
@@ -236,6 +244,7 @@ def test_without_flow_control_the_same_stall_leaves_a_backlog(live_server_with):
     app, port = live_server_with(ws_flow_control=False)
     seen = _stall_scenario(app, port, stall_s=2.0)      # half the stall already leaves ~80 (2 s x 20 Hz x 2)
     assert seen["stale"] > 40, seen["stale"]
+    assert seen["streams"]["by_flow"] == {"rate": 2} and seen["streams"]["waiting_over_1s"] == 0
 
 
 def test_rate_query_parameter_paces_one_client_and_bad_values_are_refused(live_server):
