@@ -162,12 +162,13 @@ class _Core:
     lost_views: list = field(default_factory=list)            # recent views while LOST
     motion_t: float | None = None                             # motion accounted for up to here
     outage_covered: float = 0.0                               # s of unknown motion already in P
+    span: object = None                                       # _SpanProfile of the last piece applied
 
     def copy(self) -> "_Core":
         c = _Core(self.X.copy(), self.P.copy(), self.t, self.localized, self.gyro_ready,
                   self.last_gyro, self.odom.copy(), self.path, dict(self.last_accept),
                   list(self.candidates), None, self.predicted, self.odom_t, self.gyro_disagree, self.scales_known,
-                  list(self.lost_views), self.motion_t, self.outage_covered)
+                  list(self.lost_views), self.motion_t, self.outage_covered, self.span)
         if self.tentative is not None:
             c.tentative = dict(self.tentative)
             if self.tentative.get("fallback") is not None:
@@ -186,12 +187,14 @@ class _SpanProfile:
     true fraction done by τ is anything the robot's top speed allows (uniform over it).
     """
 
-    def __init__(self, t0, t1, d, dth, max_speed, max_yaw_rate):
+    def __init__(self, t0, t1, d, dth, max_speed, max_yaw_rate, yaw0=0.0):
         self.t0, self.t1, self.d, self.dth = t0, t1, d, dth
+        self.yaw0 = yaw0            # heading at t0, for `endpoint_doubt`
         self.T = max(t1 - t0, 1e-12)
         self.v_max, self.w_max = max_speed, max_yaw_rate
         self.shaped = False
         self.rest = dth            # the part of the turn spread over `uncovered` time
+        self.turn_range = abs(dth)  # bound on how far the heading swings within the span
 
     def shape_turn(self, ts, g, c0, c1) -> None:
         self.shaped = True
@@ -199,6 +202,9 @@ class _SpanProfile:
         self.g0 = float(np.interp(c0, ts, g))
         self.rest = self.dth - (float(np.interp(c1, ts, g)) - self.g0)
         self.uncovered = (c0 - self.t0) + (self.t1 - c1)
+        inside = g[(ts > c0) & (ts < c1)]
+        swing = np.concatenate([inside, [self.g0, float(np.interp(c1, ts, g))]])
+        self.turn_range = float(swing.max() - swing.min()) + abs(self.rest)
 
     def _uncovered_before(self, tau: float) -> float:
         return (min(tau, self.c0) - self.t0) + max(0.0, tau - self.c1)
@@ -211,6 +217,18 @@ class _SpanProfile:
         share = self._uncovered_before(tau) / self.uncovered if self.uncovered > 1e-9 else a
         return self.d * a, gyro + self.rest * share
 
+    def turn_at(self, taus: np.ndarray) -> np.ndarray:
+        """θ(τ) for many τ at once (what `__call__` gives for each)."""
+        a = np.clip((taus - self.t0) / self.T, 0.0, 1.0)
+        if not self.shaped:
+            return self.dth * a
+        gyro = np.interp(np.clip(taus, self.c0, self.c1), self.ts, self.g) - self.g0
+        if self.uncovered > 1e-9:
+            share = ((np.minimum(taus, self.c0) - self.t0) + np.maximum(0.0, taus - self.c1)) / self.uncovered
+        else:
+            share = a
+        return gyro + self.rest * share
+
     @staticmethod
     def _fraction_var(a, amount, rate, before, after) -> float:
         if amount < 1e-12:
@@ -221,24 +239,25 @@ class _SpanProfile:
             lo, hi = 0.0, 1.0
         return (hi - lo) ** 2 / 12.0 + (0.5 * (lo + hi) - a) ** 2
 
-    def endpoint_doubt(self, yaw0: float, steps: int = 16) -> np.ndarray:
+    def endpoint_doubt(self, negligible: float = 0.0, steps: int = 16) -> np.ndarray | None:
         """Covariance (x, y) of where the span ends, from the timing of the travel alone.
 
         The totals fix the end of a straight run whatever the timing, but not of a turning one:
         travel done early goes the way the robot pointed early. The two extremes the top speed
         allows — all of it as early, or as late, as possible — bound the end; uniform between
-        them, around the constant-speed end the filter took.
+        them, around the constant-speed end the filter took. None when its bound, |d|·(heading
+        swing), is below `negligible` (a variance): most increments, a few cm long.
         """
-        if abs(self.d) < 1e-12:
-            return np.zeros((2, 2))
+        if abs(self.d) < 1e-12 or (abs(self.d) * self.turn_range) ** 2 < negligible:
+            return None
         edges = self.t0 + self.T * np.arange(steps + 1) / steps
-        theta = np.array([self(t)[1] for t in edges])
-        mid = yaw0 + 0.5 * (theta[:-1] + theta[1:])
+        theta = self.turn_at(edges)
+        mid = self.yaw0 + 0.5 * (theta[:-1] + theta[1:])
         u = np.stack([np.cos(mid), np.sin(mid)], axis=1)
         cap = self.v_max * self.T / steps              # the most one step can carry
         n = abs(self.d) / cap if cap > 0 else float("inf")
         if n >= steps:                                  # no slack: the timing is forced
-            return np.zeros((2, 2))
+            return None
         early = np.clip(n - np.arange(steps), 0.0, 1.0) * cap
         late = early[::-1]
         sign = 1.0 if self.d >= 0 else -1.0
@@ -264,6 +283,14 @@ class _SpanProfile:
         cov[:2, :2] = var_s * np.outer(u, u)
         cov[2, 2] = var_th * self.rest ** 2
         return cov
+
+
+@dataclass(frozen=True)
+class _SpanPiece(OdometryIncrement):
+    """A piece of an increment replayed over its span; carries the span's profile so every
+    re-application (a late fix, another replay) gives its measurements the same timing doubt."""
+
+    span: _SpanProfile | None = field(default=None, compare=False, repr=False)
 
 
 class Estimator:
@@ -316,10 +343,14 @@ class Estimator:
         if isinstance(m, OdometryIncrement) and odom_t is not None and m.t <= odom_t:
             self._reject(m, "out_of_order", "odometry increment older than the state")
             return False
-        if isinstance(m, OdometryIncrement) and self._history and self._history[-1][0] > m.t0:
-            replayed = self._replay_span(m)
-            if replayed is not None:
-                return replayed
+        if isinstance(m, OdometryIncrement) and not isinstance(m, _SpanPiece):
+            if self._history and self._history[-1][0] > m.t0:
+                replayed = self._replay_span(m)
+                if replayed is not None:
+                    return replayed
+            # Applied whole, but as a span all the same: a late fix landing inside it later gets
+            # the timing doubt it would have had in order.
+            m = _SpanPiece(m.t, m.t0, m.d_left, m.d_right, span=self._span_profile(m, self.core, []))
         before = self.core.copy()
         ok = self._apply(m)
         self._history.append((m.t, m, before))
@@ -398,8 +429,12 @@ class Estimator:
         if tail and isinstance(tail[0][1], OdometryIncrement) and tail[0][1].t0 < m.t < tail[0][1].t:
             inc = tail[0][1]
             a = (m.t - inc.t0) / (inc.t - inc.t0)
-            first = OdometryIncrement(m.t, inc.t0, a * inc.d_left, a * inc.d_right)
-            second = OdometryIncrement(inc.t, m.t, (1 - a) * inc.d_left, (1 - a) * inc.d_right)
+            if isinstance(inc, _SpanPiece):     # a piece of a replayed span stays one
+                first = _SpanPiece(m.t, inc.t0, a * inc.d_left, a * inc.d_right, span=inc.span)
+                second = _SpanPiece(inc.t, m.t, (1 - a) * inc.d_left, (1 - a) * inc.d_right, span=inc.span)
+            else:
+                first = OdometryIncrement(m.t, inc.t0, a * inc.d_left, a * inc.d_right)
+                second = OdometryIncrement(inc.t, m.t, (1 - a) * inc.d_left, (1 - a) * inc.d_right)
             self.core = tail[0][2]
             del self._history[i:]
             self._history.append((first.t, first, self.core.copy()))
@@ -457,20 +492,13 @@ class Estimator:
                     end = min(r.t, m.t)
                     self._replay_piece(m, profile, cur, end)
                     cur = end
-                self._timing_cov = profile.doubt(r.t, float(self.core.X[2]))
                 before = self.core.copy()
                 self._apply_quiet(r)
-                self._timing_cov = None
                 self._history.append((r.t, r, before))
             if cur < m.t:
                 self._replay_piece(m, profile, cur, m.t)
         finally:
             self._replaying_outage = False
-            self._timing_cov = None
-        if self.core.localized:
-            # Where the span ended depends on when the robot drove in it, which the ticks do not
-            # say; added once, at its end (later measurements were replayed with it in).
-            self.core.P[:2, :2] += profile.endpoint_doubt(float(base.X[2]))
         if outage:
             if self._live:
                 self.accepted["odometry_outage_replayed"] += 1
@@ -483,7 +511,7 @@ class Estimator:
         s0, th0 = profile(start)
         s1, th1 = profile(end)
         half = 0.5 * self.config.wheel_base * (th1 - th0)
-        piece = OdometryIncrement(end, start, (s1 - s0) - half, (s1 - s0) + half)
+        piece = _SpanPiece(end, start, (s1 - s0) - half, (s1 - s0) + half, span=profile)
         before = self.core.copy()
         self._apply_quiet(piece)
         self._history.append((piece.t, piece, before))
@@ -497,7 +525,7 @@ class Estimator:
         if base.last_gyro is not None and not any(isinstance(r, GyroZeroReset) for r in measurements):
             samples.append((base.last_gyro[0], base.last_gyro[1]))
             samples += [(r.t, r.yaw) for r in measurements if isinstance(r, GyroHeading)]
-        prof = _SpanProfile(m.t0, m.t, d, dth, cfg.max_speed, cfg.max_yaw_rate)
+        prof = _SpanProfile(m.t0, m.t, d, dth, cfg.max_speed, cfg.max_yaw_rate, float(base.X[2]))
         if len(samples) >= 2:
             ts = np.array([t for t, _ in samples])
             g = np.cumsum([samples[0][1]] + [wrap_angle(b[1] - a[1]) for a, b in zip(samples, samples[1:])])
@@ -556,6 +584,14 @@ class Estimator:
             c.t = m.t
         if c.localized:
             self._cover_unknown_motion(c.t)
+        # Inside a replayed span: when in it the robot drove is not known (see _SpanProfile.doubt).
+        self._timing_cov = c.span.doubt(m.t, float(c.X[2])) if c.span is not None else None
+        try:
+            return self._dispatch(m)
+        finally:
+            self._timing_cov = None
+
+    def _dispatch(self, m) -> bool:
         if isinstance(m, GyroHeading):
             return self._gyro(m)
         if isinstance(m, GyroZeroReset):
@@ -661,6 +697,15 @@ class Estimator:
         P[5, 5] += cfg.wheel_scale_rw ** 2 * abs(dl)
         P[6, 6] += cfg.wheel_scale_rw ** 2 * abs(dr)
         c.predicted = True
+        span = m.span if isinstance(m, _SpanPiece) else None
+        c.span = span
+        if span is not None and m.t >= span.t1:
+            # Where the span ended depends on when the robot drove in it, which the ticks do not
+            # say: added once, with its last piece (so every replay of it adds it again, once).
+            # Skipped below 1 % of the variance the increment's own travel noise adds.
+            doubt = span.endpoint_doubt(negligible=0.01 * (k2 * (abs(dl) + abs(dr)) + f2))
+            if doubt is not None:
+                P[:2, :2] += doubt
         if c.tentative is not None and c.tentative.get("fallback") is not None:
             # The pose before a staff set-pose keeps moving with the robot, for a roll-back.
             fb = c.tentative["fallback"]

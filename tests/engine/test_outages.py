@@ -431,3 +431,28 @@ def test_outage_beyond_the_replay_bound_keeps_memory_bounded_and_the_covariance_
     assert pose["mode"] == TRACKING
     assert nees(pose, world) < 11.34
     assert errors(pose, world)[1] < math.radians(1.0)
+
+
+@pytest.mark.parametrize("gyro", [True, False], ids=["gyro", "no-gyro"])
+@pytest.mark.parametrize("delay", [0.3, 1.0], ids=["before-wheels-back", "after-wheels-back"])
+def test_a_late_fix_inside_an_outage_gives_the_in_order_estimate(delay, gyro):
+    """Vision is late (a sign read at 4.0 s, during a 3.0–4.6 s wheel outage, handed over `delay`
+    s later — before or after the wheels are back): the estimate must be the one the in-order
+    stream gives, timing doubt included — a late fix is not trusted more than a timely one."""
+    outage = (3.0, 4.6)
+    world = Circle()
+    t_fix = 4.0
+    kw = dict(outage=outage, fixes_every=None, extra=[(t_fix, "sign")])
+    if not gyro:
+        kw["gyro_outage"] = (2.99, 4.6)
+    items = Feed(world, 10).stream(6.0, **kw)
+    fix = next(m for m in items if isinstance(m, (LandmarkFix, MultiLandmarkFix)))
+    late = [m for m in items if m is not fix]
+    at = next(i for i, m in enumerate(late) if m.t > t_fix + delay)
+    late.insert(at, fix)
+    in_order, _ = run(items, world)
+    delayed, _ = run(late, world)
+    a, b = in_order.pose(), delayed.pose()
+    assert np.allclose([a["x"], a["y"], a["yaw"]], [b["x"], b["y"], b["yaw"]], atol=1e-9)
+    assert np.allclose(a["cov"], b["cov"], atol=1e-12)
+    assert any(abs(f["t"] - t_fix) < 1e-9 for f in delayed.fixes)
