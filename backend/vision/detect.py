@@ -36,6 +36,7 @@ MIN_SATURATION = 100
 MIN_VALUE = 60
 MIN_RADIUS_PX = 6.0
 MAX_RADIUS_PX = 220.0
+STRUCTURE_SAMPLES_ACROSS = 48  # pixels sampled across a sign's diameter for the ring-structure checks
 MIN_AXIS_RATIO = 0.33  # a sign turned 60° still shows b/a ≈ 0.5; perspective and blur lower it a bit
 
 
@@ -353,12 +354,15 @@ def _structure(hsv, mask, c, a, b, th, why=None):
         if why is not None:
             why.append(f"roi ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
         return None
-    yy, xx = np.mgrid[y0:y1, x0:x1]
+    # A large sign's fractions are measured on every k-th pixel (≥ STRUCTURE_SAMPLES_ACROSS across
+    # the sign): the same statistics at a fraction of the cost.
+    k = max(1, int(2 * a // STRUCTURE_SAMPLES_ACROSS))
+    yy, xx = np.mgrid[y0:y1:k, x0:x1:k]
     pts = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
     rho = _normalized_radius(pts, c, a, b, th).reshape(yy.shape)
-    m = mask[y0:y1, x0:x1] > 0
-    s = hsv[y0:y1, x0:x1, 1].astype(np.float32)
-    v = hsv[y0:y1, x0:x1, 2].astype(np.float32)
+    m = mask[y0:y1:k, x0:x1:k] > 0
+    s = hsv[y0:y1:k, x0:x1:k, 1].astype(np.float32)
+    v = hsv[y0:y1:k, x0:x1:k, 2].astype(np.float32)
 
     annulus = (rho > 0.82) & (rho < 0.95)
     if annulus.sum() < 8:

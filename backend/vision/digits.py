@@ -44,6 +44,7 @@ def _grey(rgba: np.ndarray) -> np.ndarray:
 
 
 _yy, _xx = np.mgrid[0:_VIEW, 0:_VIEW]
+_SEG_BAND = (np.abs(_yy - (_VIEW - 1) / 2.0) <= SEG_BAND_ROWS) & (np.abs(_xx - (_VIEW - 1) / 2.0) <= SEG_MAX_X)
 _TEXT_AREA = np.hypot(_xx - (_VIEW - 1) / 2.0, _yy - (_VIEW - 1) / 2.0) <= 22.0  # inside the white disk
 
 
@@ -92,9 +93,7 @@ def ink_width_range(n_digits: int) -> tuple[int, int]:
 
 def segment(view: np.ndarray) -> tuple[int | None, float]:
     """(digit count or None, ink width px) of a centred canonical view (float, 52×52)."""
-    c = (_VIEW - 1) / 2.0
-    yy, xx = np.mgrid[0:_VIEW, 0:_VIEW]
-    band = (np.abs(yy - c) <= SEG_BAND_ROWS) & (np.abs(xx - c) <= SEG_MAX_X)
+    band = _SEG_BAND
     vals = view[band]
     lo, hi = float(vals.min()), float(vals.max())
     p_ink, p_paper = np.percentile(vals, [1.0, 95.0])

@@ -35,8 +35,7 @@ except ImportError:  # pragma: no cover - only before geometry lands
         return np.array([x, y, z]), J @ C @ J.T
 
 MIN_NCC = 0.6         # a weaker peak is not the same sign
-COARSE_PEAKS = 3      # coarse (unmasked) NCC peaks refined with the disk mask
-REFINE_HALF_WIDTH = 3 # px either side of a coarse peak searched with the mask
+COARSE_RADIUS_PX = 12.0  # signs larger than 2× this are first searched at reduced resolution
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
 
 
@@ -80,38 +79,38 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
             return None, 0.0
         x0, x1, y0, y1 = int(round(u)) - m, int(round(u)) + m + 1, int(round(v)) - m, int(round(v)) + m + 1
     templ = left_grey[y0:y1, x0:x1]
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    S = det.shape_matrix()
-    d = np.stack([xx - u, yy - v], axis=-1) @ np.linalg.inv(S).T
-    mask = (np.hypot(d[..., 0], d[..., 1]) <= 1.0).astype(np.uint8)
+    Si = np.linalg.inv(det.shape_matrix())
+    Q = Si.T @ Si  # |S⁻¹·(x − c)|² ≤ 1 inside the sign's disk
+    dx = (np.arange(x0, x1) - u)[None, :]
+    dy = (np.arange(y0, y1) - v)[:, None]
+    mask = (Q[0, 0] * dx * dx + 2.0 * Q[0, 1] * dx * dy + Q[1, 1] * dy * dy <= 1.0).astype(np.uint8)
     if mask.sum() < 20:
         return None, 0.0
     dmax = int(min(np.ceil(max_disparity), x0))
     strip = right_grey[y0:y1, x0 - dmax:x1]
     if strip.shape[1] < templ.shape[1] + 2:
         return None, 0.0
-    # Coarse: the unmasked square patch over the whole range (OpenCV's fast FFT path); the masked
-    # NCC, which ignores the background at another depth, then decides among the coarse peaks only.
-    coarse = cv2.matchTemplate(strip, templ, cv2.TM_CCOEFF_NORMED)[0]
-    coarse = np.nan_to_num(coarse, nan=-1.0, posinf=-1.0, neginf=-1.0)
-    peaks = _local_maxima(coarse, COARSE_PEAKS)
-    best = None
     tw = templ.shape[1]
-    for k0 in peaks:
-        a0, a1 = max(0, k0 - REFINE_HALF_WIDTH), min(coarse.size, k0 + REFINE_HALF_WIDTH + 1)
-        res = _masked_ncc(strip[:, a0:a1 + tw - 1], templ, mask)
-        k = int(np.argmax(res))
-        if best is None or res[k] > best[1]:
-            best = (a0 + k, float(res[k]), res, k, a0, a1)
-    k_abs, peak, res, k, a0, a1 = best
-    if peak < MIN_NCC or k_abs == 0 or k_abs == coarse.size - 1:
+    n_off = strip.shape[1] - tw + 1
+    f = int(det.radius_px // COARSE_RADIUS_PX)
+    a0 = 0
+    if f >= 2:
+        # A large sign: find the peak at 1/f resolution, then the full-resolution masked NCC (the
+        # same numbers as over the whole range) only around it.
+        hs, ws = templ.shape[0] // f, tw // f
+        small = lambda img, w: cv2.resize(img[:hs * f, :w * f], (w, hs), interpolation=cv2.INTER_AREA)
+        coarse = masked_ncc_row(small(strip, strip.shape[1] // f), small(templ, ws),
+                                (small(mask.astype(np.float32), ws) > 0.5).astype(np.uint8))
+        kc = int(np.argmax(coarse)) * f
+        a0, a1 = max(0, kc - 2 * f - 2), min(n_off, kc + 2 * f + 3)
+        strip = strip[:, a0:a1 + tw - 1]
+    res = masked_ncc_row(strip, templ, mask)
+    k = int(np.argmax(res))
+    peak = float(res[k])
+    if peak < MIN_NCC or a0 + k == 0 or a0 + k == n_off - 1:
         return None, peak
-    if k == 0 or k == res.size - 1:  # the peak sits on the refinement window's edge: widen once
-        a0, a1 = max(0, k_abs - 2), min(coarse.size, k_abs + 3)
-        res = _masked_ncc(strip[:, a0:a1 + tw - 1], templ, mask)
-        k = k_abs - a0
-        if not 0 < k < res.size - 1 or res[k] < res.max():
-            return None, peak
+    if k == 0 or k == res.size - 1:
+        return None, peak  # the coarse peak was not this one's neighbourhood: no reliable match
     a, b, c = res[k - 1], res[k], res[k + 1]
     den = a - 2 * b + c
     off = 0.5 * (a - c) / den if den < 0 else 0.0
@@ -119,28 +118,27 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
     return float(dmax - (a0 + k + off)), peak
 
 
-def _masked_ncc(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Zero-mean NCC over the mask's pixels of `templ` at each horizontal offset in `strip` (same
-    rows): TM_CCOEFF_NORMED with a mask, for the few offsets of a refinement window."""
-    m = mask.astype(bool)
-    t = templ[m].astype(np.float32)
-    t = t - t.mean()
-    windows = sliding_window_view(strip, templ.shape)[0]          # (offsets, h, w)
-    W = windows[:, m].astype(np.float32)                          # (offsets, mask pixels)
-    W = W - W.mean(axis=1, keepdims=True)
-    den = np.linalg.norm(W, axis=1) * max(float(np.linalg.norm(t)), 1e-6)
-    return np.where(den > 1e-6, (W @ t) / np.maximum(den, 1e-6), -1.0)
-
-
-def _local_maxima(x: np.ndarray, count: int) -> list[int]:
-    """Indices of the `count` highest local maxima of a 1-D curve."""
-    if x.size < 3:
-        return [int(np.argmax(x))]
-    inner = (x[1:-1] >= x[:-2]) & (x[1:-1] >= x[2:])
-    idx = np.flatnonzero(inner) + 1
-    edges = [i for i in (0, x.size - 1) if x[i] >= x[min(max(i + (1 if i == 0 else -1), 0), x.size - 1)]]
-    idx = np.concatenate([idx, np.array(edges, int)])
-    return [int(i) for i in idx[np.argsort(-x[idx])][:count]]
+def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Zero-mean NCC over the mask's pixels of `templ` at every horizontal offset in `strip` (same
+    rows): what TM_CCOEFF_NORMED with a mask computes (OpenCV's masked mode is many times slower),
+    from three plain correlations. With t the template minus its masked mean (0
+    off the mask), NCC(k) = Σ W_k·t / sqrt((Σ_m W_k² − (Σ_m W_k)²/n) · Σ t²)."""
+    m = mask.astype(np.float32)
+    n = float(m.sum())
+    templ = templ.astype(np.float32)
+    t = (templ - float((templ * m).sum()) / n) * m
+    st2 = float((t * t).sum())
+    S = strip.astype(np.float32)
+    S = S - float(S.mean())  # smaller magnitudes: the variance below is a difference of sums
+    # Direct sums over the sliding windows: for these small, one-row searches faster than
+    # matchTemplate's DFT set-up.
+    W = sliding_window_view(S, t.shape)[0]                    # (offsets, h, w), a view
+    num = np.tensordot(W, t, axes=([1, 2], [0, 1]))
+    s1 = np.tensordot(W, m, axes=([1, 2], [0, 1]))
+    s2 = np.tensordot(sliding_window_view(S * S, t.shape)[0], m, axes=([1, 2], [0, 1]))
+    var = s2 - s1 * s1 / n
+    ok = var > 1e-6 * max(float(var.max()), 1e-6)
+    return np.where(ok, num / np.sqrt(np.maximum(var, 1e-12) * max(st2, 1e-12)), -1.0)
 
 
 def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration, numbers=None,

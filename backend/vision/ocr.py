@@ -75,6 +75,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 from backend.vision import digits as _digits
 from backend.vision import signs as _signs
@@ -96,7 +97,6 @@ DIGIT_MARGIN = 0.20           # per-digit relative margin μ_d at radius ≥ DIG
 DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
 DIGIT_MARGIN_RADIUS_PX = 22.0
 DIGIT_MARGIN_SPAN_PX = 10.0
-DIGIT_IMAGE_SIGMAS = (0.45, 0.8, 1.2)  # candidate camera blurs, image px (as for whole signs); each digit takes its own
 READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
 # Occlusion-aware reading: a sign is read only when it is wholly visible. A partly covered sign can
 # look exactly like another number (a "9" whose lower arc is hidden by a nearer sign is a "6"'s
@@ -121,7 +121,11 @@ STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
 STAGE2_TOP = 12
+SIGMA_TRIAL_TOP = STAGE2_TOP       # the template blur is chosen on all of stage 1's best
+IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px
 SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
+_STAGE1_VIEWS = [int(np.argmin(np.abs(STAGE2_ROTATIONS - r))) for r in STAGE1_ROTATIONS]
+_ROTATION_CS = [(float(np.cos(r)), float(np.sin(r))) for r in STAGE2_ROTATIONS]
 
 
 def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -190,6 +194,20 @@ def rectify_sign(grey: np.ndarray, center, shape_matrix: np.ndarray, rotation: f
     M = np.hstack([A, (np.asarray(center, float) - A @ np.array([mid, mid])).reshape(2, 1)])
     return cv2.warpAffine(grey, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
+
+
+def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray) -> np.ndarray:
+    """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane rotation."""
+    c0 = np.asarray(center, float)
+    n = 2 * (_HALF + _PAD)
+    mid = n / 2.0 - 0.5
+    out = np.empty((len(STAGE2_ROTATIONS), n, n), np.float32)
+    for i, (c, s) in enumerate(_ROTATION_CS):
+        A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
+        M = np.hstack([A, (c0 - A @ np.array([mid, mid])).reshape(2, 1)])
+        cv2.warpAffine(grey, M, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REPLICATE)
+    return out
 
 
 def _crop(number: int) -> np.ndarray:
@@ -331,12 +349,12 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers)
     if views is None:
         return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0)
-    centred = views[len(views) // 2]
+    centred = views[len(views) // 2]  # rotation 0
     seg, width = _digits.segment(centred)
     k = seg if seg is not None else (len(str(number)) if number is not None else None)
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
-    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in DIGIT_IMAGE_SIGMAS]
-    reads = _digits.read_digits(np.stack(views), k, sigmas) if k is not None else []
+    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
+    reads = _digits.read_digits(views, k, sigmas) if k is not None else []
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma)
 
 
@@ -344,14 +362,10 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    views = [rectify_sign(grey, center, shape_matrix, r) for r in STAGE2_ROTATIONS]
+    views = rectify_views(grey, center, shape_matrix)
     # Stage 1: blurred, centred, three rotations.
-    s1_obs = []
-    for r in STAGE1_ROTATIONS:
-        k = int(np.argmin(np.abs(STAGE2_ROTATIONS - r)))
-        v = cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD]
-        s1_obs.append(v.ravel()[_MASK_IDX])
-    O1 = np.stack(s1_obs)
+    O1 = np.stack([cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD].ravel()[_MASK_IDX]
+                   for k in _STAGE1_VIEWS])
     if np.max(O1.std(axis=1)) < 2.0:
         return None, 0.0, 0.0, None, None  # a blank disk: nothing printed to read
     O1 = _normalise_rows(O1).astype(np.float32)
@@ -359,20 +373,17 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
-    obs = []
     n = 2 * _HALF
-    for vb in views:
-        for dy in SHIFTS:
-            for dx in SHIFTS:
-                obs.append(vb[dy:dy + n, dx:dx + n].ravel()[_MASK_IDX])
-    O2 = _normalise_rows(np.stack(obs)).astype(np.float32)
+    win = sliding_window_view(views, (n, n), axis=(1, 2))[:, SHIFTS[0]:SHIFTS[-1] + 1, SHIFTS[0]:SHIFTS[-1] + 1]
+    O2 = _normalise_rows(win.reshape(-1, n * n)[:, _MASK_IDX]).astype(np.float32)
     top_numbers = [int(bank.numbers[i]) for i in top]
-    # The template blur that best matches the observation: the camera's blur in canonical pixels.
+    # The template blur that best matches the observation (the camera's blur in canonical pixels),
+    # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     sigma, s2 = None, None
-    for image_sigma in (0.45, 0.8, 1.2):
+    for image_sigma in IMAGE_SIGMAS:
         sig = float(np.clip(image_sigma * to_canon, 0.4, 4.0))
-        sc = _mm(_templates(top_numbers, sig), O2).max(axis=1)
+        sc = _mm(_templates(top_numbers[:SIGMA_TRIAL_TOP], sig), O2).max(axis=1)
         if s2 is None or sc.max() > s2.max():
             sigma, s2 = sig, sc
     number = top_numbers[int(np.argmax(s2))]
