@@ -1,5 +1,6 @@
 """Vision bench: ms per 512×384 stereo pair of the whole locate step and of dense disparity, each
-against OpenCV StereoSGBM's dense disparity on the same pairs in the same run.
+against OpenCV StereoSGBM's dense disparity on the same pairs in the same run (interleaved pair
+by pair; wall-clock and the thread's own CPU time, OpenCV held to one thread for both).
 
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
     .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234 --seeds 1] [--zmin 0.5 --zmax 6]
@@ -47,35 +48,47 @@ def _pairs(n, seed):
     return out
 
 
-def _time(fn, pairs, repeat=1):
-    times = []
-    for left, right in pairs:
-        for _ in range(repeat):
-            t = time.perf_counter()
-            fn(left, right)
-            times.append((time.perf_counter() - t) * 1000)
-    return float(np.median(times))
+def _time_interleaved(steps, pairs, rounds: int = 3):
+    """Per step: (median wall ms, median thread-CPU ms) per pair. Every pair runs every step back
+    to back, round after round, so a shared machine's load falls on all steps alike; thread CPU
+    time (OpenCV held to one thread) is what each step itself costs, whoever else runs."""
+    wall = {name: [] for name, _fn, _sub in steps}
+    cpu = {name: [] for name, _fn, _sub in steps}
+    for _ in range(rounds):
+        for i, (left, right) in enumerate(pairs):
+            for name, fn, every in steps:
+                if i % every:
+                    continue
+                t0, c0 = time.perf_counter(), time.thread_time()
+                fn(left, right)
+                wall[name].append((time.perf_counter() - t0) * 1000)
+                cpu[name].append((time.thread_time() - c0) * 1000)
+    return {name: (float(np.median(wall[name])), float(np.median(cpu[name]))) for name in wall}
 
 
 def bench(n_pairs: int, seed: int) -> None:
+    cv2.setNumThreads(1)  # a fair single-core comparison: StereoSGBM would otherwise use both cores
     pairs = _pairs(n_pairs, seed)
     map_numbers = list(range(1, 60))  # a restaurant's tables: the pipeline passes the map's numbers
     ocr.template_bank(map_numbers)
     ocr.template_bank(None)
-    locate(*pairs[0], CALIB, numbers=map_numbers)  # warm caches
-    rows = [
-        ("locate (map's 59 numbers)", _time(lambda l, r: locate(l, r, CALIB, numbers=map_numbers), pairs, 3)),
-        ("locate (all 999 numbers)", _time(lambda l, r: locate(l, r, CALIB), pairs, 1)),
-        ("detect only (left image)", _time(lambda l, r: detect(l), pairs, 3)),
-        ("dense NCC disparity (64 d)", _time(lambda l, r: dense_disparity(l, r, 64), pairs[:5], 1)),
-        ("StereoSGBM (64 d)", _time(lambda l, r: sgbm_disparity(l, r, 64), pairs[:5], 1)),
+    for left, right in pairs:  # warm caches (templates of the numbers seen)
+        locate(left, right, CALIB, numbers=map_numbers)
+    steps = [
+        ("locate (map's 59 numbers)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers), 1),
+        ("locate (all 999 numbers)", lambda l, r: locate(l, r, CALIB), 1),
+        ("detect only (left image)", lambda l, r: detect(l), 1),
+        ("StereoSGBM (64 d)", lambda l, r: sgbm_disparity(l, r, 64), 1),
+        ("dense NCC disparity (64 d)", lambda l, r: dense_disparity(l, r, 64), 4),
     ]
-    sgbm = rows[-1][1]
+    res = _time_interleaved(steps, pairs)
+    sgbm_wall, sgbm_cpu = res["StereoSGBM (64 d)"]
     load = os.getloadavg()[0]
-    print(f"# {n_pairs} pairs 512x384 with 1-3 signs, seed {seed}; load average {load:.1f} on {os.cpu_count()} cores")
-    print(f"{'step':30s} {'ms/pair':>9s} {'SGBM/step':>10s}")
-    for name, ms in rows:
-        print(f"{name:30s} {ms:9.2f} {sgbm / ms:10.2f}x")
+    print(f"# {n_pairs} pairs 512x384 with 1-3 signs, seed {seed}; load average {load:.1f} on {os.cpu_count()} cores; "
+          f"OpenCV 1 thread")
+    print(f"{'step':30s} {'wall ms':>8s} {'SGBM/step':>10s} {'CPU ms':>8s} {'SGBM/step':>10s}")
+    for name, (w, c) in res.items():
+        print(f"{name:30s} {w:8.2f} {sgbm_wall / w:9.2f}x {c:8.2f} {sgbm_cpu / max(c, 1e-6):9.2f}x")
 
 
 def _reader_samples(samples: int, seed: int, zmin: float, zmax: float):

@@ -90,6 +90,27 @@ def _ellipse_params(box) -> tuple[np.ndarray, float, float, float]:
     return np.array([cx, cy]), a, b, float(np.mod(theta + np.pi / 2, np.pi) - np.pi / 2)
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array by partial sort (np.median's generality costs more than the sort here)."""
+    x = np.asarray(x, np.float64).ravel()
+    n = x.size
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    p = np.partition(x, (h - 1, h))
+    return float(0.5 * (p[h - 1] + p[h]))
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    """np.percentile (linear interpolation) of a 1-D array by partial sort."""
+    x = np.asarray(x, np.float64).ravel()
+    pos = (x.size - 1) * q / 100.0
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, x.size - 1)
+    p = np.partition(x, (lo, hi))
+    return float(p[lo] + (pos - lo) * (p[hi] - p[lo]))
+
+
 def _normalized_radius(pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float) -> np.ndarray:
     d = pts - c
     ct, st = np.cos(theta), np.sin(theta)
@@ -271,7 +292,7 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
     else:
         scale = float((np.sqrt(a * b) + 0.5) / np.sqrt(a * b))  # typical blur bias of half a pixel
 
-    fit_q = float(np.clip(1.0 - np.median(res) / tol, 0, 1))
+    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
     edge = inner_cov if inner_fit is not None else coverage
     return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge)
 
@@ -298,7 +319,7 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     # the hole's edge sits about half a pixel outside the true inner edge (blur shrinks the mask)
     k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
     outer = (ci, ai * k, bi * k, thi)
-    fit_q = float(np.clip(1.0 - np.median(res) / tol, 0, 1))
+    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
     return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
 
 
@@ -398,8 +419,8 @@ def _structure(hsv, mask, c, a, b, th, why=None):
         return None  # a violet disk, not a ring
     v_in = v[inside]
     s_in = s[inside]
-    v_ring = float(np.median(v[annulus & m])) if (annulus & m).any() else 255.0
-    v_ref = float(np.percentile(v_in, 90))
+    v_ring = _median(v[annulus & m]) if (annulus & m).any() else 255.0
+    v_ref = _percentile(v_in, 90.0)
     if v_ref < 0.55 * v_ring:
         if why is not None:
             why.append(f"inside not bright ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")

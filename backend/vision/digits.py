@@ -91,12 +91,26 @@ def ink_width_range(n_digits: int) -> tuple[int, int]:
     return int(min(widths)), int(max(widths))
 
 
+def _percentiles(x: np.ndarray, qs) -> list[float]:
+    """np.percentile (linear interpolation) by one partial sort."""
+    x = np.asarray(x, np.float64).ravel()
+    pos = [(x.size - 1) * q / 100.0 for q in qs]
+    idx = sorted({int(np.floor(p)) for p in pos} | {min(int(np.floor(p)) + 1, x.size - 1) for p in pos})
+    part = np.partition(x, idx)
+    out = []
+    for p in pos:
+        lo = int(np.floor(p))
+        hi = min(lo + 1, x.size - 1)
+        out.append(float(part[lo] + (p - lo) * (part[hi] - part[lo])))
+    return out
+
+
 def segment(view: np.ndarray) -> tuple[int | None, float]:
     """(digit count or None, ink width px) of a centred canonical view (float, 52×52)."""
     band = _SEG_BAND
     vals = view[band]
     lo, hi = float(vals.min()), float(vals.max())
-    p_ink, p_paper = np.percentile(vals, [1.0, 95.0])
+    p_ink, p_paper = _percentiles(vals, (1.0, 95.0))
     if p_paper - p_ink < SEG_MIN_CONTRAST * max(float(p_paper), 1.0):
         return None, 0.0  # no ink darker than the paper by more than noise: nothing printed to count
     u8 = np.clip((view - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
@@ -143,27 +157,42 @@ class DigitRead:
     runner_up: str
 
 
+@lru_cache(maxsize=64)
+def _cell_gather(n_digits: int, position: int) -> np.ndarray:
+    """Flat indices into a (52×52) view of the cell's pixels at every shift (±_PAD): (shifts, cell px)."""
+    cell = layout(n_digits)[position]
+    yy, xx = np.mgrid[cell.y0:cell.y1, cell.x0:cell.x1]
+    return np.stack([(yy + dy).ravel() * _VIEW + (xx + dx).ravel()
+                     for dy in range(-_PAD, _PAD + 1) for dx in range(-_PAD, _PAD + 1)])
+
+
+@lru_cache(maxsize=4096)
+def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray]:
+    """The cell's digit templates at each blur of `sigma_qs`, stacked (len(sigma_qs)·digits, px)."""
+    parts = [_digit_templates(n_digits, position, q, leading) for q in sigma_qs]
+    return parts[0][0], np.ascontiguousarray(np.vstack([p[1] for p in parts]))
+
+
 def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
     """Each digit of an `n_digits` layout in the canonical views (R, 52, 52): best digit, S, margin.
 
     margin = min over rivals c of (S_best − S_c) / (1 − NCC(T_best, T_c)), as for whole signs (ocr).
     `sigmas`: candidate template blurs (canonical px); each cell takes the one its best digit fits best.
     """
+    flat = views.reshape(len(views), -1)
+    qs = tuple(int(round(s * 20.0)) for s in sigmas)
     out = []
-    for j, cell in enumerate(layout(n_digits)):
-        h, w = cell.y1 - cell.y0, cell.x1 - cell.x0
-        win = sliding_window_view(views, (h, w), axis=(1, 2))
-        obs = win[:, cell.y0 - _PAD:cell.y0 + _PAD + 1, cell.x0 - _PAD:cell.x0 + _PAD + 1]
-        O = _normalise(obs.reshape(-1, h * w).astype(np.float32))
-        best = None
-        for sigma in sigmas:
-            digits, Tq = _digit_templates(n_digits, j, int(round(sigma * 20.0)), j == 0)
-            Sq = (Tq @ O.T).max(axis=1)
-            if best is None or Sq.max() > best[1].max():
-                best = (Tq, Sq)
-        T, S = best
+    for j in range(n_digits):
+        idx = _cell_gather(n_digits, j)
+        O = _normalise(flat[:, idx].reshape(-1, idx.shape[1]))
+        digits, T_all = _stacked_templates(n_digits, j, qs, j == 0)
+        nd = len(digits)
+        S_all = (T_all @ O.T).max(axis=1).reshape(len(qs), nd)
+        b = int(np.argmax(S_all.max(axis=1)))  # the blur whose best digit fits best
+        S = S_all[b]
+        T = T_all[b * nd:(b + 1) * nd]
         k = int(np.argmax(S))
-        rivals = np.arange(len(digits)) != k
+        rivals = np.arange(nd) != k
         t = (S[k] - S[rivals]) / np.maximum(1.0 - T[rivals] @ T[k], 1e-3)
         r = int(np.flatnonzero(rivals)[int(np.argmin(t))])
         out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r]))

@@ -141,6 +141,9 @@ def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 _yy, _xx = np.mgrid[0:2 * _HALF, 0:2 * _HALF]
 _MASK = np.hypot(_xx - (_HALF - 0.5), _yy - (_HALF - 0.5)) <= READ_RADIUS
 _MASK_IDX = np.flatnonzero(_MASK.ravel())
+# The read mask's pixels in a (52×52) view for each registration shift (dy, dx): one gather per view.
+_SHIFTED_MASK_IDX = np.stack([(np.nonzero(_MASK)[0] + dy) * (2 * (_HALF + _PAD)) + np.nonzero(_MASK)[1] + dx
+                              for dy in SHIFTS for dx in SHIFTS])
 
 
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
@@ -373,9 +376,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
-    n = 2 * _HALF
-    win = sliding_window_view(views, (n, n), axis=(1, 2))[:, SHIFTS[0]:SHIFTS[-1] + 1, SHIFTS[0]:SHIFTS[-1] + 1]
-    O2 = _normalise_rows(win.reshape(-1, n * n)[:, _MASK_IDX]).astype(np.float32)
+    O2 = _normalise_rows(views.reshape(len(views), -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
     top_numbers = [int(bank.numbers[i]) for i in top]
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
