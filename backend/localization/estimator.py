@@ -24,9 +24,12 @@ silently dropped. Modes:
   position standard deviation under 2 cm.
 
 Past the paper: late fixes are applied at their capture time (a short history of states is
-kept and the later odometry re-applied); when K consecutive fixes fail the gate but agree
-with each other (a kidnapped robot, or an estimate gone wrong) the filter re-initialises
-from them; a staff "set pose" is tentative until the next fixes confirm it, and is rolled
+kept and the later odometry re-applied); an odometry increment that arrives after measurements
+stamped inside it — above all the one ending a wheel outage, whose cumulative ticks carry the
+whole gap — is replayed from the state at its start, piecewise under them (`_replay_span`), so
+the gyro's turn during the gap is not added again by the wheels'; when K consecutive fixes
+fail the gate but agree with each other (a kidnapped robot, or an estimate gone wrong) the
+filter re-initialises from them; a staff "set pose" is tentative until the next fixes confirm it, and is rolled
 back if they reject it.
 
 State: X = [x, y, yaw, b, w, s_l, s_r] in `map`; the gyro reads yaw + b, b drifts at rate

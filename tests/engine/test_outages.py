@@ -456,3 +456,22 @@ def test_a_late_fix_inside_an_outage_gives_the_in_order_estimate(delay, gyro):
     assert np.allclose([a["x"], a["y"], a["yaw"]], [b["x"], b["y"], b["yaw"]], atol=1e-9)
     assert np.allclose(a["cov"], b["cov"], atol=1e-12)
     assert any(abs(f["t"] - t_fix) < 1e-9 for f in delayed.fixes)
+
+
+def test_gyro_silent_while_the_wheels_drive_then_back():
+    """The other way round: the gyro is out for 2 s, the wheels carry the heading alone (its
+    variance grows with their slip), and the gyro's first reading after the gap — an absolute,
+    integrated heading — pulls it back without any turn counted twice."""
+    world = Circle()
+    gap = (3.0, 5.0)
+    items = Feed(world, 11).stream(7.0, gyro_outage=gap, fixes_every=None)
+    est, trace = run(items, world)
+    before = [p for p in trace if p["t"] < gap[0]][-1]
+    end_of_gap = [p for p in trace if p["t"] < gap[1]][-1]
+    after = [p for p in trace if p["t"] > gap[1] + 0.05][0]
+    assert end_of_gap["mode"] == TRACKING                      # wheels kept predicting
+    assert end_of_gap["cov"][8] > 2 * before["cov"][8]
+    assert nees(end_of_gap, world) < 11.34
+    assert after["cov"][8] < 0.5 * end_of_gap["cov"][8]
+    assert errors(after, world)[1] < math.radians(1.0) and nees(after, world) < 11.34
+    assert est.accepted["odometry_outage_replayed"] == 0
