@@ -54,9 +54,12 @@ class StreamRegistry:
 
     def sent(self, key: int) -> None:
         with self._lock:
-            entry = self._open[key]
-            entry["batches"] += 1
-            entry["waiting_since"] = time.monotonic()
+            self._open[key]["batches"] += 1
+
+    def waiting(self, key: int) -> None:
+        """The rate cap would send now; the client has not confirmed the last batch yet."""
+        with self._lock:
+            self._open[key]["waiting_since"] = time.monotonic()
 
     def confirmed(self, key: int) -> None:
         with self._lock:
@@ -204,7 +207,7 @@ async def stream(ws: WebSocket) -> None:
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for task in done:
-            exc = task.exception()
+            exc = None if task.cancelled() else task.exception()
             if exc is not None and not isinstance(exc, (WebSocketDisconnect, ConnectionError, RuntimeError, OSError)):
                 log.debug("websocket closed: %r", exc)   # e.g. the server library's own "connection closed"
     finally:
@@ -229,8 +232,12 @@ async def _send_paced(ws: WebSocket, sub, rate_hz: float, flow, registry: Stream
         confirmed = asyncio.ensure_future(flow.confirm())
         try:
             await asyncio.sleep(max(0.0, due - loop.time()))
+            if not confirmed.done():
+                registry.waiting(key)
             await confirmed              # the pong's round trip overlaps the rate cap's wait
         finally:
+            if confirmed.done() and not confirmed.cancelled():
+                confirmed.exception()    # retrieved: a lost connection is the reader's to report
             confirmed.cancel()
         registry.confirmed(key)
 
