@@ -70,3 +70,21 @@ def test_a_refused_rate_is_a_json_422_before_the_handshake(svc):
         with svc.client.websocket_connect("/api/ws?rate=500"):
             pass
     assert refused.value.status_code == 422 and "between 0.5 and 62.5" in refused.value.json()["detail"]
+
+
+def test_stream_registry_counts_a_client_as_waiting_only_past_its_rate_wait():
+    from backend.api.ws import StreamRegistry
+
+    reg = StreamRegistry()
+    fast, slow = reg.open("ping", 20.0), reg.open("rate", 0.5)
+    reg.sent(fast)
+    reg.sent(slow)                        # sleeping out its 2 s period: not waiting for anyone
+    reg.waiting(fast)                     # due again, its pong not back
+    time.sleep(0.12)
+    snap = reg.snapshot(slow_after_s=0.1)
+    assert snap["clients"] == 2 and snap["by_flow"] == {"ping": 1, "rate": 1}
+    assert snap["waiting_over_1s"] == 1 and snap["longest_wait_s"] >= 0.1
+    reg.confirmed(fast)
+    reg.close(slow)
+    assert reg.snapshot(slow_after_s=0.1) == {"clients": 1, "by_flow": {"ping": 1}, "waiting_over_1s": 0,
+                                             "longest_wait_s": 0.0}
