@@ -4,6 +4,7 @@ by pair; wall-clock and the thread's own CPU time, OpenCV held to one thread for
 
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
     .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234 --seeds 1] [--zmin 0.5 --zmax 6]
+    .venv/bin/python bench/vision.py --stereo-noise [--samples 60] [--seed 3000 --seeds 2]
 
 The second form is the λ/μ calibration procedure documented in backend/vision/ocr.py: it prints the
 misreads and read rates of candidate rules on freshly rendered signs.
@@ -156,18 +157,53 @@ def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, 
               f"read2-4m {(acc & whole_ok)[mid].mean():.3f}  read>4m {(acc & whole_ok)[z >= 4].mean():.3f}")
 
 
+def stereo_noise(samples: int, seeds) -> None:
+    """The measurement behind locate.measurement_sigmas: centre and disparity errors of single
+    rendered signs with known truth, by radius, and the NEES of the reported 3D covariance."""
+    rows = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        for _ in range(samples):
+            z = rng.uniform(0.6, 5.0)
+            u, v = rng.uniform(80, 432), rng.uniform(80, 304)
+            p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
+            cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.8, 1.25), noise_sigma=rng.uniform(0, 5),
+                        blur_sigma=rng.uniform(0, 1.0), jpeg_quality=int(rng.integers(60, 95)),
+                        right_gain=rng.uniform(0.9, 1.1))
+            sign = (int(rng.integers(1, 1000)), facing_camera(p, yaw=rng.uniform(-1.0, 1.0), aim=True), 0.3)
+            left, right = render_stereo_pair(CALIB, [sign], rng=rng, conditions=cond)
+            uv = project_point(CALIB, p)
+            for o in locate(left, right, CALIB):
+                if o.position is not None and np.hypot(o.center_px[0] - uv[0], o.center_px[1] - uv[1]) < 5:
+                    e = o.position - p
+                    rows.append((o.radius_px, o.center_px[0] - uv[0], o.center_px[1] - uv[1],
+                                 o.disparity - CALIB.fx * CALIB.baseline / p[2], float(e @ np.linalg.solve(o.cov, e))))
+    a = np.array(rows)
+    print(f"# {len(a)} signs (seeds {list(seeds)}); NEES mean {a[:, 4].mean():.2f} (chi2_3: 3), median "
+          f"{np.median(a[:, 4]):.2f} (2.37), p90 {np.percentile(a[:, 4], 90):.2f} (6.25)")
+    for lo, hi in ((0, 15), (15, 25), (25, 50), (50, 1000)):
+        m = (a[:, 0] >= lo) & (a[:, 0] < hi)
+        if m.any():
+            print(f"radius {lo:3d}-{hi:<4d} n {int(m.sum()):3d}  centre rms {np.sqrt(np.mean(a[m, 1:3] ** 2)):.3f} px  "
+                  f"disparity rms {np.sqrt(np.mean(a[m, 3] ** 2)):.3f} px, robust {np.median(np.abs(a[m, 3])) / 0.6745:.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--calibrate-reader", action="store_true")
+    ap.add_argument("--stereo-noise", action="store_true", help="measure the centre/disparity noise and the NEES")
     ap.add_argument("--samples", type=int, default=400)
     ap.add_argument("--zmin", type=float, default=0.5)
     ap.add_argument("--zmax", type=float, default=6.0)
     ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
     ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
     args = ap.parse_args()
-    if args.calibrate_reader:
+    if args.stereo_noise:
+        seed = args.seed if args.seed != 3 else 3000
+        stereo_noise(args.samples if args.samples != 400 else 60, range(seed, seed + args.seeds))
+    elif args.calibrate_reader:
         seed = args.seed if args.seed != 3 else 1234
         calibrate_reader(args.samples, range(seed, seed + args.seeds), args.zmin, args.zmax, args.dump)
     else:

@@ -36,6 +36,11 @@ except ImportError:  # pragma: no cover - only before geometry lands
 
 MIN_NCC = 0.6         # a weaker peak is not the same sign
 COARSE_RADIUS_PX = 12.0  # signs larger than 2× this are first searched at reduced resolution
+CENTRE_SIGMA_PX = 0.35          # σ of the sign centre (u, v), px
+DISPARITY_SIGMA_FLOOR = 0.035   # σ of a sign's sub-pixel NCC disparity, px
+DISPARITY_SIGMA_PER_NCC = 0.5   # … plus this per unit the NCC peak falls short of 1
+DISPARITY_SIGMA_PER_PX = 0.0025 # … plus this per px of radius beyond DISPARITY_CLOSE_RADIUS_PX
+DISPARITY_CLOSE_RADIUS_PX = 30.0
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
 
 
@@ -141,6 +146,21 @@ def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np
     return np.where(ok, num / np.sqrt(np.maximum(var, 1e-12) * max(st2, 1e-12)), -1.0)
 
 
+def measurement_sigmas(radius_px: float, ncc_peak: float) -> tuple[float, float]:
+    """(σ of the sign centre's pixel coordinates, σ of its disparity), px, for the covariance.
+
+    Measured on rendered signs with known truth (`bench/vision.py --stereo-noise`, seeds
+    3000–3001, 0.6–5 m, ±57°, gain/gamma/blur ≤ 1 px/noise ≤ 5/JPEG 60–95): the centre's error is
+    ≈ 0.31–0.38 px rms at every size (the ellipse fit averages over the whole edge); the sign's
+    disparity error ≈ 0.036 px rms up to 50 px radius, growing for close signs whose two views
+    differ in foreshortening (≈ 0.12 px robust σ at 50–200 px), which also lowers the NCC peak.
+    """
+    sigma_px = CENTRE_SIGMA_PX
+    sigma_d = float(np.sqrt(DISPARITY_SIGMA_FLOOR ** 2 + (DISPARITY_SIGMA_PER_NCC * (1.0 - ncc_peak)) ** 2
+                            + (DISPARITY_SIGMA_PER_PX * max(radius_px - DISPARITY_CLOSE_RADIUS_PX, 0.0)) ** 2))
+    return sigma_px, sigma_d
+
+
 def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration, numbers=None,
            rectified: bool = False) -> list[SignObservation]:
     """Signs in a raw (or, with `rectified`, already rectified) stereo pair, in the left camera frame.
@@ -170,9 +190,7 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
         disp, peak = sign_disparity(lg, rg, det, max_disp)
         pos = cov = None
         if disp is not None and disp > 0.5:
-            # centre noise grows with blur/size; disparity noise from the NCC peak's sharpness
-            sigma_px = 0.15 + 0.01 * det.radius_px
-            sigma_d = float(np.clip(0.05 + 0.5 * (1.0 - peak), 0.05, 0.5))
+            sigma_px, sigma_d = measurement_sigmas(det.radius_px, peak)
             p, C = backproject(det.center_px[0], det.center_px[1], disp, fx, fy, cx, cy, b,
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
