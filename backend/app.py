@@ -32,7 +32,7 @@ from backend.store.validation import validate_map
 log = logging.getLogger(__name__)
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
 VERSION = "0.1.0"
-NO_MAP = "there is no map yet; the robots start when one is imported (PUT /api/map with If-Match: *)"
+NO_MAP = "there is no map yet; the robots start when one is imported (PUT /api/map)"
 
 
 class PoseRecorder:
@@ -59,7 +59,7 @@ class PoseRecorder:
         for message in batch:
             if message.get("type") != "pose":
                 continue
-            pose = message["data"]
+            pose = {k: v for k, v in message.items() if k != "type"}
             stamp = float(pose["stamp"])
             last = self._last.get(pose["robot"])
             if last is not None and stamp - last < self.period and stamp >= last:

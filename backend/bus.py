@@ -28,8 +28,9 @@ def _to_json(message: dict) -> str:
 
 
 class Subscription:
-    def __init__(self, bus: "Bus", max_events: int = 256):
+    def __init__(self, bus: "Bus", max_events: int = 256, events: bool = True):
         self._bus = bus
+        self._wants_events = events
         self._lock = threading.Lock()
         self._poses: dict[str, tuple[dict, str]] = {}
         self._events: deque[tuple[dict, str]] = deque(maxlen=max_events)
@@ -43,13 +44,15 @@ class Subscription:
     # -- bus side -------------------------------------------------------------------------
     def _offer_pose(self, item: tuple[dict, str]) -> None:
         with self._lock:
-            robot = item[0]["data"]["robot"]
+            robot = item[0]["robot"]
             if robot in self._poses:
                 self.coalesced_poses += 1
             self._poses[robot] = item
         self._wake()
 
     def _offer_event(self, item: tuple[dict, str]) -> None:
+        if not self._wants_events:
+            return
         with self._lock:
             if len(self._events) == self._events.maxlen:
                 self.dropped_events += 1
@@ -158,7 +161,10 @@ class Bus:
             log.warning("bus: dropped a malformed pose (%s)", exc)
             return
         pose = dict(pose, robot=robot, frame=pose.get("frame", "map"))
-        message = {"type": "pose", "data": pose}
+        pose.pop("type", None)
+        # On the stream a pose message IS DESIGN.md's pose, tagged with its type (so `msg["x"]`
+        # works for a client written to DESIGN.md, and map/device messages can share the socket).
+        message = {"type": "pose", **pose}
         try:
             item = (message, _to_json(message))
         except (TypeError, ValueError) as exc:
@@ -219,8 +225,9 @@ class Bus:
         with self._lock:
             return dict(self._latest)
 
-    def subscribe(self, max_events: int = 256, replay_latest: bool = True) -> Subscription:
-        sub = Subscription(self, max_events=max_events)
+    def subscribe(self, max_events: int = 256, replay_latest: bool = True, events: bool = True) -> Subscription:
+        """A new subscriber; with `events=False` it gets poses only."""
+        sub = Subscription(self, max_events=max_events, events=events)
         with self._lock:
             self._subs.append(sub)
             latest = list(self._latest_items.values()) if replay_latest else []

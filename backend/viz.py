@@ -154,7 +154,7 @@ class VizScene:
         """One batched update from bus messages (map events redraw the plan; poses move robots)."""
         if not batch:
             return
-        poses = [m["data"] for m in batch if m.get("type") == "pose"]
+        poses = [m for m in batch if m.get("type") == "pose"]
         redraw = any(m.get("type") == "map" and m.get("version") != self.map_version for m in batch)
         with self.server.atomic():
             if redraw:

@@ -126,7 +126,7 @@ def serve_peer(port: int, ready) -> None:
             clients.discard(q)
 
     def offer(pose: dict) -> None:
-        text = json.dumps({"type": "pose", "data": pose})
+        text = json.dumps({"type": "pose", **pose})
         latest[pose["robot"]] = text
 
         def put():
@@ -189,7 +189,7 @@ async def _ws_client(url: str, stop: asyncio.Event, slow: float, out: dict) -> N
                 msg = json.loads(text)
                 if msg.get("type") != "pose":
                     continue
-                pose = msg["data"]
+                pose = msg
                 out["received"] += 1
                 ages.append(now - pose["stamp"])
                 seq, robot = pose.get("seq"), pose["robot"]

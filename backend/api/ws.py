@@ -1,7 +1,10 @@
 """WebSocket /api/ws: poses (the latest per robot), map and device events, paced for each client.
 
-Messages are DESIGN.md's: `{"type": "pose", "data": <REST pose>}`, `{"type": "map", "version"}`,
-`{"type": "device", ...}`. Two things keep a slow client's poses recent whatever buffers lie between
+Messages: a pose message is DESIGN.md's pose itself with `"type": "pose"` added
+(`{"type", "robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources"}`), so a client
+written to DESIGN.md reads `msg["x"]`; the same socket carries `{"type": "map", "version"}` and
+`{"type": "device", "robot", "device", "status", "message"}` unless it asks `?events=0` (poses
+only). Two things keep a slow client's poses recent whatever buffers lie between
 the server and its reader (the kernel's on both sides, the client library's queue, a proxy):
 
 - flow control: after each batch the server asks the client to confirm it has read that far and sends
@@ -111,6 +114,14 @@ def stream_options(query: dict, default_rate_hz: float, max_rate_hz: float) -> t
     return rate, sync in _TRUE
 
 
+def stream_events(query: dict) -> bool:
+    """Whether the client wants map and device messages besides poses (`?events=0`: poses only)."""
+    raw = str(query.get("events", "1")).strip().lower()
+    if raw not in _TRUE | _FALSE:
+        raise StreamRequestError(f"events must be 1 or 0; got {query.get('events')!r}")
+    return raw in _TRUE
+
+
 class _PongFlow:
     """Confirmation by protocol ping: the pong comes once the client has parsed everything before it."""
     mode = "ping"
@@ -193,6 +204,7 @@ async def stream(ws: WebSocket) -> None:
     settings = ws.app.state.settings
     try:
         rate, sync = stream_options(dict(ws.query_params), settings.ws_rate_hz, settings.ws_max_rate_hz)
+        events = stream_events(dict(ws.query_params))
     except StreamRequestError as exc:
         await _refuse(ws, str(exc))
         return
@@ -200,7 +212,7 @@ async def stream(ws: WebSocket) -> None:
     flow = _flow_for(ws, sync, settings.ws_flow_control)
     registry = registry_of(ws.app)
     key = registry.open(flow.mode, rate)
-    sub = ws.app.state.runtime.bus.subscribe()
+    sub = ws.app.state.runtime.bus.subscribe(events=events)
     # Reading is how a disconnect (and a sync echo) is noticed while the sender waits.
     tasks = {asyncio.ensure_future(_read_incoming(ws, flow)),
              asyncio.ensure_future(_send_paced(ws, sub, rate, flow, registry, key))}

@@ -802,7 +802,7 @@ function connectWs() {
   ws.onmessage = (ev) => {
     let msg;
     try { msg = JSON.parse(ev.data); } catch { return; }
-    if (msg.type === 'pose' && msg.data) acceptPose(String(msg.data.robot), msg.data);
+    if (msg.type === 'pose' && msg.robot !== undefined) acceptPose(String(msg.robot), msg);
     else if (msg.type === 'map') onMapChanged(msg.version);
     else if (msg.type === 'device') onDeviceEvent(msg);
   };

@@ -81,7 +81,7 @@ def test_websocket_receives_poses_and_device_events(svc):
     with svc.client.websocket_connect("/api/ws") as ws:
         svc.bus.publish_pose(make_pose("r1", stamp=1.0))
         msg = ws.receive_json()
-        assert msg["type"] == "pose" and msg["data"]["robot"] == "r1" and msg["data"]["stamp"] == 1.0
+        assert msg["type"] == "pose" and msg["robot"] == "r1" and msg["stamp"] == 1.0
         svc.runtime._on_event("device_fault", {"robot": "r1", "device": "gyro", "message": "no answer"})
         msg = ws.receive_json()
         assert msg == {"type": "device", "robot": "r1", "device": "gyro", "status": "fault", "message": "no answer"}
@@ -89,6 +89,30 @@ def test_websocket_receives_poses_and_device_events(svc):
     while svc.bus.subscriber_count > 1 and time.time() < deadline:   # the recorder keeps one
         time.sleep(0.01)
     assert svc.bus.subscriber_count == 1
+
+
+def test_a_websocket_pose_message_is_designs_pose_tagged_with_its_type(svc):
+    # DESIGN.md: "REST and WebSocket: ... a pose is {robot, stamp, frame, x, y, yaw, cov, mode,
+    # sources}" — a client written to it reads the same keys from either.
+    with svc.client.websocket_connect("/api/ws") as ws:
+        svc.bus.publish_pose(make_pose("r1", stamp=7.0))
+        msg = ws.receive_json()
+    rest = svc.client.get("/api/robots/r1/pose").json()
+    assert msg.pop("type") == "pose"
+    assert {k: msg[k] for k in rest} == rest
+    assert set(rest) == {"robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources"}
+
+
+def test_websocket_events_0_streams_poses_only(svc):
+    with svc.client.websocket_connect("/api/ws?events=0") as ws:
+        svc.runtime._on_event("device_fault", {"robot": "r1", "device": "gyro", "message": "no answer"})
+        svc.bus.publish_event("map", {"version": 99})
+        svc.bus.publish_pose(make_pose("r1", stamp=8.0))
+        msg = ws.receive_json()
+        assert msg["type"] == "pose" and msg["stamp"] == 8.0   # the two events never came
+    with pytest.raises(Exception):
+        with svc.client.websocket_connect("/api/ws?events=maybe") as ws:
+            ws.receive_json()
 
 
 def test_websocket_client_that_does_not_read_costs_bounded_memory(svc):

@@ -15,7 +15,7 @@ def test_slow_subscriber_gets_only_the_latest_pose_per_robot():
         bus.publish_pose(make_pose("r1", stamp=float(i)))
         bus.publish_pose(make_pose("r2", stamp=float(i) + 0.5))
     batch = sub.drain()
-    assert [(m["data"]["robot"], m["data"]["stamp"]) for m in batch] == [("r1", 4999.0), ("r2", 4999.5)]
+    assert [(m["robot"], m["stamp"]) for m in batch] == [("r1", 4999.0), ("r2", 4999.5)]
     assert sub.coalesced_poses == 2 * 5000 - 2
     assert sub.drain() == []
     assert bus.latest_pose("r1")["stamp"] == 4999.0 and bus.latest_pose("nobody") is None
@@ -44,7 +44,7 @@ def test_new_subscriber_starts_from_latest_and_close_unsubscribes():
     bus = Bus()
     bus.publish_pose(make_pose("r1", stamp=1.0))
     sub = bus.subscribe()
-    assert sub.drain()[0]["data"]["stamp"] == 1.0
+    assert sub.drain()[0]["stamp"] == 1.0
     sub.close()
     assert bus.subscriber_count == 0
     bus.publish_pose(make_pose("r1", stamp=2.0))
@@ -65,7 +65,7 @@ def test_async_subscriber_wakes_on_publish_from_threads():
 
         threading.Thread(target=publisher).start()
         def done():
-            stamps = [m["data"]["stamp"] for m in got if m["type"] == "pose"]
+            stamps = [m["stamp"] for m in got if m["type"] == "pose"]
             return any(m["type"] == "map" for m in got) and stamps and stamps[-1] == 199.0
 
         while not done():
@@ -74,7 +74,7 @@ def test_async_subscriber_wakes_on_publish_from_threads():
         return got
 
     got = asyncio.run(main())
-    stamps = [m["data"]["stamp"] for m in got if m["type"] == "pose"]
+    stamps = [m["stamp"] for m in got if m["type"] == "pose"]
     assert stamps == sorted(stamps) and stamps[-1] == 199.0 and len(stamps) <= 200
     assert {"type": "map", "version": 9} in got
 
@@ -89,7 +89,7 @@ def test_messages_are_serialised_once_and_numpy_values_are_json():
     bus.publish_pose({**make_pose(), "cov": list(np.eye(3, dtype=np.float32).reshape(-1)), "x": np.float32(1.5)})
     ta, tb = a.drain_text(), b.drain_text()
     assert ta[0] is tb[0]                                   # one string shared by every client
-    assert json.loads(ta[0])["data"]["x"] == 1.5 and json.loads(ta[0])["data"]["cov"][0] == 1.0
+    assert json.loads(ta[0])["x"] == 1.5 and json.loads(ta[0])["cov"][0] == 1.0
     bus.publish_event("localization", {"residual": object()})   # str() fallback, still JSON
     bus.publish_event("localization", {"residual": float("nan")})  # not JSON: dropped
     assert [json.loads(t)["type"] for t in a.drain_text()] == ["localization"]

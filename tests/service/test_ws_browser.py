@@ -30,7 +30,7 @@ def test_chromium_answers_the_pings_and_streams_at_the_capped_rate(live_server):
                 const seen = [];
                 const ws = new WebSocket(url);
                 ws.onmessage = (ev) => { const m = JSON.parse(ev.data);
-                                         if (m.type === 'pose') seen.push([Date.now() / 1000, m.data.robot, m.data.stamp]); };
+                                         if (m.type === 'pose') seen.push([Date.now() / 1000, m.robot, m.stamp]); };
                 ws.onerror = () => reject(new Error('websocket error'));
                 ws.onopen = () => { const opened = Date.now() / 1000;
                                     setTimeout(() => { ws.close(); resolve({opened, closed: Date.now() / 1000, seen}); }, 2000); };

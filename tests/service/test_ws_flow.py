@@ -25,7 +25,7 @@ def test_sync_client_gets_nothing_more_until_it_echoes_and_then_only_the_newest(
     with svc.client.websocket_connect("/api/ws?sync=1") as ws:
         sub = _client_subscription(svc)
         svc.bus.publish_pose(make_pose("r1", stamp=1.0))
-        assert ws.receive_json()["data"]["stamp"] == 1.0
+        assert ws.receive_json()["stamp"] == 1.0
         sync = ws.receive_json()
         assert sync["type"] == "sync" and isinstance(sync["seq"], int)
         for i in range(2, 300):
@@ -39,7 +39,7 @@ def test_sync_client_gets_nothing_more_until_it_echoes_and_then_only_the_newest(
         assert sub.pending() == 2
         ws.send_json(sync)
         assert ws.receive_json() == {"type": "map", "version": 7}
-        assert ws.receive_json()["data"]["stamp"] == 299.0       # the 297 in between were coalesced
+        assert ws.receive_json()["stamp"] == 299.0       # the 297 in between were coalesced
         nxt = ws.receive_json()
         assert nxt["type"] == "sync" and nxt["seq"] == sync["seq"] + 1
 

@@ -77,8 +77,8 @@ def test_slow_client_is_coalesced_not_queued(live_server):
         received = []
         while True:
             msg = json.loads(ws.recv(timeout=5))
-            received.append(msg["data"]["stamp"])
-            if msg["data"]["stamp"] == n - 1:
+            received.append(msg["stamp"])
+            if msg["stamp"] == n - 1:
                 break
     assert received == sorted(received) and received[-1] == n - 1
     assert len(received) < n / 2 and subs[0].coalesced_poses > n / 2
@@ -178,7 +178,7 @@ def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
                 while True:
                     msg = json.loads(await normal.recv())
                     if msg["type"] == "pose":
-                        normal_seen.append((time.time(), msg["data"]["robot"], msg["data"]["stamp"]))
+                        normal_seen.append((time.time(), msg["robot"], msg["stamp"]))
 
             normal_reader = asyncio.ensure_future(read_normal())
             warm_until = time.time() + 0.5
@@ -194,7 +194,7 @@ def _stall_scenario(app, port, stall_s=4.0, slow_query="", normal_query=""):
                 msg = json.loads(await asyncio.wait_for(slow.recv(), timeout=10))
                 if msg["type"] != "pose":
                     continue
-                age = time.time() - msg["data"]["stamp"]
+                age = time.time() - msg["stamp"]
                 if age > STALE_S:
                     stale += 1                         # from before the stall, waiting in some buffer
                 else:
@@ -261,7 +261,7 @@ def test_rate_query_parameter_paces_one_client_and_bad_values_are_refused(live_s
             while time.time() - t0 < seconds:
                 msg = json.loads(await asyncio.wait_for(ws.recv(), timeout=5))
                 if msg["type"] == "pose":
-                    n[msg["data"]["robot"]] += 1
+                    n[msg["robot"]] += 1
             return n, time.time() - t0
 
     async def refused(query):
