@@ -86,6 +86,11 @@ def test_garbage_bad_checksums_truncation_and_silence_on_every_serial_device(rig
     # readings of the gap, so its turn is applied once (tests/engine/test_outages.py).
     err = position_error(rig, rig.poses[-1])
     assert err < 0.10, f"position error {err:.3f} m after the faults"
+    # The heading itself: the gyro holds it to a fraction of a degree (0.4-0.5° in three runs); a
+    # turn counted twice over the wheels' ~1 s silence on this circle (0.25 rad/s) is many degrees.
+    _, _, yaw_true = rig.truth_now()
+    yaw_err = abs(math.remainder(rig.poses[-1]["yaw"] - yaw_true, 2 * math.pi))
+    assert yaw_err < math.radians(2.0), f"heading off by {math.degrees(yaw_err):.2f} deg after the faults"
 
 
 def test_wheels_unplugged_and_replugged(rig):
