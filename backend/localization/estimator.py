@@ -304,7 +304,7 @@ class Estimator:
         self.core = _Core()
         self._history: list[tuple[float, object, _Core]] = []   # (t, measurement, core before it)
         self._live = True
-        self._timing_cov: np.ndarray | None = None     # set only while replaying an outage
+        self._timing_cov: np.ndarray | None = None     # while applying a measurement inside a span
         self._replaying_outage = False
         self.accepted: Counter = Counter()
         self.rejected: Counter = Counter()          # (kind, reason) -> count
