@@ -92,7 +92,7 @@ def bench(n_pairs: int, seed: int) -> None:
         print(f"{name:30s} {w:8.2f} {sgbm_wall / w:9.2f}x {c:8.2f} {sgbm_cpu / max(c, 1e-6):9.2f}x")
 
 
-def _reader_samples(samples: int, seed: int, zmin: float, zmax: float):
+def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_share: float = 0.5):
     """Single signs with a random number 1–999 under random (half of them harsh) conditions, read by
     both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails)."""
     rng = np.random.default_rng(seed)
@@ -103,7 +103,7 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float):
         p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
         yaw = rng.uniform(-1.05, 1.05) + (np.pi if rng.random() < 0.3 else 0.0)
         n = int(rng.integers(1, 1000))
-        if rng.random() < 0.5:
+        if rng.random() >= harsh_share:
             cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
                         noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
         else:  # harsh: the conditions of tests/vision's hard scenes and beyond
@@ -121,10 +121,11 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float):
     return rows
 
 
-def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None) -> None:
+def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None,
+                     harsh_share: float = 0.5) -> None:
     rows = []
     for seed in seeds:
-        rows += _reader_samples(samples, seed, zmin, zmax)
+        rows += _reader_samples(samples, seed, zmin, zmax, harsh_share)
     if dump:
         import pickle
         with open(dump, "wb") as f:
@@ -197,6 +198,7 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=400)
     ap.add_argument("--zmin", type=float, default=0.5)
     ap.add_argument("--zmax", type=float, default=6.0)
+    ap.add_argument("--harsh-share", type=float, default=0.5, help="share of renders under harsh conditions")
     ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
     ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
     args = ap.parse_args()
@@ -205,7 +207,8 @@ def main() -> None:
         stereo_noise(args.samples if args.samples != 400 else 60, range(seed, seed + args.seeds))
     elif args.calibrate_reader:
         seed = args.seed if args.seed != 3 else 1234
-        calibrate_reader(args.samples, range(seed, seed + args.seeds), args.zmin, args.zmax, args.dump)
+        calibrate_reader(args.samples, range(seed, seed + args.seeds), args.zmin, args.zmax, args.dump,
+                         args.harsh_share)
     else:
         bench(args.pairs, args.seed)
 

@@ -52,20 +52,25 @@ template blur) against the ten digits' templates, `signs.render_digit_sign`: exa
 ink on the printed sign. Its margin t_d is the relative margin of the whole-sign rule over the
 other nine digits. `decide`: a number is reported only if the readers agree (digit reading =
 whole-sign top-1, digit count = segmentation) and then either the round-2 whole-sign rule or the
-digit rule (every digit t_d ≥ μ_d(r) = 0.20 + 0.02·clip(22 − r, 0, 10), radius ≥ 12 px) accepts.
-Why agreement always: all five misreads the round-2 rule makes on the round-3 calibration data
-disagree with the digit reader.
-Calibration (`bench/vision.py --calibrate-reader --samples 300 --seeds 2 --dump F`, seed 1234 at
-0.5–6 m and seed 4321 at 1.5–4.5 m: 1095 wholly visible signs, all 999 candidates, half of them
-under harsh conditions: gain 0.5–1.5, gamma 0.6–1.6, white balance ±20 %, gradient ≤ 40 %, blur
-0.3–1.6 px, noise 1–7, JPEG 45–85): digit top-1 98 % right on test-like scenes but only 70–80 %
-under these conditions; 26 agreeing wrong reads, t_d ≤ 0.27 (at 16.7 px), ≤ 0.24 (13.5 px),
-≤ 0.17 (22.8 px). A constant μ_d = 0.20 keeps 1–2 of them; the ramp keeps none (0 misreads,
-< 2 m 98.8 %, 2–4 m 72 % under those harsh conditions). λ_d: no digit-S floor separated the wrong
-reads from the right ones, so λ_d = 0 and the margin decides.
-Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene`, the 150-number
-map): development seeds 8001–8003 2–4 m read 92.1 %, held-out 9001–9003 87.8 % (229 signs), 0
-misreads; harsh scenes 0.6–5 m, seeds 9101–9102: 0 misreads in 144 signs (52 % read).
+digit rule accepts: S_best ≥ λ(r) and every digit's t_d ≥ μ_d(r, σ) = μ₀(σ) + 0.02·clip(22 − r,
+0, 10), with μ₀ = 0.20 when the best-fitting camera blur σ is 1.2 px and 0.15 when it is ≤ 0.8 px
+(a sharper view says more at the same margin), radius ≥ 12 px. Why agreement always: all five
+misreads the round-2 rule makes on the round-3 calibration data disagree with the digit reader.
+Calibration (`bench/vision.py --calibrate-reader --samples 300 --seeds 2 --dump F`, all 999
+candidates): seed 1234 at 0.5–6 m and 4321 at 1.5–4.5 m with half the renders harsh (gain
+0.5–1.5, gamma 0.6–1.6, white balance ±20 %, gradient ≤ 40 %, blur 0.3–1.6 px, noise 1–7, JPEG
+45–85), and with `--harsh-share 0 --zmin 1.5 --zmax 5` seeds 1236 and 4323: 2283 wholly visible
+signs. The agreeing wrong reads' t_d: with σ = 1.2 px ≤ 0.27 at 16.7 px, ≤ 0.24 at 15.1 px,
+≤ 0.17 at 22.8 px, plus one at 0.52 (15.3 px) whose whole-sign S is 0.33 (λ(r) rejects it: the
+view does not look like a sign); with σ ≤ 0.8 px ≤ 0.238 at 13.5 px, ≤ 0.237 at 15.3 px, ≤ 0.13
+elsewhere. A constant μ_d = 0.20 keeps 1–2 of them; the shipped rule none: 0 misreads, < 2 m read
+98.6–100 %, 2–4 m 72–82 % (all 999 candidates, half harsh). λ_d: no digit-S floor separated
+wrong reads from right ones, so λ_d = 0 and λ(r) plus the margin decide.
+Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene`, its 150-number
+map), 2–4 m: seeds 9001–9003 89.1 % (229 signs), 9201–9203 89.3 % (234), the test fixtures'
+seeds 777+778 91.7 % (108); development seeds 8001–8003 92.5 % (252); pooled held-out 89.7 %.
+Zero misreads in all of them and in harsh scenes 0.6–5 m (seeds 9101–9102 and 9301–9302, 309
+signs, 52–55 % read).
 """
 from __future__ import annotations
 
@@ -93,7 +98,9 @@ READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (full at ra
 READ_SMALL_RADIUS_PX = 22.0
 READ_SMALL_SPAN_PX = 6.0
 DIGIT_LAMBDA = 0.0            # per-digit S floor: the margin decides (calibration: no λ_d separated misreads)
-DIGIT_MARGIN = 0.20           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX
+DIGIT_MARGIN = 0.20           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
+DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
+DIGIT_SHARP_SIGMA_PX = 1.0
 DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
 DIGIT_MARGIN_RADIUS_PX = 22.0
 DIGIT_MARGIN_SPAN_PX = 10.0
@@ -285,17 +292,21 @@ def readers_agree(d: "ReadDetails") -> bool:
             and d.seg_count == len(str(d.whole)))
 
 
-def required_digit_margin(radius_px: float) -> float:
-    """μ_d(r): the margin every digit needs over the other nine, larger for small (far) signs."""
-    return DIGIT_MARGIN + DIGIT_MARGIN_SLOPE * float(np.clip(DIGIT_MARGIN_RADIUS_PX - radius_px, 0.0,
-                                                             DIGIT_MARGIN_SPAN_PX))
+def required_digit_margin(radius_px: float, image_sigma: float | None = None) -> float:
+    """μ_d(r, σ): the margin every digit needs over the other nine, larger for small (far) signs and
+    for blurred views (σ: the camera blur, image px, the whole-sign templates fitted best; None =
+    assume blurred)."""
+    base = DIGIT_MARGIN_SHARP if image_sigma is not None and image_sigma < DIGIT_SHARP_SIGMA_PX else DIGIT_MARGIN
+    return base + DIGIT_MARGIN_SLOPE * float(np.clip(DIGIT_MARGIN_RADIUS_PX - radius_px, 0.0, DIGIT_MARGIN_SPAN_PX))
 
 
 def decide_digits(d: "ReadDetails") -> int | None:
     """Both readers agree and every digit clears λ_d and its margin over the other nine clears μ_d(r)."""
     if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d):
         return None
-    if d.digit_score < DIGIT_LAMBDA or d.digit_margin < required_digit_margin(d.radius_px):
+    if d.whole_score < required_score(d.radius_px) or d.digit_score < DIGIT_LAMBDA:
+        return None  # the view must look like the sign at all (λ(r) of the whole-sign rule)
+    if d.digit_margin < required_digit_margin(d.radius_px, d.image_sigma):
         return None
     return d.whole
 
@@ -328,6 +339,14 @@ class ReadDetails:
     seg_width: float
     digits: list                # digits.DigitRead per digit of the whole-sign number's layout (or seg's)
     sigma: float = 0.0          # the whole-sign template blur that fitted best, canonical px
+
+    @property
+    def image_sigma(self) -> float | None:
+        """That blur in image px (which of IMAGE_SIGMAS it was), None when nothing was matched."""
+        if self.sigma <= 0.0:
+            return None
+        to_canon = CANON_RADIUS / max(self.radius_px, 1.0)
+        return min(IMAGE_SIGMAS, key=lambda s: abs(float(np.clip(s * to_canon, 0.4, 4.0)) - self.sigma))
 
     @property
     def digit_number(self) -> int | None:

@@ -95,6 +95,12 @@ def test_decision_needs_both_readers_to_agree():
                      digits=[digits.DigitRead("4", 0.95, 0.3, "9"), digits.DigitRead("2", 0.95, 0.3, "7")])
     assert ocr.required_digit_margin(14.0) > 0.3 and ocr.decide(small) is None
     assert ocr.decide(_details(radius_px=11.0)) is None  # below the reading radius: never
+    # sure digits on a view that does not look like the sign (whole-sign S under λ(r)): refused
+    assert ocr.decide(_details(radius_px=15.0, whole_score=0.40, whole_margin=0.05,
+                               digits=[digits.DigitRead("4", 0.7, 0.6, "9"), digits.DigitRead("2", 0.7, 0.6, "7")])) is None
+    # a blurred view needs a larger digit margin than a sharp one
+    assert ocr.required_digit_margin(18.0, 1.2) > ocr.required_digit_margin(18.0, 0.45)
+    assert ocr.required_digit_margin(18.0, None) == ocr.required_digit_margin(18.0, 1.2)
 
 
 def test_far_blurred_signs_are_refused_rather_than_guessed():
