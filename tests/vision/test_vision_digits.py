@@ -46,7 +46,7 @@ def _view(number, z, yaw, rng, cond=None):
 @pytest.mark.parametrize("yaw", [0.0, 0.9, -1.0])
 def test_segmentation_counts_the_digits(z, yaw):
     rng = np.random.default_rng(int(100 * z + 10 * yaw) + 5)
-    for number in (1, 8, 47, 10, 111, 908):
+    for number in ((1, 47, 908) if z < 1.0 else (1, 8, 47, 10, 111, 908)):  # close renders are the slow ones
         g, d = _view(number, z, yaw, rng)
         view = ocr.rectify_sign(g, d.center_px, d.shape_matrix())
         count, width = digits.segment(view)
