@@ -378,9 +378,13 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     # A large sign's fractions are measured on every k-th pixel (≥ STRUCTURE_SAMPLES_ACROSS across
     # the sign): the same statistics at a fraction of the cost.
     k = max(1, int(2 * a // STRUCTURE_SAMPLES_ACROSS))
-    yy, xx = np.mgrid[y0:y1:k, x0:x1:k]
-    pts = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
-    rho = _normalized_radius(pts, c, a, b, th).reshape(yy.shape)
+    # the ellipse's own coordinates of the sampled grid, by broadcasting (no point list)
+    dx = (np.arange(x0, x1, k, dtype=np.float64) - c[0])[None, :]
+    dy = (np.arange(y0, y1, k, dtype=np.float64) - c[1])[:, None]
+    ct, st = np.cos(th), np.sin(th)
+    ex = (dx * ct + dy * st) / a
+    ey = (dy * ct - dx * st) / b
+    rho = np.sqrt(ex * ex + ey * ey)
     m = mask[y0:y1:k, x0:x1:k] > 0
     s = hsv[y0:y1:k, x0:x1:k, 1].astype(np.float32)
     v = hsv[y0:y1:k, x0:x1:k, 2].astype(np.float32)
@@ -395,7 +399,7 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     # ring fraction by angle bins: occlusion removes whole sectors
     bins = 24
     # angles only of the annulus pixels (the ROI's other pixels never need one)
-    ang_annulus = _param_angles(pts[annulus.ravel()], c, a, b, th)
+    ang_annulus = np.arctan2(ey[annulus], ex[annulus])
     idx = ((ang_annulus + np.pi) / (2 * np.pi) * bins).astype(int) % bins
     hits = np.bincount(idx, weights=m[annulus].astype(np.float64), minlength=bins)
     counts = np.bincount(idx, minlength=bins)
