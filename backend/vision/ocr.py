@@ -50,27 +50,29 @@ widths 12–14, 27–29, 36–38 canonical px for 1, 2, 3 digits; none within 4 
 digit's cell is then matched on its own (its own in-plane rotation, ±2 canonical px of shift and
 template blur) against the ten digits' templates, `signs.render_digit_sign`: exactly that digit's
 ink on the printed sign. Its margin t_d is the relative margin of the whole-sign rule over the
-other nine digits. `decide`: a number is reported only if the readers agree (digit reading =
-whole-sign top-1, digit count = segmentation) and then either the round-2 whole-sign rule or the
-digit rule accepts: S_best ≥ λ(r) and every digit's t_d ≥ μ_d(r, σ) = μ₀(σ) + 0.02·clip(22 − r,
-0, 10), with μ₀ = 0.20 when the best-fitting camera blur σ is 1.2 px and 0.15 when it is ≤ 0.8 px
-(a sharper view says more at the same margin), radius ≥ 12 px. Why agreement always: all five
-misreads the round-2 rule makes on the round-3 calibration data disagree with the digit reader.
+other nine digits. Both readers work on the views at the sign scale (×0.95, 1, 1.05 of the fitted
+ring) whose unrotated view best fits stage 1's best three templates: blur biases the fitted size
+by a few per cent, which turned a far "443" into a confident "441" before this search.
+`decide`: a number is reported only if the readers agree (digit reading = whole-sign top-1,
+digit count = segmentation) and then either the round-2 whole-sign rule or the digit rule
+accepts: S_best ≥ λ(r) and every digit's t_d ≥ μ_d(r, σ) = μ₀(σ) + 0.02·clip(22 − r, 0, 10),
+with μ₀ = 0.25 when the best-fitting camera blur σ is 1.2 px and 0.15 when it is ≤ 0.8 px (a
+sharper view says more at the same margin), radius ≥ 12 px. Why agreement always: all five
+misreads the round-2 rule made on the round-3 calibration data disagreed with the digit reader.
 Calibration (`bench/vision.py --calibrate-reader --samples 300 --seeds 2 --dump F`, all 999
 candidates): seed 1234 at 0.5–6 m and 4321 at 1.5–4.5 m with half the renders harsh (gain
 0.5–1.5, gamma 0.6–1.6, white balance ±20 %, gradient ≤ 40 %, blur 0.3–1.6 px, noise 1–7, JPEG
-45–85), and with `--harsh-share 0 --zmin 1.5 --zmax 5` seeds 1236 and 4323: 2283 wholly visible
-signs. The agreeing wrong reads' t_d: with σ = 1.2 px ≤ 0.27 at 16.7 px, ≤ 0.24 at 15.1 px,
-≤ 0.17 at 22.8 px, plus one at 0.52 (15.3 px) whose whole-sign S is 0.33 (λ(r) rejects it: the
-view does not look like a sign); with σ ≤ 0.8 px ≤ 0.238 at 13.5 px, ≤ 0.237 at 15.3 px, ≤ 0.13
-elsewhere. A constant μ_d = 0.20 keeps 1–2 of them; the shipped rule none: 0 misreads, < 2 m read
-98.6–100 %, 2–4 m 72–82 % (all 999 candidates, half harsh). λ_d: no digit-S floor separated
-wrong reads from right ones, so λ_d = 0 and λ(r) plus the margin decide.
+45–85), and with `--harsh-share 0 --zmin 1.5 --zmax 5` seeds 1236 and 4323: 2295 wholly visible
+signs. Agreeing wrong reads that pass λ(r): with σ = 1.2 px t_d ≤ 0.22 (at 26.7 px), ≤ 0.21 (17.9
+px), ≤ 0.17 (19.9 px); with σ ≤ 0.8 px ≤ 0.084. (An earlier pass without the scale search also
+had a sure-looking digit reading on a view with whole-sign S = 0.33, hence λ(r) in the digit
+rule.) μ₀ = 0.20 for blurred views keeps one of them; the shipped rule none: 0 misreads, < 2 m
+read 98.7–100 %, 2–4 m 74–87 % (all 999 candidates, half harsh in the first two sets). λ_d: no
+digit-S floor separated wrong reads from right ones, so λ_d = 0 and λ(r) plus the margin decide.
 Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene`, its 150-number
-map), 2–4 m: seeds 9001–9003 89.1 % (229 signs), 9201–9203 89.3 % (234), the test fixtures'
-seeds 777+778 91.7 % (108); development seeds 8001–8003 92.5 % (252); pooled held-out 89.7 %.
-Zero misreads in all of them and in harsh scenes 0.6–5 m (seeds 9101–9102 and 9301–9302, 309
-signs, 52–55 % read).
+map), 2–4 m: seeds 9001–9003 94.8 % (229 signs), 9201–9203 93.2 % (234); development seeds
+8001–8003 94.4 % (252). Zero misreads in all of them and in harsh scenes 0.6–5 m (seeds
+9101–9102 and 9301–9302, 309 signs, 61–66 % read at 2–4 m).
 """
 from __future__ import annotations
 
@@ -98,7 +100,7 @@ READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (full at ra
 READ_SMALL_RADIUS_PX = 22.0
 READ_SMALL_SPAN_PX = 6.0
 DIGIT_LAMBDA = 0.0            # per-digit S floor: the margin decides (calibration: no λ_d separated misreads)
-DIGIT_MARGIN = 0.20           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
+DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
 DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
@@ -128,10 +130,13 @@ STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
 STAGE2_TOP = 12
-SIGMA_TRIAL_TOP = STAGE2_TOP       # the template blur is chosen on all of stage 1's best
+SIGMA_TRIAL_TOP = 3                # the template blur is chosen on stage 1's best 3 (the rival search then covers all)
 IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px
+READ_SCALES = (1.0, 0.95, 1.05)    # candidate corrections of the fitted sign size
+SCALE_TRIAL_SIGMA = 0.8            # image px: the template blur the scale is judged with
 SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
 _STAGE1_VIEWS = [int(np.argmin(np.abs(STAGE2_ROTATIONS - r))) for r in STAGE1_ROTATIONS]
+_CENTRE_VIEW = int(np.argmin(np.abs(STAGE2_ROTATIONS)))
 _ROTATION_CS = [(float(np.cos(r)), float(np.sin(r))) for r in STAGE2_ROTATIONS]
 
 
@@ -206,13 +211,15 @@ def rectify_sign(grey: np.ndarray, center, shape_matrix: np.ndarray, rotation: f
                           borderMode=cv2.BORDER_REPLICATE)
 
 
-def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray) -> np.ndarray:
-    """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane rotation."""
+def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None) -> np.ndarray:
+    """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane
+    rotation (or only the rotations indexed by `which`)."""
     c0 = np.asarray(center, float)
     n = 2 * (_HALF + _PAD)
     mid = n / 2.0 - 0.5
-    out = np.empty((len(STAGE2_ROTATIONS), n, n), np.float32)
-    for i, (c, s) in enumerate(_ROTATION_CS):
+    rots = _ROTATION_CS if which is None else [_ROTATION_CS[i] for i in which]
+    out = np.empty((len(rots), n, n), np.float32)
+    for i, (c, s) in enumerate(rots):
         A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
         M = np.hstack([A, (c0 - A @ np.array([mid, mid])).reshape(2, 1)])
         cv2.warpAffine(grey, M, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -395,11 +402,23 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
-    O2 = _normalise_rows(views.reshape(len(views), -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
     top_numbers = [int(bank.numbers[i]) for i in top]
+    # The sign's scale first: the fitted ring's size is biased by blur by a few per cent, enough to
+    # turn a far "3" into a "1". Judged on the unrotated view (±1 px shifts) with stage 1's best few.
+    to_canon = CANON_RADIUS / max(radius_px, 1.0)
+    T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
+    best_scale, best_s = 1.0, -np.inf
+    for scale in READ_SCALES:
+        v0 = views[_CENTRE_VIEW] if scale == 1.0 else rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,))[0]
+        O0 = _normalise_rows(v0.reshape(1, -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
+        sc = float(_mm(T_scale, O0).max())
+        if sc > best_s:
+            best_scale, best_s = scale, sc
+    if best_scale != 1.0:
+        views = rectify_views(grey, center, shape_matrix * best_scale)
+    O2 = _normalise_rows(views.reshape(len(views), -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
-    to_canon = CANON_RADIUS / max(radius_px, 1.0)
     sigma, s2 = None, None
     for image_sigma in IMAGE_SIGMAS:
         sig = float(np.clip(image_sigma * to_canon, 0.4, 4.0))
