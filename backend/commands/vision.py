@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +151,13 @@ def cmd_locate(args) -> int:
             obs = locate(left, right, calib, numbers=numbers, rectified=args.rectified)
         except (CalibrationError, ValueError) as exc:
             raise CliError(f"{name}: {exc}") from None
-        result[name] = [o.to_json() for o in obs]
+        # DESIGN.md's observation always has a position: a sign found without a stereo match
+        # (at the image edge, hidden in the right eye) is said on stderr instead.
+        for o in obs:
+            if o.position is None:
+                print(f"tableside locate: warning: {name}: a sign at ({o.center_px[0]:.1f}, {o.center_px[1]:.1f}) px "
+                      "was seen but could not be ranged (no stereo match); left out", file=sys.stderr)
+        result[name] = [o.to_json() for o in obs if o.position is not None]
     lines = [f"{k}: " + ", ".join(f"{o['number']}@{o['position']}" for o in v) for k, v in result.items()]
     emit(result, args.json, "\n".join(lines))
     return 0

@@ -22,7 +22,7 @@ line common to both conics).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -192,8 +192,32 @@ def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
     """All signs in one BGR image (numbers not read yet: see `ocr.read_detections` / `locate.detect`).
 
     `why`, if given, collects the reason each rejected blob was rejected (for diagnostics).
+
+    Signs larger than `max_radius_px` (a photo of a print, a high-resolution camera close up) are
+    found on the image halved, quartered, ... as long as one could fit in it wholly, and mapped
+    back to full resolution; a robot's 512×384 frames never need that pass.
     """
     img = _check_image(image_bgr)
+    out = _detect_at_scale(img, min_radius_px, max_radius_px, why)
+    f = 2
+    while min(img.shape[:2]) >= 2 * max_radius_px * f / 2:
+        small = cv2.resize(img, (img.shape[1] // f, img.shape[0] // f), interpolation=cv2.INTER_AREA)
+        for det in _detect_at_scale(small, max(min_radius_px, max_radius_px / f), max_radius_px, why):
+            if det.radius_px * f > max_radius_px:       # the finer passes could not see this one
+                out.append(_scaled(det, f))
+        f *= 2
+    return _suppress_duplicates(out) if f > 2 else out
+
+
+def _scaled(det: Detection, f: int) -> Detection:
+    """A detection on the image shrunk by `f` (INTER_AREA) in full-resolution pixels: coarse pixel
+    i covers full pixels f·i … f·i + f − 1, so a coordinate maps to f·u + (f − 1)/2."""
+    up = lambda p: (f * float(p[0]) + (f - 1) / 2.0, f * float(p[1]) + (f - 1) / 2.0)
+    return replace(det, center_px=up(det.center_px), ellipse_center_px=up(det.ellipse_center_px),
+                   axes_px=(f * det.axes_px[0], f * det.axes_px[1]))
+
+
+def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float, why) -> list[Detection]:
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     mask = ring_mask(hsv)
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)

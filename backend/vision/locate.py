@@ -46,7 +46,11 @@ MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fi
 
 @dataclass
 class SignObservation:
-    """One sign seen by the stereo camera. position/cov are None when no disparity could be measured."""
+    """One sign seen by the stereo camera. position/cov are None when no disparity could be measured.
+
+    `center_px` is in the left image as given (DESIGN.md): the raw image, mapped back from the
+    rectified one the sign was found in, unless `locate(rectified=True)` was handed rectified
+    images. `center_rectified_px` is where it is in the rectified left image."""
     number: int | None
     center_px: tuple[float, float]
     radius_px: float
@@ -56,6 +60,7 @@ class SignObservation:
     disparity: float | None
     read_margin: float = 0.0
     ncc: float = 0.0
+    center_rectified_px: tuple[float, float] | None = None
 
     def to_json(self) -> dict:
         return {"number": self.number,
@@ -185,8 +190,9 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     fx, fy, cx, cy, b = calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline
     max_disp = fx * b / MIN_DEPTH_M
     R1t = calib.R1.T  # rectified-left → raw-left frame
+    centres = [d.center_px for d in dets] if rectified else _rectified_to_raw_left(calib, [d.center_px for d in dets])
     out = []
-    for det in dets:
+    for det, centre in zip(dets, centres):
         disp, peak = sign_disparity(lg, rg, det, max_disp)
         pos = cov = None
         if disp is not None and disp > 0.5:
@@ -195,7 +201,17 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
             cov = R1t @ np.asarray(C, float) @ R1t.T
-        out.append(SignObservation(number=det.number, center_px=det.center_px, radius_px=det.radius_px,
+        out.append(SignObservation(number=det.number, center_px=centre, radius_px=det.radius_px,
                                    score=det.read_score, position=pos, cov=cov, disparity=disp,
-                                   read_margin=det.read_margin, ncc=peak))
+                                   read_margin=det.read_margin, ncc=peak, center_rectified_px=det.center_px))
     return out
+
+
+def _rectified_to_raw_left(calib: StereoCalibration, centres) -> list[tuple[float, float]]:
+    """Rectified-left pixels → raw-left pixels: the ray through each (rectified intrinsics),
+    rotated back by R1ᵀ, projected with the raw camera's K1 and distortion D1."""
+    uv = np.asarray(centres, float).reshape(-1, 2)
+    rays = np.column_stack([(uv[:, 0] - calib.cx) / calib.fx, (uv[:, 1] - calib.cy) / calib.fy, np.ones(len(uv))])
+    rays = rays @ calib.R1     # (R1ᵀ · ray)ᵀ for each row
+    raw, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), calib.K1, calib.D1)
+    return [(float(u), float(v)) for u, v in raw.reshape(-1, 2)]
