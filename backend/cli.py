@@ -1,6 +1,16 @@
 """The `tableside` command. Sub-commands live in `backend.commands.<subsystem>`."""
 from __future__ import annotations
 
+import os
+
+# One BLAS thread per process, set before numpy loads OpenBLAS: every matrix here is small (digit
+# templates, 3x3 to 9x9 filters), and a thread pool per product on a shared 2-core robot computer
+# made the digit reader ~30x slower (31 ms instead of 1 ms a sign, measured with the pipelines,
+# the web server and OpenCV competing for the cores). The parallelism is across robots and
+# devices, in threads. A value the user exported still wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 import argparse
 import importlib
 import importlib.util

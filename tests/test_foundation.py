@@ -36,3 +36,19 @@ def test_cli_file_system_errors_are_one_line_not_a_traceback(tmp_path):
     assert "Traceback" not in r.stderr
     assert r.stderr.strip().startswith("tableside sign: error:") and str(tmp_path) in r.stderr, r.stderr
     assert list(tmp_path.iterdir()) == []  # nothing half-written beside it
+
+
+def test_the_cli_runs_numpy_with_one_blas_thread_unless_told_otherwise():
+    # Set before numpy loads OpenBLAS (backend.cli's first lines); a user's own value wins.
+    code = ("import sys, os; import backend.cli; import numpy; "
+            "print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])")
+    env = {k: v for k, v in __import__("os").environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.returncode == 0 and r.stdout.split() == ["1", "1"], r.stderr
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**env, "OPENBLAS_NUM_THREADS": "2"})
+    assert r.stdout.split() == ["2", "1"], r.stderr
+    # nothing imported by the package before backend.cli may have loaded numpy already
+    r = subprocess.run([sys.executable, "-c", "import sys, backend; print('numpy' in sys.modules)"],
+                       capture_output=True, text=True, env=env)
+    assert r.stdout.strip() == "False", r.stderr
