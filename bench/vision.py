@@ -31,7 +31,7 @@ from backend.vision.detect import detect  # noqa: E402
 from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
 from backend.vision.locate import locate  # noqa: E402
 from backend.vision import ocr  # noqa: E402
-from backend.vision.synth import facing_camera, project_point, render_stereo_pair  # noqa: E402
+from backend.vision.synth import facing_camera, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
 
 CALIB = StereoCalibration.ideal()
 
@@ -163,17 +163,7 @@ def stereo_noise(samples: int, seeds) -> None:
     rendered signs with known truth, by radius, and the NEES of the reported 3D covariance."""
     rows = []
     for seed in seeds:
-        rng = np.random.default_rng(seed)
-        for _ in range(samples):
-            z = rng.uniform(0.6, 5.0)
-            u, v = rng.uniform(80, 432), rng.uniform(80, 304)
-            p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
-            cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.8, 1.25), noise_sigma=rng.uniform(0, 5),
-                        blur_sigma=rng.uniform(0, 1.0), jpeg_quality=int(rng.integers(60, 95)),
-                        right_gain=rng.uniform(0.9, 1.1))
-            sign = (int(rng.integers(1, 1000)), facing_camera(p, yaw=rng.uniform(-1.0, 1.0), aim=True), 0.3)
-            left, right = render_stereo_pair(CALIB, [sign], rng=rng, conditions=cond)
-            uv = project_point(CALIB, p)
+        for p, left, right, uv in single_sign_samples(CALIB, seed, samples):
             for o in locate(left, right, CALIB):
                 if o.position is not None and np.hypot(o.center_px[0] - uv[0], o.center_px[1] - uv[1]) < 5:
                     e = o.position - p

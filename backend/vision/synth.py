@@ -330,3 +330,22 @@ def project_point(calib: StereoCalibration, p_camera, eye: str = "left") -> np.n
     X = calib.R1 @ np.asarray(p_camera, dtype=np.float64).reshape(3)
     x = P @ np.append(X, 1.0)
     return x[:2] / x[2]
+
+
+def single_sign_samples(calib: StereoCalibration, seed: int, count: int, zmin: float = 0.6, zmax: float = 5.0):
+    """Yield `(p_camera, left, right, uv)` for `count` stereo pairs of one random sign each, with known
+    truth: anywhere in the view 80 px from the edges, zmin–zmax m, turned up to ±57°, under varied
+    gain, gamma, noise, blur and JPEG. The data behind `locate.measurement_sigmas` (bench/vision.py
+    --stereo-noise) and the test that its covariance is honest, generated one way for both."""
+    rng = np.random.default_rng(seed)
+    w, h = calib.image_width, calib.image_height
+    for _ in range(count):
+        z = rng.uniform(zmin, zmax)
+        u, v = rng.uniform(80, w - 80), rng.uniform(80, h - 80)
+        p = np.array([(u - calib.cx) * z / calib.fx, (v - calib.cy) * z / calib.fy, z])
+        cond = Conditions(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.8, 1.25), noise_sigma=rng.uniform(0, 5),
+                          blur_sigma=rng.uniform(0, 1.0), jpeg_quality=int(rng.integers(60, 95)),
+                          right_gain=rng.uniform(0.9, 1.1))
+        sign = (int(rng.integers(1, 1000)), facing_camera(p, yaw=rng.uniform(-1.0, 1.0), aim=True), 0.3)
+        left, right = render_stereo_pair(calib, [sign], rng=rng, conditions=cond)
+        yield p, left, right, project_point(calib, p)

@@ -9,25 +9,15 @@ import pytest
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.locate import locate, measurement_sigmas
-from backend.vision.synth import Conditions, facing_camera, project_point, render_stereo_pair
+from backend.vision.synth import single_sign_samples
 
 CALIB = StereoCalibration.ideal()
 CHI2_3_P99 = 11.345
 
 
 def _signs(seed, count, zmin=0.6, zmax=5.0):
-    rng = np.random.default_rng(seed)
     out = []
-    for _ in range(count):
-        z = rng.uniform(zmin, zmax)
-        u, v = rng.uniform(80, 432), rng.uniform(80, 304)
-        p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
-        cond = Conditions(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.8, 1.25), noise_sigma=rng.uniform(0, 5),
-                          blur_sigma=rng.uniform(0, 1.0), jpeg_quality=int(rng.integers(60, 95)),
-                          right_gain=rng.uniform(0.9, 1.1))
-        sign = (int(rng.integers(1, 1000)), facing_camera(p, yaw=rng.uniform(-1.0, 1.0), aim=True), 0.3)
-        left, right = render_stereo_pair(CALIB, [sign], rng=rng, conditions=cond)
-        uv = project_point(CALIB, p)
+    for p, left, right, uv in single_sign_samples(CALIB, seed, count, zmin, zmax):
         for o in locate(left, right, CALIB):
             if o.position is not None and np.hypot(o.center_px[0] - uv[0], o.center_px[1] - uv[1]) < 5:
                 out.append((p, o))
