@@ -68,7 +68,11 @@ px), ≤ 0.17 (19.9 px); with σ ≤ 0.8 px ≤ 0.084. (An earlier pass without 
 had a sure-looking digit reading on a view with whole-sign S = 0.33, hence λ(r) in the digit
 rule.) μ₀ = 0.20 for blurred views keeps one of them; the shipped rule none: 0 misreads, < 2 m
 read 98.7–100 %, 2–4 m 74–87 % (all 999 candidates, half harsh in the first two sets). λ_d: no
-digit-S floor separated wrong reads from right ones, so λ_d = 0 and λ(r) plus the margin decide.
+digit-S floor separated wrong reads from right ones on those sets. An adversarial set (2026-12-14:
+signs rolled 26–40° in their plane, upside down, extreme perspective on other cameras) then read
+23 signs as other numbers with the weakest digit at S 0.35–0.61, while correct reads' weakest
+digit was ≥ 0.68 on every calibration and held-out set (3000 signs; 0.5 % quantile 0.82): λ_d =
+0.65, for either rule, costs none of those reads (re-checked on seeds 9501–9502 and 9601–9603).
 Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene`, its 150-number
 map), 2–4 m: seeds 9001–9003 94.8 % (229 signs), 9201–9203 93.2 % (234); development seeds
 8001–8003 94.4 % (252). Zero misreads in all of them and in harsh scenes 0.6–5 m (seeds
@@ -99,7 +103,12 @@ READ_MARGIN = 0.30
 READ_MARGIN_SMALL = 0.25      # extra margin required of small signs (full at radius READ_SMALL_RADIUS_PX − span)
 READ_SMALL_RADIUS_PX = 22.0
 READ_SMALL_SPAN_PX = 6.0
-DIGIT_LAMBDA = 0.0            # per-digit S floor: the margin decides (calibration: no λ_d separated misreads)
+# Per-digit S floor, for either rule: each digit must look like the digit it is read as. Correct
+# reads' weakest digit scored ≥ 0.68 on every calibration and held-out set (0.5 % quantile 0.82);
+# signs rolled past ~25° in their plane, upside down or seen at the limit of perspective, read as
+# other numbers at 0.35–0.61 (the adversarial set of 2026-12-14).
+DIGIT_LAMBDA = 0.65
+MARGIN_SIMILARITY_FLOOR = 1e-3  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
 DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
@@ -321,7 +330,7 @@ def decide_digits(d: "ReadDetails") -> int | None:
 def decide(d: "ReadDetails") -> int | None:
     """The number reported for a sign, or None. The readers must agree (number and digit count);
     then either the whole-sign rule (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts."""
-    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d):
+    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or d.digit_score < DIGIT_LAMBDA:
         return None
     if decide_whole(d) is not None or decide_digits(d) is not None:
         return d.whole
@@ -441,11 +450,12 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
             break
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
-            return number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), 1e-3)), views, sigma
+            return (number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), MARGIN_SIMILARITY_FLOOR)),
+                    views, sigma)
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
-    t = (S[0] - S[1:]) / np.maximum(1.0 - sim, 1e-3)
+    t = (S[0] - S[1:]) / np.maximum(1.0 - sim, MARGIN_SIMILARITY_FLOOR)
     margin = float(np.min(t)) if t.size else 1.0
     return number, best, margin, views, sigma
 
