@@ -108,7 +108,8 @@ READ_SMALL_SPAN_PX = 6.0
 # signs rolled past ~25° in their plane, upside down or seen at the limit of perspective, read as
 # other numbers at 0.35–0.61 (the adversarial set of 2026-12-14).
 DIGIT_LAMBDA = 0.65
-MARGIN_SIMILARITY_FLOOR = 1e-3  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
+MARGIN_SIMILARITY_FLOOR = 1e-3
+MIRROR_MARGIN = 0.02  # by how much the flipped view must fit better to count as a mirror image  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
 DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
@@ -408,6 +409,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
         return None, 0.0, 0.0, None, None  # a blank disk: nothing printed to read
     O1 = _normalise_rows(O1).astype(np.float32)
     s1 = _mm(bank.stage1, O1).max(axis=1)
+    # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
+    # and digits that are some other number's, turned: the same view flipped left-right then fits a
+    # candidate better than the view itself does. Such a view is not read.
+    O1f = np.stack([cv2.GaussianBlur(views[k][:, ::-1], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD].ravel()[_MASK_IDX]
+                    for k in _STAGE1_VIEWS])
+    if float(_mm(bank.stage1, _normalise_rows(O1f).astype(np.float32)).max()) > float(s1.max()) + MIRROR_MARGIN:
+        return None, 0.0, 0.0, None, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.

@@ -37,3 +37,28 @@ def test_a_crooked_or_upside_down_sign_is_read_right_or_not_at_all(roll_deg):
                     if o.number != n:
                         wrong.append((n, yaw_deg, o.number, round(o.score, 3)))
     assert wrong == [], f"misreads at roll {roll_deg} deg: {wrong} ({read} read)"
+
+
+# Mirror images of numbers whose digits, flipped, look like other digits or numbers.
+MIRRORED = [10, 960, 560, 693, 27, 34, 57, 12, 49, 23]
+# In this font a flipped "6" is so like a "6" that the flipped view of 68, 86 or 65 fits another
+# number (86, 68) as well as the view itself fits its own: the left-right check cannot tell.
+MIRROR_LOOKALIKES = [68, 86, 65]
+
+
+@pytest.mark.parametrize("numbers", [MIRRORED, pytest.param(MIRROR_LOOKALIKES, marks=pytest.mark.xfail(
+    strict=True, reason="known (issue 3 note): mirrored 68/86/65 read as 86/68; needs a handedness check"))])
+def test_a_mirror_image_of_a_sign_is_not_read(numbers):
+    # A wall mirror (or a single-sided print seen through) shows the ring as it is and the number
+    # flipped; left to right that is some other number's shape. Whatever is read must not be one.
+    from backend.vision.locate import detect
+    wrong = []
+    for n in numbers:
+        for yaw_deg in (0, 35):
+            rng = np.random.default_rng([n, yaw_deg, 23])
+            T = facing_camera([0.0, 0.0, 1.4], yaw=np.deg2rad(yaw_deg), aim=True)
+            left, _ = render_stereo_pair(CALIB, [(n, T, 0.3)], rng=rng, conditions=dict(noise_sigma=2, blur_sigma=0.4))
+            for d in detect(np.ascontiguousarray(left[:, ::-1])):
+                if d.number is not None:
+                    wrong.append((n, yaw_deg, d.number, round(d.read_score, 3)))
+    assert wrong == [], f"mirror images read as numbers: {wrong}"
