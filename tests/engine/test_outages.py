@@ -310,22 +310,30 @@ def test_any_outage_comes_back_to_the_truth(seed, start, length, w, fix, gyro):
     assert est.pose()["mode"] in (TRACKING, PRECISE)
 
 
-def test_localizer_keeps_the_ticks_of_a_long_outage_and_still_catches_an_encoder_reset():
-    """Through the Localizer (device events): after 7 s without wheel frames the cumulative ticks
-    carry 2.1 m — more than the old fixed 2 m 'reset' bound — and that is motion the robot could
-    have driven, so it is replayed, not dropped. A jump no robot could drive is still a reset."""
+def _localizer_on_a_circle(w: float):
+    """A pipeline Localizer (no map) started on a known pose of a 0.3 m/s circle of turn rate `w`:
+    (localizer, the circle, wheel ticks per metre)."""
     from backend.pipeline import Localizer
-    from drivers.events import GyroYaw, WheelTicks
+    from drivers.events import GyroYaw
 
     robot = {"wheel_radius": 0.05, "wheel_base": WHEEL_BASE, "ticks_per_rev": 4096,
              "rfid_readers": {"middle": [0.15, 0.0]},
              "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
-    ticks_per_m = 4096 / (2 * math.pi * 0.05)
-    world = Circle(v=0.3, w=0.15)
+    world = Circle(v=0.3, w=w)
     loc = Localizer(robot, {"name": "m", "tables": [], "tags": []})
     p0 = world.pose(0.0)
     loc.handle(GyroYaw(0.0, wrap(p0[2] + GYRO_OFFSET)))
     loc.set_pose(0.0, float(p0[0]), float(p0[1]), float(p0[2]), np.diag([1e-4, 1e-4, 1e-4]))
+    return loc, world, 4096 / (2 * math.pi * 0.05)
+
+
+def test_localizer_keeps_the_ticks_of_a_long_outage_and_still_catches_an_encoder_reset():
+    """Through the Localizer (device events): after 7 s without wheel frames the cumulative ticks
+    carry 2.1 m — more than the old fixed 2 m 'reset' bound — and that is motion the robot could
+    have driven, so it is replayed, not dropped. A jump no robot could drive is still a reset."""
+    from drivers.events import GyroYaw, WheelTicks
+
+    loc, world, ticks_per_m = _localizer_on_a_circle(w=0.15)
     outage = (2.0, 9.0)
     for k in range(0, 551):
         t = k * DT
@@ -379,18 +387,9 @@ def test_host_clock_set_back_mid_run_keeps_every_device_on_one_timeline(step):
     """An NTP step sets the host clock back while the robot drives: every device's stamps jump
     back by `step`. The wheel ticks must not be dropped as out of order until the clock catches
     up (5 s of dead reckoning lost), nor gyro readings inserted into the past as if late."""
-    from backend.pipeline import Localizer
     from drivers.events import GyroYaw, WheelTicks
 
-    robot = {"wheel_radius": 0.05, "wheel_base": WHEEL_BASE, "ticks_per_rev": 4096,
-             "rfid_readers": {"middle": [0.15, 0.0]},
-             "head": {"base_to_pan": [0.0, 0.0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
-    ticks_per_m = 4096 / (2 * math.pi * 0.05)
-    world = Circle(v=0.3, w=0.3)
-    loc = Localizer(robot, {"name": "m", "tables": [], "tags": []})
-    p0 = world.pose(0.0)
-    loc.handle(GyroYaw(0.0, wrap(p0[2] + GYRO_OFFSET)))
-    loc.set_pose(0.0, float(p0[0]), float(p0[1]), float(p0[2]), np.diag([1e-4, 1e-4, 1e-4]))
+    loc, world, ticks_per_m = _localizer_on_a_circle(w=0.3)
     t_step = 3.0
     for k in range(0, 301):
         t = k * DT                       # true time

@@ -246,15 +246,21 @@ def test_viser_scene_listens_on_loopback_by_default(tmp_path):
         runtime = app.state.runtime
         if runtime.viz is None:
             pytest.fail(f"the viser scene did not start: {runtime.problems}")
-        deadline = time.monotonic() + 5
-        addrs: set[str] = set()
-        while time.monotonic() < deadline and not addrs:
-            addrs = _listening_addresses(runtime.viz.port)
-            time.sleep(0.05)
+        addrs = _wait_listening(runtime.viz.port)
         assert addrs, "nothing listens on the viser port"
         # 0100007F is 127.0.0.1 in /proc's little-endian hex; never 00000000 (all interfaces).
         assert addrs <= {"0100007F", "00000000000000000000000001000000"}, addrs
         assert client.get("/api/viz").json()["url"].startswith("http://127.0.0.1:")
+
+
+def _wait_listening(port: int, timeout: float = 5.0) -> set[str]:
+    """The addresses something listens on at `port`, once anything does (or empty after `timeout`)."""
+    deadline = time.monotonic() + timeout
+    addrs: set[str] = set()
+    while time.monotonic() < deadline and not addrs:
+        addrs = _listening_addresses(port)
+        time.sleep(0.05)
+    return addrs
 
 
 def test_viser_stays_on_loopback_when_the_api_serves_the_lan(tmp_path):
@@ -269,11 +275,7 @@ def test_viser_stays_on_loopback_when_the_api_serves_the_lan(tmp_path):
         runtime = app.state.runtime
         if runtime.viz is None:
             pytest.fail(f"the viser scene did not start: {runtime.problems}")
-        deadline = time.monotonic() + 5
-        addrs: set[str] = set()
-        while time.monotonic() < deadline and not addrs:
-            addrs = _listening_addresses(runtime.viz.port)
-            time.sleep(0.05)
+        addrs = _wait_listening(runtime.viz.port)
         assert addrs and addrs <= {"0100007F", "00000000000000000000000001000000"}, addrs
 
 
