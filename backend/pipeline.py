@@ -318,45 +318,17 @@ class Localizer:
         if head is None:
             head = (0.0, 0.0)
         pan, tilt = head
-        cfg = self.config
         observations = []
         numbers = [s.number for s in signs if s.number is not None]
         dup = {n for n in numbers if numbers.count(n) > 1}
         for s in signs:
             self.counters["signs_seen"] += 1
-            if s.number is None:
-                self.counters["signs_unreadable"] += 1
-                continue
-            if s.number in dup:
+            if s.number is not None and s.number in dup:
                 self.counters["signs_duplicated"] += 1
                 continue
-            table = self.tables.get(int(s.number))
-            if table is None:
-                self.counters["signs_unknown"] += 1
-                continue
-            if getattr(s, "position", None) is None or getattr(s, "cov", None) is None:
-                self.counters["signs_no_range"] += 1      # read but no disparity: no 3-D point
-                continue
-            p_cam = np.asarray(s.position, dtype=float).reshape(-1)
-            cov_cam = np.asarray(s.cov, dtype=float).reshape(-1)
-            if p_cam.size != 3 or cov_cam.size != 9:
-                self.counters["signs_unreadable"] += 1
-                continue
-            cov_cam = cov_cam.reshape(3, 3)
-            if not (np.all(np.isfinite(p_cam)) and np.all(np.isfinite(cov_cam))) or p_cam[2] <= 0:
-                self.counters["signs_unreadable"] += 1
-                continue
-            cov_cam = cfg.stereo_cov_scale * 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
-            try:
-                obs = observation_from_camera(int(s.number), (table["x"], table["y"]), p_cam, cov_cam,
-                                              pan, tilt, self.geometry.head, cfg.head_sigma,
-                                              score=getattr(s, "score", None))
-            except ValueError:
-                self.counters["signs_unreadable"] += 1
-                continue
-            z = float(self.geometry.T_base_camera(pan, tilt).apply(p_cam)[2])
-            if abs(z - table["sign_height"]) > SIGN_HEIGHT_TOLERANCE + 3 * math.sqrt(cov_cam[1, 1]):
-                self.counters["signs_wrong_height"] += 1
+            obs, refused = self.sign_observation(s, pan, tilt)
+            if obs is None:
+                self.counters[refused] += 1
                 continue
             observations.append(obs)
         self.last_signs_in_view = len(observations)
@@ -368,6 +340,38 @@ class Localizer:
         else:
             fix = MultiLandmarkFix(t, tuple(observations))
         self.estimator.process(fix)
+
+    def sign_observation(self, s, pan: float, tilt: float):
+        """One vision sign → (`LandmarkObservation` in base_link, None), or (None, the counter
+        that says why it is not one). The engine's stereo noise model is applied here: VISION's
+        camera-frame covariance × `stereo_cov_scale` + the `min_stereo_sigma` floor, carried
+        through the head chain with `head_sigma` on pan and tilt (paper eq. 9–10)."""
+        cfg = self.config
+        if s.number is None:
+            return None, "signs_unreadable"
+        table = self.tables.get(int(s.number))
+        if table is None:
+            return None, "signs_unknown"
+        if getattr(s, "position", None) is None or getattr(s, "cov", None) is None:
+            return None, "signs_no_range"      # read but no disparity: no 3-D point
+        p_cam = np.asarray(s.position, dtype=float).reshape(-1)
+        cov_cam = np.asarray(s.cov, dtype=float).reshape(-1)
+        if p_cam.size != 3 or cov_cam.size != 9:
+            return None, "signs_unreadable"
+        cov_cam = cov_cam.reshape(3, 3)
+        if not (np.all(np.isfinite(p_cam)) and np.all(np.isfinite(cov_cam))) or p_cam[2] <= 0:
+            return None, "signs_unreadable"
+        cov_cam = cfg.stereo_cov_scale * 0.5 * (cov_cam + cov_cam.T) + np.eye(3) * cfg.min_stereo_sigma ** 2
+        try:
+            obs = observation_from_camera(int(s.number), (table["x"], table["y"]), p_cam, cov_cam,
+                                          pan, tilt, self.geometry.head, cfg.head_sigma,
+                                          score=getattr(s, "score", None))
+        except ValueError:
+            return None, "signs_unreadable"
+        z = float(self.geometry.T_base_camera(pan, tilt).apply(p_cam)[2])
+        if abs(z - table["sign_height"]) > SIGN_HEIGHT_TOLERANCE + 3 * math.sqrt(cov_cam[1, 1]):
+            return None, "signs_wrong_height"
+        return obs, None
 
     def set_pose(self, t: float, x: float, y: float, yaw: float, cov=None) -> None:
         kw = {} if cov is None else {"cov": np.asarray(cov, dtype=float).reshape(3, 3)}
