@@ -1,0 +1,459 @@
+"""FROZEN reference copy of backend/vision/detect.py at commit c8d51ba, before the speed work of
+issue 3 (DETECT). Do not edit: tests/vision/test_detect_equivalence.py checks that the optimised
+detector finds exactly what this copy finds (centre, axes, angle, occlusion, coverage, inner ratio).
+See backend/vision/detect.py for what the algorithm does and why.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+from backend.vision.signs import RING_HUE_OPENCV, RING_INNER_RATIO
+
+# Segmentation band. Hue ±20 OpenCV units (±40°) keeps blue (≤ 120) and red/pink (≥ 165) out
+# while tolerating white-balance and gamma shifts of the violet.
+HUE_HALF_WIDTH = 19
+MIN_SATURATION = 100
+MIN_VALUE = 60
+MIN_RADIUS_PX = 6.0
+MAX_RADIUS_PX = 220.0
+STRUCTURE_SAMPLES_ACROSS = 48  # pixels sampled across a sign's diameter for the ring-structure checks
+MIN_AXIS_RATIO = 0.33  # a sign turned 60° still shows b/a ≈ 0.5; perspective and blur lower it a bit
+
+
+@dataclass
+class Detection:
+    """One sign found in an image (pixel coordinates, origin at the top-left pixel's centre)."""
+    center_px: tuple[float, float]          # image of the sign's centre (perspective-corrected)
+    ellipse_center_px: tuple[float, float]  # centre of the fitted outer ellipse
+    axes_px: tuple[float, float]            # semi-axes (a ≥ b) of the sign's outer edge, bias-corrected
+    angle: float                            # direction of the major axis, radians from image x
+    score: float                            # detection quality in [0, 1]
+    inner_ratio: float | None = None        # measured inner/outer radius ratio (None: edge not visible)
+    number: int | None = None
+    read_score: float = 0.0
+    read_margin: float = 0.0
+    occluded: float = 0.0                   # fraction of the ring not visible
+    inside_ring: float = 0.0                # fraction of the inner disk that is ring-coloured (an overlapping sign)
+    in_image: bool = True                   # the whole outer ellipse lies inside the image
+    edge_coverage: float = 1.0              # fraction of 24 sectors with points on the ring's inner edge (the
+                                            # white disk's boundary; the outer edge when the inner is not fitted)
+
+    @property
+    def radius_px(self) -> float:
+        return float(self.axes_px[0])
+
+    def shape_matrix(self) -> np.ndarray:
+        """S with image point = centre + S·q for q on the unit circle (symmetric, no extra rotation)."""
+        c, s = np.cos(self.angle), np.sin(self.angle)
+        Rm = np.array([[c, -s], [s, c]])
+        return Rm @ np.diag(self.axes_px) @ Rm.T
+
+    def to_json(self) -> dict:
+        return {"number": self.number, "center_px": [round(float(self.center_px[0]), 3),
+                                                      round(float(self.center_px[1]), 3)],
+                "radius_px": round(float(self.radius_px), 3), "score": round(float(self.read_score), 4)}
+
+
+def ring_mask(hsv: np.ndarray) -> np.ndarray:
+    lo = np.array([RING_HUE_OPENCV - HUE_HALF_WIDTH, MIN_SATURATION, MIN_VALUE], np.uint8)
+    hi = np.array([RING_HUE_OPENCV + HUE_HALF_WIDTH, 255, 255], np.uint8)
+    return cv2.inRange(hsv, lo, hi)
+
+
+def _ellipse_params(box) -> tuple[np.ndarray, float, float, float]:
+    (cx, cy), (w, h), ang = box
+    a, b = w / 2.0, h / 2.0
+    theta = np.deg2rad(ang)
+    if b > a:
+        a, b = b, a
+        theta += np.pi / 2
+    return np.array([cx, cy]), a, b, float(np.mod(theta + np.pi / 2, np.pi) - np.pi / 2)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array by partial sort (np.median's generality costs more than the sort here)."""
+    x = np.asarray(x, np.float64).ravel()
+    n = x.size
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    p = np.partition(x, (h - 1, h))
+    return float(0.5 * (p[h - 1] + p[h]))
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    """np.percentile (linear interpolation) of a 1-D array by partial sort."""
+    x = np.asarray(x, np.float64).ravel()
+    pos = (x.size - 1) * q / 100.0
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, x.size - 1)
+    p = np.partition(x, (lo, hi))
+    return float(p[lo] + (pos - lo) * (p[hi] - p[lo]))
+
+
+def _normalized_radius(pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float) -> np.ndarray:
+    d = pts - c
+    ct, st = np.cos(theta), np.sin(theta)
+    x = d[:, 0] * ct + d[:, 1] * st
+    y = -d[:, 0] * st + d[:, 1] * ct
+    return np.sqrt((x / a) ** 2 + (y / b) ** 2)
+
+
+def _param_angles(pts, c, a, b, theta) -> np.ndarray:
+    d = pts - c
+    ct, st = np.cos(theta), np.sin(theta)
+    x = d[:, 0] * ct + d[:, 1] * st
+    y = -d[:, 0] * st + d[:, 1] * ct
+    return np.arctan2(y / b, x / a)
+
+
+def _coverage(angles: np.ndarray, bins: int = 24) -> float:
+    if angles.size == 0:
+        return 0.0
+    idx = ((angles + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    return float(np.count_nonzero(np.bincount(idx, minlength=bins))) / bins
+
+
+def _fit_robust(pts: np.ndarray, tol_px: float):
+    """fitEllipse, then refit on the points within tol of the first fit (drops stray hull points)."""
+    if pts.shape[0] < 6:
+        return None
+    box = cv2.fitEllipse(pts.astype(np.float32))
+    c, a, b, th = _ellipse_params(box)
+    if not np.all(np.isfinite([c[0], c[1], a, b, th])) or b <= 0.5:
+        return None
+    for _ in range(2):
+        rho = _normalized_radius(pts, c, a, b, th)
+        inl = np.abs(rho - 1.0) * b <= tol_px
+        if inl.sum() < 6 or inl.all():
+            break
+        box = cv2.fitEllipse(pts[inl].astype(np.float32))
+        c, a, b, th = _ellipse_params(box)
+        if not np.all(np.isfinite([c[0], c[1], a, b, th])) or b <= 0.5:
+            return None
+    return c, a, b, th
+
+
+def conic_matrix(c, a, b, theta) -> np.ndarray:
+    ct, st = np.cos(theta), np.sin(theta)
+    Rm = np.array([[ct, -st], [st, ct]])
+    Q = Rm @ np.diag([1 / a ** 2, 1 / b ** 2]) @ Rm.T
+    c = np.asarray(c, float)
+    C = np.empty((3, 3))
+    C[:2, :2] = Q
+    C[:2, 2] = -Q @ c
+    C[2, :2] = -Q @ c
+    C[2, 2] = c @ Q @ c - 1.0
+    return C
+
+
+def concentric_centre(outer, inner) -> np.ndarray | None:
+    """Image of the common centre of two concentric circles from their image ellipses (see module doc)."""
+    Co, Ci = conic_matrix(*outer), conic_matrix(*inner)
+    try:
+        w, V = np.linalg.eig(np.linalg.solve(Ci, Co))
+    except np.linalg.LinAlgError:
+        return None
+    if np.max(np.abs(w.imag)) > 1e-6 * np.max(np.abs(w)):
+        return None
+    w = w.real
+    V = V.real
+    # the isolated eigenvalue: farthest from the other two
+    gaps = [min(abs(w[i] - w[j]) for j in range(3) if j != i) for i in range(3)]
+    k = int(np.argmax(gaps))
+    v = V[:, k]
+    if abs(v[2]) < 1e-12:
+        return None
+    return v[:2] / v[2]
+
+
+def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
+           max_radius_px: float = MAX_RADIUS_PX, why: list | None = None) -> list[Detection]:
+    """All signs in one BGR image (numbers not read yet: see `ocr.read_detections` / `locate.detect`).
+
+    `why`, if given, collects the reason each rejected blob was rejected (for diagnostics).
+
+    Signs larger than `max_radius_px` (a photo of a print, a high-resolution camera close up) are
+    found on the image halved, quartered, ... as long as one could fit in it wholly, and mapped
+    back to full resolution; a robot's 512×384 frames never need that pass.
+    """
+    img = _check_image(image_bgr)
+    out = _detect_at_scale(img, min_radius_px, max_radius_px, why)
+    f = 2
+    while min(img.shape[:2]) >= 2 * max_radius_px * f / 2:
+        small = cv2.resize(img, (img.shape[1] // f, img.shape[0] // f), interpolation=cv2.INTER_AREA)
+        for det in _detect_at_scale(small, max(min_radius_px, max_radius_px / f), max_radius_px, why):
+            if det.radius_px * f > max_radius_px:       # the finer passes could not see this one
+                out.append(_scaled(det, f))
+        f *= 2
+    return _suppress_duplicates(out) if f > 2 else out
+
+
+def _scaled(det: Detection, f: int) -> Detection:
+    """A detection on the image shrunk by `f` (INTER_AREA) in full-resolution pixels: coarse pixel
+    i covers full pixels f·i … f·i + f − 1, so a coordinate maps to f·u + (f − 1)/2."""
+    up = lambda p: (f * float(p[0]) + (f - 1) / 2.0, f * float(p[1]) + (f - 1) / 2.0)
+    return replace(det, center_px=up(det.center_px), ellipse_center_px=up(det.ellipse_center_px),
+                   axes_px=(f * det.axes_px[0], f * det.axes_px[1]))
+
+
+def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float, why) -> list[Detection]:
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    mask = ring_mask(hsv)
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return []
+    hierarchy = hierarchy[0]
+    min_area = 0.5 * np.pi * min_radius_px ** 2 * (1 - RING_INNER_RATIO ** 2) * MIN_AXIS_RATIO
+    out: list[Detection] = []
+    for i, cnt in enumerate(contours):
+        if hierarchy[i][3] != -1:
+            continue  # a hole; handled with its parent
+        if cnt.shape[0] < 12 or cv2.contourArea(cnt) < min_area:
+            continue
+        holes = []
+        j = hierarchy[i][2]
+        while j != -1:
+            holes.append(contours[j].reshape(-1, 2))
+            j = hierarchy[j][0]
+        det = _candidate(hsv, mask, cnt.reshape(-1, 2), holes, min_radius_px, max_radius_px, why)
+        if det is None:
+            # The ring may have merged with violet clutter around it; its inner edge (a hole of the
+            # mask around the white disk) is still intact.
+            for hole in holes:
+                det = _candidate_from_hole(hsv, mask, hole, min_radius_px, max_radius_px, why)
+                if det is not None:
+                    out.append(det)
+        else:
+            out.append(det)
+    return _suppress_duplicates(out)
+
+
+def _check_image(image) -> np.ndarray:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise ValueError("expected a uint8 BGR image")
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise ValueError("expected an H×W×3 BGR image")
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    if min(image.shape[:2]) < 8:
+        raise ValueError("image too small")
+    return image
+
+
+def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | None:
+    def reject(reason):
+        if why is not None:
+            why.append(reason)
+        return None
+
+    pts = pts.astype(np.float64)
+    hull = cv2.convexHull(pts.astype(np.float32))
+    # contour points on the hull boundary: the outer edge, minus occlusion notches and inner arcs
+    dist = _hull_distance(hull, pts)
+    outer_pts = pts[dist > -1.25]
+    fit = _fit_robust(outer_pts, tol_px=1.5)
+    if fit is None:
+        return reject("no ellipse fit")
+    c, a, b, th = fit
+    if not (min_r * 0.8 <= a <= max_r) or b / a < MIN_AXIS_RATIO:
+        return reject(f"size/axis ratio a={a:.1f} b={b:.1f}")
+    rho_o = _normalized_radius(outer_pts, c, a, b, th)
+    res = np.abs(rho_o - 1.0) * b
+    tol = max(1.5, 0.04 * a)
+    inl = res <= tol
+    coverage = _coverage(_param_angles(outer_pts[inl], c, a, b, th))
+    if inl.mean() < 0.6 or coverage < 0.45:
+        return reject(f"fit quality inliers={inl.mean():.2f} coverage={coverage:.2f}")
+
+    # Inner edge of the ring: hole contours (closed ring) or the concave part of a C-shaped blob.
+    cand = [pts] + holes
+    allp = np.vstack(cand)
+    rho = _normalized_radius(allp, c, a, b, th)
+    band = (rho > RING_INNER_RATIO - 0.13) & (rho < RING_INNER_RATIO + 0.12)
+    inner_fit = None
+    inner_ratio = None
+    inner_cov = 0.0
+    if band.sum() >= 10:
+        inner_fit = _fit_robust(allp[band], tol_px=max(1.2, 0.04 * a))
+        if inner_fit is not None:
+            ci, ai, bi, thi = inner_fit
+            inner_cov = _coverage(_param_angles(allp[band], ci, ai, bi, thi))
+            if inner_cov < 0.4 or np.hypot(*(ci - c)) > 0.25 * b:
+                inner_fit = None
+            else:
+                inner_ratio = float(np.sqrt(ai * bi / (a * b)))
+    if inner_fit is not None:
+        # The mask's edges move inwards/outwards by the same blur bias δ: outer = R − δ, inner = 0.7R + δ.
+        lo = (RING_INNER_RATIO * a - 1.5) / (a + 1.5) - 0.06
+        hi = (RING_INNER_RATIO * a + 2.5) / max(a - 2.5, 1.0) + 0.06
+        if not lo <= inner_ratio <= hi:
+            return reject(f"inner ratio {inner_ratio:.3f} not in [{lo:.3f}, {hi:.3f}]")
+        scale = (np.sqrt(a * b) + np.sqrt(inner_fit[1] * inner_fit[2])) / (1.0 + RING_INNER_RATIO) / np.sqrt(a * b)
+        scale = float(np.clip(scale, 0.9, 1.25))
+    else:
+        scale = float((np.sqrt(a * b) + 0.5) / np.sqrt(a * b))  # typical blur bias of half a pixel
+
+    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
+    edge = inner_cov if inner_fit is not None else coverage
+    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge)
+
+
+def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection | None:
+    min_inner = min_r * RING_INNER_RATIO
+    if hole.shape[0] < 10 or cv2.contourArea(hole) < 0.8 * np.pi * min_inner ** 2 * MIN_AXIS_RATIO:
+        return None
+    pts = hole.astype(np.float64)
+    fit = _fit_robust(pts, tol_px=1.2)
+    if fit is None:
+        return None
+    ci, ai, bi, thi = fit
+    if ai / RING_INNER_RATIO > max_r or bi / ai < MIN_AXIS_RATIO:
+        return None
+    res = np.abs(_normalized_radius(pts, ci, ai, bi, thi) - 1.0) * bi
+    tol = max(1.2, 0.04 * ai)
+    inl = res <= tol
+    coverage = _coverage(_param_angles(pts[inl], ci, ai, bi, thi))
+    if inl.mean() < 0.85 or coverage < 0.8:
+        if why is not None:
+            why.append(f"hole fit quality inliers={inl.mean():.2f} coverage={coverage:.2f}")
+        return None
+    # the hole's edge sits about half a pixel outside the true inner edge (blur shrinks the mask)
+    k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
+    outer = (ci, ai * k, bi * k, thi)
+    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
+    return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
+
+
+def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why, edge_coverage=1.0) -> Detection | None:
+    c, a, b, th = outer
+    struct = _structure(hsv, mask, c, a, b, th, why)
+    if struct is None:
+        if why is not None:
+            why.append("structure")
+        return None
+    ring_frac, quality, inside_ring = struct
+    centre = c
+    if inner_fit is not None:
+        cc = concentric_centre((c, a, b, th), inner_fit)
+        if cc is not None and np.all(np.isfinite(cc)) and np.hypot(*(cc - c)) < 0.2 * b:
+            centre = cc
+    score = float(np.clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0, 1))
+    return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
+                     edge_coverage=float(edge_coverage),
+                     axes_px=(float(a * scale), float(b * scale)), angle=float(th), score=score,
+                     inner_ratio=inner_ratio, occluded=float(1.0 - ring_frac), inside_ring=inside_ring,
+                     in_image=_ellipse_in_image(c, a, b, th, mask.shape))
+
+
+def _ellipse_in_image(c, a, b, th, shape) -> bool:
+    """Whether the ellipse's bounding box lies inside the image (a sign cut by the border is not wholly seen)."""
+    H, W = shape
+    ct, st = np.cos(th), np.sin(th)
+    hx = np.hypot(a * ct, b * st)
+    hy = np.hypot(a * st, b * ct)
+    return bool(c[0] - hx >= 0.5 and c[1] - hy >= 0.5 and c[0] + hx <= W - 1.5 and c[1] + hy <= H - 1.5)
+
+
+def _hull_distance(hull, pts) -> np.ndarray:
+    """Signed distance of points to a convex polygon (negative inside), vectorised over hull edges."""
+    h = hull.reshape(-1, 2).astype(np.float64)
+    p0, p1 = h, np.roll(h, -1, axis=0)
+    e = p1 - p0
+    L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)
+    # Every contour point is inside its own hull, and inside a convex polygon the distance to the
+    # boundary is the smallest distance to an edge's line.
+    d = np.abs((pts[:, None, 0] - p0[None, :, 0]) * e[None, :, 1] - (pts[:, None, 1] - p0[None, :, 1]) * e[None, :, 0]) / L
+    return -np.min(d, axis=1)
+
+
+def _structure(hsv, mask, c, a, b, th, why=None):
+    """Ring-structure checks on pixels sampled from the fitted ellipse; (ring fraction, quality) or None."""
+    H, W = mask.shape
+    r = int(np.ceil(a)) + 2
+    x0, x1 = int(max(0, np.floor(c[0]) - r)), int(min(W, np.ceil(c[0]) + r + 1))
+    y0, y1 = int(max(0, np.floor(c[1]) - r)), int(min(H, np.ceil(c[1]) + r + 1))
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        if why is not None:
+            why.append(f"roi ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None
+    # A large sign's fractions are measured on every k-th pixel (≥ STRUCTURE_SAMPLES_ACROSS across
+    # the sign): the same statistics at a fraction of the cost.
+    k = max(1, int(2 * a // STRUCTURE_SAMPLES_ACROSS))
+    # the ellipse's own coordinates of the sampled grid, by broadcasting (no point list)
+    dx = (np.arange(x0, x1, k, dtype=np.float64) - c[0])[None, :]
+    dy = (np.arange(y0, y1, k, dtype=np.float64) - c[1])[:, None]
+    ct, st = np.cos(th), np.sin(th)
+    ex = (dx * ct + dy * st) / a
+    ey = (dy * ct - dx * st) / b
+    rho = np.sqrt(ex * ex + ey * ey)
+    m = mask[y0:y1:k, x0:x1:k] > 0
+    s = hsv[y0:y1:k, x0:x1:k, 1].astype(np.float32)
+    v = hsv[y0:y1:k, x0:x1:k, 2].astype(np.float32)
+
+    annulus = (rho > 0.82) & (rho < 0.95)
+    if annulus.sum() < 8:
+        annulus = (rho > 0.78) & (rho < 0.98)
+    if annulus.sum() < 6:
+        if why is not None:
+            why.append(f"annulus too small ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None
+    # ring fraction by angle bins: occlusion removes whole sectors
+    bins = 24
+    # angles only of the annulus pixels (the ROI's other pixels never need one)
+    ang_annulus = np.arctan2(ey[annulus], ex[annulus])
+    idx = ((ang_annulus + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    hits = np.bincount(idx, weights=m[annulus].astype(np.float64), minlength=bins)
+    counts = np.bincount(idx, minlength=bins)
+    ok_bins = counts > 0
+    ring_bins = (hits[ok_bins] / counts[ok_bins]) > 0.5
+    ring_frac = float(ring_bins.mean()) if ok_bins.any() else 0.0
+    if ring_frac < 0.5:
+        if why is not None:
+            why.append(f"ring fraction ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None
+
+    inside = rho < 0.62
+    n_in = int(inside.sum())
+    if n_in < 10:
+        if why is not None:
+            why.append(f"inside too small ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None
+    if m[inside].mean() > 0.12:
+        if why is not None:
+            why.append(f"inside is ring-coloured ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None  # a violet disk, not a ring
+    v_in = v[inside]
+    s_in = s[inside]
+    v_ring = _median(v[annulus & m]) if (annulus & m).any() else 255.0
+    v_ref = _percentile(v_in, 90.0)
+    if v_ref < 0.55 * v_ring:
+        if why is not None:
+            why.append(f"inside not bright ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None  # the inside is not the bright white disk
+    white = (s_in < 90) & (v_in > 0.65 * v_ref)
+    dark = v_in < 0.5 * v_ref
+    white_frac = float(white.mean())
+    dark_frac = float(dark.mean())
+    if white_frac < 0.35 or not 0.02 <= dark_frac <= 0.55:
+        if why is not None:
+            why.append(f"white/dark fractions ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
+        return None
+    quality = float(np.clip(ring_frac, 0, 1) * np.clip(white_frac / 0.6, 0, 1))
+    return ring_frac, quality, float(m[inside].mean())
+
+
+def _suppress_duplicates(dets: list[Detection]) -> list[Detection]:
+    dets = sorted(dets, key=lambda d: -d.radius_px)
+    kept: list[Detection] = []
+    for d in dets:
+        if any(np.hypot(d.center_px[0] - k.center_px[0], d.center_px[1] - k.center_px[1]) < 0.5 * k.radius_px
+               for k in kept):
+            continue
+        kept.append(d)
+    return kept
