@@ -166,6 +166,18 @@ def _cell_gather(n_digits: int, position: int) -> np.ndarray:
                      for dy in range(-_PAD, _PAD + 1) for dx in range(-_PAD, _PAD + 1)])
 
 
+@lru_cache(maxsize=4)
+def _layout_gather(n_digits: int) -> np.ndarray:
+    """All cells' gathers of a layout side by side: (shifts, Σ cell px)."""
+    return np.ascontiguousarray(np.hstack([_cell_gather(n_digits, j) for j in range(n_digits)]))
+
+
+@lru_cache(maxsize=4)
+def _cell_bounds(n_digits: int) -> tuple[int, ...]:
+    """Column bounds of each cell in `_layout_gather`."""
+    return tuple(int(b) for b in np.cumsum([0] + [_cell_gather(n_digits, j).shape[1] for j in range(n_digits)]))
+
+
 @lru_cache(maxsize=4096)
 def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray]:
     """The cell's digit templates at each blur of `sigma_qs`, stacked (len(sigma_qs)·digits, px)."""
@@ -181,10 +193,15 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
     """
     flat = views.reshape(len(views), -1)
     qs = tuple(int(round(s * 20.0)) for s in sigmas)
+    # Every cell's pixels at every shift in one gather; each (view, shift, cell) row normalised in
+    # place (the reader's cost is in these array passes, not in the products).
+    bounds = _cell_bounds(n_digits)
+    G = np.take(flat, _layout_gather(n_digits), axis=1)  # (views, shifts, all cells' px)
     out = []
     for j in range(n_digits):
-        idx = _cell_gather(n_digits, j)
-        O = _normalise(flat[:, idx].reshape(-1, idx.shape[1]))
+        O = G[:, :, bounds[j]:bounds[j + 1]].reshape(-1, bounds[j + 1] - bounds[j])
+        O -= O.mean(axis=1, keepdims=True)
+        O /= np.maximum(np.sqrt(np.einsum("ij,ij->i", O, O)), 1e-6)[:, None]
         digits, T_all = _stacked_templates(n_digits, j, qs, j == 0)
         nd = len(digits)
         S_all = (T_all @ O.T).max(axis=1).reshape(len(qs), nd)

@@ -168,6 +168,13 @@ _SHIFTED_MASK_IDX = np.stack([(np.nonzero(_MASK)[0] + dy) * (2 * (_HALF + _PAD))
                               for dy in SHIFTS for dx in SHIFTS])
 
 
+# Stage 1's masked pixels in a blurred (52×52) view, and the permutation of them that is the same
+# view flipped left-right (the mask is a disk centred on the view: symmetric).
+_STAGE1_MASK_IDX = ((np.nonzero(_MASK)[0] + _PAD) * (2 * (_HALF + _PAD)) + np.nonzero(_MASK)[1] + _PAD)[None, :]
+_MASK_POS = {(int(y), int(x)): k for k, (y, x) in enumerate(zip(*np.nonzero(_MASK)))}
+_MIRROR_PERM = np.array([_MASK_POS[(int(y), 2 * _HALF - 1 - int(x))] for y, x in zip(*np.nonzero(_MASK))])
+
+
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
     X = X - X.mean(axis=1, keepdims=True)
     n = np.linalg.norm(X, axis=1, keepdims=True)
@@ -397,24 +404,34 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma)
 
 
+def _gather_normalised(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of `views` (V, P) at the pixel indices `idx` (K, M), each made zero-mean and unit-norm:
+    (V·K, M) float32, with the rows' centred norms (V·K,). In place on one copy: the reader's cost
+    is in these small array passes, not in the products."""
+    G = np.take(views.reshape(len(views), -1), idx, axis=1).reshape(-1, idx.shape[-1])
+    G -= G.mean(axis=1, keepdims=True)
+    norms = np.sqrt(np.einsum("ij,ij->i", G, G))
+    G /= np.maximum(norms, 1e-6)[:, None]
+    return G, norms
+
+
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
     views = rectify_views(grey, center, shape_matrix)
-    # Stage 1: blurred, centred, three rotations.
-    O1 = np.stack([cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD].ravel()[_MASK_IDX]
-                   for k in _STAGE1_VIEWS])
-    if np.max(O1.std(axis=1)) < 2.0:
-        return None, 0.0, 0.0, None, None  # a blank disk: nothing printed to read
-    O1 = _normalise_rows(O1).astype(np.float32)
-    s1 = _mm(bank.stage1, O1).max(axis=1)
+    # Stage 1: blurred, centred, three rotations (one multi-channel blur).
+    blurred = cv2.GaussianBlur(np.ascontiguousarray(views[_STAGE1_VIEWS].transpose(1, 2, 0)), (0, 0), STAGE1_SIGMA)
+    O1, norms = _gather_normalised(np.ascontiguousarray(blurred.transpose(2, 0, 1)), _STAGE1_MASK_IDX)
+    if float(norms.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
+        return None, 0.0, 0.0, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
-    # candidate better than the view itself does. Such a view is not read.
-    O1f = np.stack([cv2.GaussianBlur(views[k][:, ::-1], (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD].ravel()[_MASK_IDX]
-                    for k in _STAGE1_VIEWS])
-    if float(_mm(bank.stage1, _normalise_rows(O1f).astype(np.float32)).max()) > float(s1.max()) + MIRROR_MARGIN:
+    # candidate better than the view itself does. Such a view is not read. The read mask is
+    # symmetric, so the flipped view is a permutation of the same normalised pixels.
+    S1 = _mm(bank.stage1, np.vstack([O1, O1[:, _MIRROR_PERM]]))
+    s1 = S1[:, :len(O1)].max(axis=1)
+    if float(S1[:, len(O1):].max()) > float(s1.max()) + MIRROR_MARGIN:
         return None, 0.0, 0.0, None, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
@@ -424,24 +441,22 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     # turn a far "3" into a "1". Judged on the unrotated view (±1 px shifts) with stage 1's best few.
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
-    best_scale, best_s = 1.0, -np.inf
-    for scale in READ_SCALES:
-        v0 = views[_CENTRE_VIEW] if scale == 1.0 else rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,))[0]
-        O0 = _normalise_rows(v0.reshape(1, -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
-        sc = float(_mm(T_scale, O0).max())
-        if sc > best_s:
-            best_scale, best_s = scale, sc
+    centre_views = np.stack([views[_CENTRE_VIEW] if scale == 1.0 else
+                             rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,))[0]
+                             for scale in READ_SCALES])
+    O0, _ = _gather_normalised(centre_views, _SHIFTED_MASK_IDX)
+    per_scale = _mm(T_scale, O0).reshape(len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
+    best_scale = READ_SCALES[int(np.argmax(per_scale))]  # the first of equals, in READ_SCALES' order
     if best_scale != 1.0:
         views = rectify_views(grey, center, shape_matrix * best_scale)
-    O2 = _normalise_rows(views.reshape(len(views), -1)[:, _SHIFTED_MASK_IDX].reshape(-1, _MASK_IDX.size))
+    O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
-    sigma, s2 = None, None
-    for image_sigma in IMAGE_SIGMAS:
-        sig = float(np.clip(image_sigma * to_canon, 0.4, 4.0))
-        sc = _mm(_templates(top_numbers[:SIGMA_TRIAL_TOP], sig), O2).max(axis=1)
-        if s2 is None or sc.max() > s2.max():
-            sigma, s2 = sig, sc
+    trial = top_numbers[:SIGMA_TRIAL_TOP]
+    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
+    sc = _mm(np.vstack([_templates(trial, sig) for sig in sigmas]), O2).max(axis=1).reshape(len(sigmas), len(trial))
+    b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
+    sigma, s2 = sigmas[b], sc[b]
     number = top_numbers[int(np.argmax(s2))]
     # Relative margin against every competitor c (the other top numbers and all one-digit variants):
     # t_c = (S_best − S_c) / (1 − NCC(T_best, T_c)); 1 = the view is exactly the best template,
