@@ -22,6 +22,7 @@ line common to both conics).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -83,11 +84,15 @@ def ring_mask(hsv: np.ndarray) -> np.ndarray:
 def _ellipse_params(box) -> tuple[np.ndarray, float, float, float]:
     (cx, cy), (w, h), ang = box
     a, b = w / 2.0, h / 2.0
-    theta = np.deg2rad(ang)
+    theta = math.radians(ang)  # the same product as np.deg2rad, without numpy's scalar overhead
     if b > a:
         a, b = b, a
-        theta += np.pi / 2
-    return np.array([cx, cy]), a, b, float(np.mod(theta + np.pi / 2, np.pi) - np.pi / 2)
+        theta += math.pi / 2
+    return np.array([cx, cy]), a, b, float((theta + math.pi / 2) % math.pi - math.pi / 2)
+
+
+def _finite(c, a, b, th) -> bool:
+    return math.isfinite(c[0]) and math.isfinite(c[1]) and math.isfinite(a) and math.isfinite(b) and math.isfinite(th)
 
 
 def _median(x: np.ndarray) -> float:
@@ -111,20 +116,38 @@ def _percentile(x: np.ndarray, q: float) -> float:
     return float(p[lo] + (pos - lo) * (p[hi] - p[lo]))
 
 
+class _EllipseCoords:
+    """Points in an ellipse's own scaled axes (x/a, y/b): the normalised radius and the parametric
+    angle both come from these, so a fit's points are transformed once, not once per use."""
+    __slots__ = ("xa", "yb", "_rho")
+
+    def __init__(self, pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float):
+        d = pts - c
+        ct, st = np.cos(theta), np.sin(theta)
+        d0, d1 = d[:, 0], d[:, 1]
+        self.xa = (d0 * ct + d1 * st) / a
+        self.yb = (-d0 * st + d1 * ct) / b
+        self._rho = None
+
+    @property
+    def rho(self) -> np.ndarray:
+        if self._rho is None:
+            xa, yb = self.xa, self.yb
+            self._rho = np.sqrt(xa * xa + yb * yb)
+        return self._rho
+
+    def angles(self, where=None) -> np.ndarray:
+        if where is None:
+            return np.arctan2(self.yb, self.xa)
+        return np.arctan2(self.yb[where], self.xa[where])
+
+
 def _normalized_radius(pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float) -> np.ndarray:
-    d = pts - c
-    ct, st = np.cos(theta), np.sin(theta)
-    x = d[:, 0] * ct + d[:, 1] * st
-    y = -d[:, 0] * st + d[:, 1] * ct
-    return np.sqrt((x / a) ** 2 + (y / b) ** 2)
+    return _EllipseCoords(pts, c, a, b, theta).rho
 
 
 def _param_angles(pts, c, a, b, theta) -> np.ndarray:
-    d = pts - c
-    ct, st = np.cos(theta), np.sin(theta)
-    x = d[:, 0] * ct + d[:, 1] * st
-    y = -d[:, 0] * st + d[:, 1] * ct
-    return np.arctan2(y / b, x / a)
+    return _EllipseCoords(pts, c, a, b, theta).angles()
 
 
 def _coverage(angles: np.ndarray, bins: int = 24) -> float:
@@ -134,37 +157,50 @@ def _coverage(angles: np.ndarray, bins: int = 24) -> float:
     return float(np.count_nonzero(np.bincount(idx, minlength=bins))) / bins
 
 
-def _fit_robust(pts: np.ndarray, tol_px: float):
-    """fitEllipse, then refit on the points within tol of the first fit (drops stray hull points)."""
+def _fit_robust(pts: np.ndarray, tol_px: float, pts32: np.ndarray | None = None):
+    """fitEllipse, then refit on the points within tol of the first fit (drops stray hull points).
+
+    Returns (c, a, b, theta, coords) with `coords` the `_EllipseCoords` of all `pts` in the returned
+    fit (computed here anyway whenever the last round kept the fit; otherwise on demand)."""
     if pts.shape[0] < 6:
         return None
-    box = cv2.fitEllipse(pts.astype(np.float32))
-    c, a, b, th = _ellipse_params(box)
-    if not np.all(np.isfinite([c[0], c[1], a, b, th])) or b <= 0.5:
+    if pts32 is None:
+        pts32 = pts.astype(np.float32)
+    c, a, b, th = _ellipse_params(cv2.fitEllipse(pts32))
+    if not _finite(c, a, b, th) or b <= 0.5:
         return None
+    coords = None
+    used = None  # the points the current fit was made on (None: all of them)
     for _ in range(2):
-        rho = _normalized_radius(pts, c, a, b, th)
-        inl = np.abs(rho - 1.0) * b <= tol_px
-        if inl.sum() < 6 or inl.all():
+        coords = _EllipseCoords(pts, c, a, b, th)
+        inl = np.abs(coords.rho - 1.0) * b <= tol_px
+        n_in = int(np.count_nonzero(inl))
+        if n_in < 6 or n_in == inl.size:
             break
-        box = cv2.fitEllipse(pts[inl].astype(np.float32))
-        c, a, b, th = _ellipse_params(box)
-        if not np.all(np.isfinite([c[0], c[1], a, b, th])) or b <= 0.5:
+        if used is not None and np.array_equal(inl, used):
+            break  # converged: refitting the same points would return this very fit
+        c, a, b, th = _ellipse_params(cv2.fitEllipse(pts32[inl]))
+        used = inl
+        coords = None
+        if not _finite(c, a, b, th) or b <= 0.5:
             return None
-    return c, a, b, th
+    if coords is None:
+        coords = _EllipseCoords(pts, c, a, b, th)
+    return c, a, b, th, coords
 
 
 def conic_matrix(c, a, b, theta) -> np.ndarray:
-    ct, st = np.cos(theta), np.sin(theta)
-    Rm = np.array([[ct, -st], [st, ct]])
-    Q = Rm @ np.diag([1 / a ** 2, 1 / b ** 2]) @ Rm.T
-    c = np.asarray(c, float)
-    C = np.empty((3, 3))
-    C[:2, :2] = Q
-    C[:2, 2] = -Q @ c
-    C[2, :2] = -Q @ c
-    C[2, 2] = c @ Q @ c - 1.0
-    return C
+    """C with xᵀ·C·x = 0 on the ellipse (x homogeneous): Q = R·diag(1/a², 1/b²)·Rᵀ about centre c."""
+    ct, st = math.cos(theta), math.sin(theta)
+    ia, ib = 1.0 / (a * a), 1.0 / (b * b)
+    q00 = ct * ct * ia + st * st * ib
+    q01 = ct * st * (ia - ib)
+    q11 = st * st * ia + ct * ct * ib
+    cx, cy = float(c[0]), float(c[1])
+    l0 = -(q00 * cx + q01 * cy)
+    l1 = -(q01 * cx + q11 * cy)
+    return np.array([[q00, q01, l0], [q01, q11, l1],
+                     [l0, l1, q00 * cx * cx + 2.0 * q01 * cx * cy + q11 * cy * cy - 1.0]])
 
 
 def concentric_centre(outer, inner) -> np.ndarray | None:
@@ -264,46 +300,55 @@ def _check_image(image) -> np.ndarray:
 
 
 def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | None:
+    """A blob's outer contour (and its holes) → a Detection, or None with the reason in `why`.
+
+    The checks are those of the module doc; the cheap ones run first. The ring-structure check
+    depends only on the outer fit, so it runs before the inner edge is fitted: most non-signs (violet
+    disks, napkins) fail it, and then never cost the inner fit."""
     def reject(reason):
         if why is not None:
             why.append(reason)
         return None
 
+    pts32 = pts.astype(np.float32)
     pts = pts.astype(np.float64)
-    hull = cv2.convexHull(pts.astype(np.float32))
     # contour points on the hull boundary: the outer edge, minus occlusion notches and inner arcs
-    dist = _hull_distance(hull, pts)
-    outer_pts = pts[dist > -1.25]
-    fit = _fit_robust(outer_pts, tol_px=1.5)
+    on_hull = _near_hull(pts, pts32, 1.25)
+    outer_pts = pts[on_hull]
+    fit = _fit_robust(outer_pts, tol_px=1.5, pts32=pts32[on_hull])
     if fit is None:
         return reject("no ellipse fit")
-    c, a, b, th = fit
+    c, a, b, th, coords = fit
     if not (min_r * 0.8 <= a <= max_r) or b / a < MIN_AXIS_RATIO:
         return reject(f"size/axis ratio a={a:.1f} b={b:.1f}")
-    rho_o = _normalized_radius(outer_pts, c, a, b, th)
-    res = np.abs(rho_o - 1.0) * b
+    res = np.abs(coords.rho - 1.0) * b
     tol = max(1.5, 0.04 * a)
     inl = res <= tol
-    coverage = _coverage(_param_angles(outer_pts[inl], c, a, b, th))
-    if inl.mean() < 0.6 or coverage < 0.45:
-        return reject(f"fit quality inliers={inl.mean():.2f} coverage={coverage:.2f}")
+    inl_frac = np.count_nonzero(inl) / inl.size
+    if inl_frac < 0.6:
+        coverage = _coverage(coords.angles(inl)) if why is not None else float("nan")
+        return reject(f"fit quality inliers={inl_frac:.2f} coverage={coverage:.2f}")
+    coverage = _coverage(coords.angles(inl))
+    if coverage < 0.45:
+        return reject(f"fit quality inliers={inl_frac:.2f} coverage={coverage:.2f}")
+    struct = _structure(hsv, mask, c, a, b, th, why)
+    if struct is None:
+        return reject("structure")
 
     # Inner edge of the ring: hole contours (closed ring) or the concave part of a C-shaped blob.
-    cand = [pts] + holes
-    allp = np.vstack(cand)
-    rho = _normalized_radius(allp, c, a, b, th)
+    allp = np.vstack([pts] + holes) if holes else pts
+    rho = _EllipseCoords(allp, c, a, b, th).rho
     band = (rho > RING_INNER_RATIO - 0.13) & (rho < RING_INNER_RATIO + 0.12)
     inner_fit = None
     inner_ratio = None
     inner_cov = 0.0
-    if band.sum() >= 10:
-        inner_fit = _fit_robust(allp[band], tol_px=max(1.2, 0.04 * a))
-        if inner_fit is not None:
-            ci, ai, bi, thi = inner_fit
-            inner_cov = _coverage(_param_angles(allp[band], ci, ai, bi, thi))
-            if inner_cov < 0.4 or np.hypot(*(ci - c)) > 0.25 * b:
-                inner_fit = None
-            else:
+    if np.count_nonzero(band) >= 10:
+        fit_in = _fit_robust(allp[band], tol_px=max(1.2, 0.04 * a))
+        if fit_in is not None:
+            ci, ai, bi, thi, coords_in = fit_in
+            inner_cov = _coverage(coords_in.angles())
+            if not (inner_cov < 0.4 or np.hypot(*(ci - c)) > 0.25 * b):
+                inner_fit = (ci, ai, bi, thi)
                 inner_ratio = float(np.sqrt(ai * bi / (a * b)))
     if inner_fit is not None:
         # The mask's edges move inwards/outwards by the same blur bias δ: outer = R − δ, inner = 0.7R + δ.
@@ -318,7 +363,7 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
 
     fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
     edge = inner_cov if inner_fit is not None else coverage
-    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge)
+    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge, struct)
 
 
 def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection | None:
@@ -329,16 +374,17 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     fit = _fit_robust(pts, tol_px=1.2)
     if fit is None:
         return None
-    ci, ai, bi, thi = fit
+    ci, ai, bi, thi, coords = fit
     if ai / RING_INNER_RATIO > max_r or bi / ai < MIN_AXIS_RATIO:
         return None
-    res = np.abs(_normalized_radius(pts, ci, ai, bi, thi) - 1.0) * bi
+    res = np.abs(coords.rho - 1.0) * bi
     tol = max(1.2, 0.04 * ai)
     inl = res <= tol
-    coverage = _coverage(_param_angles(pts[inl], ci, ai, bi, thi))
-    if inl.mean() < 0.85 or coverage < 0.8:
+    inl_frac = np.count_nonzero(inl) / inl.size
+    coverage = _coverage(coords.angles(inl))
+    if inl_frac < 0.85 or coverage < 0.8:
         if why is not None:
-            why.append(f"hole fit quality inliers={inl.mean():.2f} coverage={coverage:.2f}")
+            why.append(f"hole fit quality inliers={inl_frac:.2f} coverage={coverage:.2f}")
         return None
     # the hole's edge sits about half a pixel outside the true inner edge (blur shrinks the mask)
     k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
@@ -347,13 +393,17 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
 
 
-def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why, edge_coverage=1.0) -> Detection | None:
+def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why, edge_coverage=1.0,
+            struct=None) -> Detection | None:
+    """The Detection of an accepted outer ellipse; `struct` is its `_structure` result when the
+    caller has already checked it."""
     c, a, b, th = outer
-    struct = _structure(hsv, mask, c, a, b, th, why)
     if struct is None:
-        if why is not None:
-            why.append("structure")
-        return None
+        struct = _structure(hsv, mask, c, a, b, th, why)
+        if struct is None:
+            if why is not None:
+                why.append("structure")
+            return None
     ring_frac, quality, inside_ring = struct
     centre = c
     if inner_fit is not None:
@@ -389,80 +439,109 @@ def _hull_distance(hull, pts) -> np.ndarray:
     return -np.min(d, axis=1)
 
 
+def _near_hull(pts: np.ndarray, pts32: np.ndarray, within: float) -> np.ndarray:
+    """Which contour points lie within `within` px of their convex hull's boundary: exactly
+    `_hull_distance(hull, pts) > -within`, in fewer passes. Contour and hull points are integer
+    pixels, so every cross product (p − p0)×e = p×e − p0×e is an exact integer in float64 in any
+    order of evaluation, and one matrix product gives them all."""
+    h = cv2.convexHull(pts32).reshape(-1, 2).astype(np.float64)
+    e = np.empty_like(h)
+    e[:-1] = h[1:] - h[:-1]
+    e[-1] = h[0] - h[-1]
+    L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)
+    normal = np.stack([e[:, 1], -e[:, 0]])  # 2×M
+    cross = pts @ normal
+    cross -= h[:, 0] * e[:, 1] - h[:, 1] * e[:, 0]
+    np.abs(cross, out=cross)
+    cross /= L
+    return cross.min(axis=1) < within
+
+
 def _structure(hsv, mask, c, a, b, th, why=None):
-    """Ring-structure checks on pixels sampled from the fitted ellipse; (ring fraction, quality) or None."""
+    """Ring-structure checks on pixels sampled from the fitted ellipse; (ring fraction, quality,
+    inside ring fraction) or None.
+
+    Only pixels within 0.98 of the ellipse are ever looked at, so the sampled grid is cropped to the
+    bounding box of that ellipse (same grid, same pixels, fewer to transform), and the checks that
+    need only the mask run first: most blobs that are not signs fail them."""
+    def reject(reason):
+        if why is not None:
+            why.append(reason)
+        return None
+
     H, W = mask.shape
     r = int(np.ceil(a)) + 2
     x0, x1 = int(max(0, np.floor(c[0]) - r)), int(min(W, np.ceil(c[0]) + r + 1))
     y0, y1 = int(max(0, np.floor(c[1]) - r)), int(min(H, np.ceil(c[1]) + r + 1))
     if x1 - x0 < 4 or y1 - y0 < 4:
-        if why is not None:
-            why.append(f"roi ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None
+        return reject("roi")
     # A large sign's fractions are measured on every k-th pixel (≥ STRUCTURE_SAMPLES_ACROSS across
     # the sign): the same statistics at a fraction of the cost.
     k = max(1, int(2 * a // STRUCTURE_SAMPLES_ACROSS))
-    # the ellipse's own coordinates of the sampled grid, by broadcasting (no point list)
-    dx = (np.arange(x0, x1, k, dtype=np.float64) - c[0])[None, :]
-    dy = (np.arange(y0, y1, k, dtype=np.float64) - c[1])[:, None]
     ct, st = np.cos(th), np.sin(th)
+    # grid columns/rows of x0 + j·k that can hold a point with rho < 0.98 (one pixel to spare)
+    hx = 0.98 * math.hypot(a * ct, b * st) + 1.0
+    hy = 0.98 * math.hypot(a * st, b * ct) + 1.0
+    jx0 = max(0, math.ceil((c[0] - hx - x0) / k))
+    jx1 = min(-(-(x1 - x0) // k), math.floor((c[0] + hx - x0) / k) + 1)
+    jy0 = max(0, math.ceil((c[1] - hy - y0) / k))
+    jy1 = min(-(-(y1 - y0) // k), math.floor((c[1] + hy - y0) / k) + 1)
+    if jx1 <= jx0 or jy1 <= jy0:
+        return reject("annulus too small")
+    xs, xe = x0 + jx0 * k, x0 + jx1 * k
+    ys, ye = y0 + jy0 * k, y0 + jy1 * k
+    # the ellipse's own coordinates of the sampled grid, by broadcasting (no point list)
+    dx = (np.arange(xs, xe, k, dtype=np.float64) - c[0])[None, :]
+    dy = (np.arange(ys, ye, k, dtype=np.float64) - c[1])[:, None]
     ex = (dx * ct + dy * st) / a
     ey = (dy * ct - dx * st) / b
     rho = np.sqrt(ex * ex + ey * ey)
-    m = mask[y0:y1:k, x0:x1:k] > 0
-    s = hsv[y0:y1:k, x0:x1:k, 1].astype(np.float32)
-    v = hsv[y0:y1:k, x0:x1:k, 2].astype(np.float32)
+    m = mask[ys:ye:k, xs:xe:k] > 0
+
+    inside = rho < 0.62
+    n_in = int(np.count_nonzero(inside))
+    if n_in < 10:
+        return reject("inside too small")
+    m_inside = m & inside
+    inside_ring = np.count_nonzero(m_inside) / n_in
+    if inside_ring > 0.12:
+        return reject(f"inside is ring-coloured ({inside_ring:.2f})")  # a violet disk, not a ring
 
     annulus = (rho > 0.82) & (rho < 0.95)
-    if annulus.sum() < 8:
+    if np.count_nonzero(annulus) < 8:
         annulus = (rho > 0.78) & (rho < 0.98)
-    if annulus.sum() < 6:
-        if why is not None:
-            why.append(f"annulus too small ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None
+    if np.count_nonzero(annulus) < 6:
+        return reject("annulus too small")
     # ring fraction by angle bins: occlusion removes whole sectors
     bins = 24
     # angles only of the annulus pixels (the ROI's other pixels never need one)
-    ang_annulus = np.arctan2(ey[annulus], ex[annulus])
-    idx = ((ang_annulus + np.pi) / (2 * np.pi) * bins).astype(int) % bins
-    hits = np.bincount(idx, weights=m[annulus].astype(np.float64), minlength=bins)
+    m_annulus = m[annulus]
+    idx = ((np.arctan2(ey[annulus], ex[annulus]) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+    hits = np.bincount(idx[m_annulus], minlength=bins)
     counts = np.bincount(idx, minlength=bins)
     ok_bins = counts > 0
     ring_bins = (hits[ok_bins] / counts[ok_bins]) > 0.5
     ring_frac = float(ring_bins.mean()) if ok_bins.any() else 0.0
     if ring_frac < 0.5:
-        if why is not None:
-            why.append(f"ring fraction ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None
+        return reject(f"ring fraction {ring_frac:.2f}")
 
-    inside = rho < 0.62
-    n_in = int(inside.sum())
-    if n_in < 10:
-        if why is not None:
-            why.append(f"inside too small ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None
-    if m[inside].mean() > 0.12:
-        if why is not None:
-            why.append(f"inside is ring-coloured ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None  # a violet disk, not a ring
-    v_in = v[inside]
-    s_in = s[inside]
-    v_ring = _median(v[annulus & m]) if (annulus & m).any() else 255.0
+    hsv_roi = hsv[ys:ye:k, xs:xe:k]
+    v_roi = hsv_roi[..., 2]
+    v_in = v_roi[inside].astype(np.float32)
+    s_in = hsv_roi[..., 1][inside].astype(np.float32)
+    ring_px = v_roi[annulus][m_annulus]
+    v_ring = _median(ring_px) if ring_px.size else 255.0
     v_ref = _percentile(v_in, 90.0)
     if v_ref < 0.55 * v_ring:
-        if why is not None:
-            why.append(f"inside not bright ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None  # the inside is not the bright white disk
+        return reject(f"inside not bright ({v_ref:.0f} vs ring {v_ring:.0f})")  # not the white disk
     white = (s_in < 90) & (v_in > 0.65 * v_ref)
     dark = v_in < 0.5 * v_ref
-    white_frac = float(white.mean())
-    dark_frac = float(dark.mean())
+    white_frac = float(np.count_nonzero(white) / white.size)
+    dark_frac = float(np.count_nonzero(dark) / dark.size)
     if white_frac < 0.35 or not 0.02 <= dark_frac <= 0.55:
-        if why is not None:
-            why.append(f"white/dark fractions ring={locals().get('ring_frac')} white={locals().get('white_frac')} dark={locals().get('dark_frac')}")
-        return None
+        return reject(f"white/dark fractions white={white_frac:.2f} dark={dark_frac:.2f}")
     quality = float(np.clip(ring_frac, 0, 1) * np.clip(white_frac / 0.6, 0, 1))
-    return ring_frac, quality, float(m[inside].mean())
+    return ring_frac, quality, float(inside_ring)
 
 
 def _suppress_duplicates(dets: list[Detection]) -> list[Detection]:
