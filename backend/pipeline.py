@@ -64,14 +64,25 @@ class LocalizerConfig:
     # m per axis: where under the antenna the tag was. A 2.2 cm antenna reads a 2.8 cm tag
     # once half its area overlaps (paper §4.1): a ±14 mm, diamond-like zone, σ ≈ 6 mm.
     tag_sigma: float = 0.006
-    min_stereo_sigma: float = 0.005     # m floor on the stereo point's standard deviation
-    # VISION's first-order stereo covariance (σ_px 0.5, σ_d 0.25) against the truth on held-out
-    # simulated logs (seeds 5000–5011, none of the benchmark's): its 95 % ellipse held 99+ % of
-    # the signs and the 95th percentile of their NEES was 0.25 × χ²₂(95 %) — twice the σ the
-    # stereo matcher achieves. This scale (the variance ratio at that quantile) makes the sign
-    # fixes as confident as they are; a fixed-offset or heavy-tailed error is left to the gates.
+    # The stereo point's covariance is VISION's × stereo_cov_scale + min_stereo_sigma² per axis.
+    # Measured against the truth on held-out simulated logs with real vision (`bench/engine.py
+    # --sign-nees`, seeds 7100–7111: 673 signs; 7120–7127: 547), VISION's covariance alone
+    # (scale 1, no floor) looks χ²₃-honest on average (NEES mean 3.04 / 2.42, 94.2 / 94.5 % in
+    # the 95 % ellipse) but only as a mix of two wrongs: signs nearer than 2.5 m err 3–7 mm rms
+    # where it claims σ 1–4 mm (68–87 % inside), farther ones err less than claimed (99–100 %
+    # inside, median |e|/σ 0.4 instead of 0.67). As the only stereo noise (1 mm floor) its sign
+    # fixes were 81.7 / 91.5 % inside within 2 m, 98.4 / 98.7 % beyond 3.5 m. A quarter of its
+    # variance (σ/2, the far signs' ratio) plus a 5 mm floor (the near signs' error) fits both
+    # ends: sign-fix 2-D NEES with the true yaw (χ²₂: 95 % ≤ 5.99) p95 5.76 / 5.38, 95.7 / 96.3 %
+    # inside, 92.3–98.8 % in each range band; with the estimator's yaw and its variance p95
+    # 4.59 / 3.67 (97.1 / 97.7 %). Scale and floor were chosen on seeds 5000–5011, so these are
+    # independent checks; tests/engine/test_sign_fix_nees.py holds them on fresh seeds.
     stereo_cov_scale: float = 0.25
-    head_sigma: float = math.radians(0.3)
+    min_stereo_sigma: float = 0.005     # m floor on the stereo point's standard deviation, see above
+    # Pan/tilt read-back σ: measured, read against true angles at 1220 frames of seeds 7100–7127,
+    # 0.146° rms in pan and 0.12–0.13° in tilt (potentiometer noise + zero offset); was a 0.3°
+    # guess, which left the sign fixes pessimistic (97.5 / 97.8 % inside instead of 95.7 / 96.3 %).
+    head_sigma: float = math.radians(0.15)
 
 
 def _observation_dict(sign) -> dict:

@@ -119,12 +119,18 @@ def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0
 def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None) -> dict:
     """Replay + score one log; the figures are kept beside the log so a rerun only reports."""
     import numpy as np
+    from dataclasses import asdict
+    from backend.pipeline import LocalizerConfig
+    # A cached run counts only for the engine configuration it ran with (the noise model moves it).
+    config = asdict(LocalizerConfig())
     cache = Path(logdir) / ("eval-oracle.json" if oracle else "eval.json")
     if cache.is_file():
         out = json.loads(cache.read_text())
-        out["_samples"] = {k: np.asarray(v) for k, v in out["_samples"].items()}
-        return out
+        if out.get("_config") == config:
+            out["_samples"] = {k: np.asarray(v) for k, v in out["_samples"].items()}
+            return out
     out = _evaluate_one(logdir, workers, oracle, pool)
+    out["_config"] = config
     cache.write_text(json.dumps({**out, "_samples": {k: np.asarray(v).tolist() for k, v in out["_samples"].items()}}))
     return out
 
@@ -155,6 +161,212 @@ def fmt_mm(v) -> str:
     return "n/a" if v is None else f"{1000 * v:.1f} mm"
 
 
+# ---------------------------------------------------------------------------------------------
+# --sign-nees: is the engine's stereo covariance honest on the simulator's frames?
+
+CHI2_2_95, CHI2_3_95 = 5.991, 7.815
+
+
+def generate_with_sign_truth(seed: int, outdir: Path, frame_rate: float, tables: int, image_ext: str) -> None:
+    """`generate_log`, plus `sign_truth.json`: for every rendered pair, the true T_map_camera and
+    the true centre of each sign in view in the camera optical frame (what the renderer drew)."""
+    import numpy as np
+    import drivers.sim.generate as gen
+
+    outdir = Path(outdir)
+    if (outdir / "sign_truth.json").is_file() and (outdir / "log.jsonl").is_file():
+        return
+    frames: list[dict] = []
+
+    class RecordingRenderer(gen.RoomRenderer):
+        def render(self, T_map_cam, rng=None, conditions=None):
+            left, right, views = super().render(T_map_cam, rng=rng, conditions=conditions)
+            frames.append({"T_map_camera": np.asarray(T_map_cam).tolist(),
+                           "signs": [{"number": int(v.number), "position": np.asarray(v.position).tolist(),
+                                      "in_image": bool(v.in_image)} for v in views]})
+            return left, right, views
+
+    original = gen.RoomRenderer
+    gen.RoomRenderer = RecordingRenderer
+    try:
+        gen.generate_log(outdir, seed=seed, n_tables=tables, frame_rate=frame_rate, image_ext=image_ext,
+                         overwrite=True)
+    finally:
+        gen.RoomRenderer = original
+    (outdir / "sign_truth.json").write_text(json.dumps(frames))
+
+
+def sign_samples(logdir: Path) -> list[dict]:
+    """Replay one log through the engine (real vision on every pair) and keep, for every sign
+    read as a number in view, what a fix from it is made of: vision's point and covariance, the
+    true point, the head as read and as it truly was, the true pose, the estimator's yaw (and its
+    variance) before the fix."""
+    import numpy as np
+    from backend.evaluation import load_log_files
+    from backend.localization.frames import SE3
+    from backend.pipeline import Localizer, call_locate
+    from backend.vision.locate import locate
+    from drivers.log import read_log
+
+    logdir = Path(logdir)
+    robot, map_file, calib = load_log_files(logdir, require_calibration=True)
+    truth_frames = json.loads((logdir / "sign_truth.json").read_text())
+    loc = Localizer(robot, map_file, calib, locate=locate)
+    out, k, truth = [], 0, None
+    for ev in read_log(logdir, load_images=True):
+        name = type(ev).__name__
+        if name == "Truth":
+            truth = (ev.t, ev.x, ev.y, ev.yaw)
+            continue
+        if name != "StereoFrame":
+            loc.handle(ev)
+            continue
+        tf = truth_frames[k]
+        k += 1
+        signs = call_locate(locate, ev.left, ev.right, calib, loc.numbers)
+        head = loc.head_at(ev.t) or (0.0, 0.0)
+        # True head angles from the true camera pose: R_base_cam = Rz(pan)·Ry(tilt)·R_head_optical.
+        T_map_cam = np.asarray(tf["T_map_camera"])
+        c, s_ = math.cos(truth[3]), math.sin(truth[3])
+        R_base_cam = np.array([[c, s_, 0], [-s_, c, 0], [0, 0, 1]]) @ T_map_cam[:3, :3]
+        from backend.localization.frames import R_HEAD_OPTICAL
+        M = R_base_cam @ np.asarray(R_HEAD_OPTICAL).T
+        pan_true, tilt_true = math.atan2(M[1, 0], M[0, 0]), math.atan2(-M[2, 0], M[2, 2])
+        pose = loc.estimator.pose()
+        by_number = {}
+        for v in tf["signs"]:
+            by_number.setdefault(v["number"], []).append(v)
+        for sg in signs:
+            if sg.number is None or sg.position is None or sg.cov is None:
+                continue
+            cands = by_number.get(int(sg.number), [])
+            rec = {"log": logdir.name, "t": ev.t, "number": int(sg.number),
+                   "p_cam": np.asarray(sg.position, float).tolist(), "cov_cam": np.asarray(sg.cov, float).tolist(),
+                   "radius_px": float(sg.radius_px), "ncc": float(getattr(sg, "ncc", 0.0)),
+                   "pan": head[0], "tilt": head[1], "pan_true": pan_true, "tilt_true": tilt_true,
+                   "truth": list(truth[1:]), "misread": len(cands) != 1,
+                   "est_yaw": None if pose is None else float(pose["yaw"]),
+                   "est_yaw_var": None if pose is None else float(pose["cov"][8])}
+            if len(cands) == 1:
+                rec["p_true"] = cands[0]["position"]
+            out.append(rec)
+        loc.counters["frames"] += 1
+        loc.observe(ev.t, signs)
+    return out
+
+
+class _Sign:
+    def __init__(self, r, p_cam=None):
+        self.number, self.score = r["number"], None
+        self.position = __import__("numpy").asarray(r["p_cam"] if p_cam is None else p_cam)
+        self.cov = __import__("numpy").asarray(r["cov_cam"])
+
+
+def sign_nees(samples: list[dict], robot: dict, map_file: dict, scale: float, floor: float | None = None,
+              head_sigma: float | None = None) -> dict:
+    """NEES of (a) the camera-frame point (3-D) and (b) the sign fix (2-D, paper eq. 13 solved
+    for the robot: xy = L − R(yaw)·p_base) for a given `stereo_cov_scale`: with the true yaw
+    (stereo + head only) and with the estimator's yaw and its variance (the fix as fused)."""
+    import numpy as np
+    from backend.pipeline import Localizer, LocalizerConfig
+
+    cfg = LocalizerConfig(stereo_cov_scale=scale)
+    if floor is not None:
+        cfg.min_stereo_sigma = max(floor, 1e-9)
+    if head_sigma is not None:
+        cfg.head_sigma = head_sigma
+    loc = Localizer(robot, map_file, None, config=cfg)
+    rows = {"cam": [], "fix_true_yaw": [], "fix_est_yaw": [], "err_stereo_only": [], "err_head_only": [],
+            "err_fix": [], "range": []}
+    for r in samples:
+        if r["misread"]:
+            continue
+        p, q = np.asarray(r["p_cam"]), np.asarray(r["p_true"])
+        C = scale * np.asarray(r["cov_cam"]) + (cfg.min_stereo_sigma ** 2) * np.eye(3)
+        e = p - q
+        rows["cam"].append(float(e @ np.linalg.solve(C, e)))
+        obs, why = loc.sign_observation(_Sign(r), r["pan"], r["tilt"])
+        if obs is None:
+            continue
+        x, y, yaw = r["truth"]
+        Rm = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        fix = obs.landmark_xy - Rm @ obs.p_base
+        P = Rm @ obs.cov_base @ Rm.T
+        d = fix - np.array([x, y])
+        rows["fix_true_yaw"].append(float(d @ np.linalg.solve(P, d)))
+        rows["err_fix"].append(float(np.hypot(*d)))
+        rows["range"].append(obs.range)
+        # Which part of the error: the stereo point with the true head, the true point with the read head.
+        o_s, _ = loc.sign_observation(_Sign(r), r["pan_true"], r["tilt_true"])
+        o_h, _ = loc.sign_observation(_Sign(r, r["p_true"]), r["pan"], r["tilt"])
+        rows["err_stereo_only"].append(float(np.hypot(*(obs.landmark_xy - Rm @ o_s.p_base - [x, y]))) if o_s else float("nan"))
+        rows["err_head_only"].append(float(np.hypot(*(obs.landmark_xy - Rm @ o_h.p_base - [x, y]))) if o_h else float("nan"))
+        if r["est_yaw"] is not None:
+            ye = r["est_yaw"]
+            Re = np.array([[math.cos(ye), -math.sin(ye)], [math.sin(ye), math.cos(ye)]])
+            j = -np.array([[-math.sin(ye), -math.cos(ye)], [math.cos(ye), -math.sin(ye)]]) @ obs.p_base
+            fe = obs.landmark_xy - Re @ obs.p_base
+            Pe = Re @ obs.cov_base @ Re.T + r["est_yaw_var"] * np.outer(j, j)
+            de = fe - np.array([x, y])
+            rows["fix_est_yaw"].append(float(de @ np.linalg.solve(Pe, de)))
+    return {k: np.asarray(v) for k, v in rows.items()}
+
+
+def _q(v, dof_p95: float) -> str:
+    import numpy as np
+    if len(v) == 0:
+        return "n/a"
+    return (f"n {len(v)}, mean {np.mean(v):.2f}, median {np.median(v):.2f}, p95 {np.percentile(v, 95):.2f}, "
+            f"inside 95 % {100 * np.mean(v <= dof_p95):.1f} %")
+
+
+def sign_nees_main(args) -> int:
+    import numpy as np
+    from backend.evaluation import load_log_files
+
+    logs = args.logs or ROOT / "var" / "bench-engine" / f"signs-fr{args.frame_rate:g}-t{args.tables}"
+    seeds = list(range(args.seed0, args.seed0 + args.runs))
+    dirs = [logs / f"seed{s}" for s in seeds]
+    t0 = time.perf_counter()
+    for s, d in zip(seeds, dirs):
+        generate_with_sign_truth(s, d, args.frame_rate, args.tables, args.image_ext)
+    print(f"# seeds {seeds[0]}…{seeds[-1]}, generated in {time.perf_counter() - t0:.0f} s", flush=True)
+    samples = []
+    for d in dirs:
+        cache = d / "sign_samples.json"
+        if cache.is_file():
+            got = json.loads(cache.read_text())
+        else:
+            got = sign_samples(d)
+            cache.write_text(json.dumps(got))
+        samples += got
+    robot, map_file, _ = load_log_files(dirs[0])
+    misread = sum(r["misread"] for r in samples)
+    print(f"# {len(samples)} signs read with a range, {misread} not matched to one sign in view (misread)")
+    for scale in args.scales:
+        for floor in (None, 0.0):
+            r = sign_nees(samples, robot, map_file, scale, floor)
+            print(f"scale {scale:g}{'' if floor is None else ' (no floor)'}:")
+            print(f"  (a) camera point, 3-D NEES:            {_q(r['cam'], CHI2_3_95)}")
+            print(f"  (b) sign fix, true yaw, 2-D NEES:       {_q(r['fix_true_yaw'], CHI2_2_95)}")
+            print(f"      sign fix, estimator's yaw + var:    {_q(r['fix_est_yaw'], CHI2_2_95)}")
+    from backend.pipeline import LocalizerConfig
+    dflt = LocalizerConfig()
+    r = sign_nees(samples, robot, map_file, dflt.stereo_cov_scale)
+    rng_ = r["range"]
+    print(f"by range, the engine's defaults (scale {dflt.stereo_cov_scale:g}, floor {1000 * dflt.min_stereo_sigma:g} mm, "
+          f"head {math.degrees(dflt.head_sigma):g} deg):")
+    for lo, hi in ((0, 1.5), (1.5, 2.5), (2.5, 3.5), (3.5, 9)):
+        m = (rng_ >= lo) & (rng_ < hi)
+        if m.any():
+            v = r["fix_true_yaw"][m]
+            print(f"  range {lo}-{hi} m: n {m.sum()}, fix error median {1000 * np.median(r['err_fix'][m]):.1f} mm "
+                  f"(stereo only {1000 * np.nanmedian(r['err_stereo_only'][m]):.1f}, head only "
+                  f"{1000 * np.nanmedian(r['err_head_only'][m]):.1f}), 2-D NEES median {np.median(v):.2f} "
+                  f"p95 {np.percentile(v, 95):.2f}, inside 95 % {100 * np.mean(v <= CHI2_2_95):.1f} %")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=60)
@@ -170,7 +382,13 @@ def main() -> int:
     ap.add_argument("--logs", type=Path, default=None, help="default var/bench-engine/fr<rate>-t<tables>")
     ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
+    ap.add_argument("--sign-nees", action="store_true",
+                    help="measure the NEES of the stereo points and sign fixes against truth (seeds from --seed0)")
+    ap.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.5, 0.25],
+                    help="stereo_cov_scale values to score with --sign-nees")
     args = ap.parse_args()
+    if args.sign_nees:
+        return sign_nees_main(args)
 
     import numpy as np
     from backend.evaluation import aggregate, plot, replay
