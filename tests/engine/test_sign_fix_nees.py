@@ -6,10 +6,11 @@ it implies with the true heading (paper eq. 13 solved for the robot: xy = L − 
 is compared with the true position by its 2-D NEES.
 
 The errors are heavier-tailed than a Gaussian's (a near sign's centre, a weak match), so the
-test holds the NEES's 80 % quantile in a band about χ²₂'s (3.22) rather than its mean: on
-held-out seeds 7100–7127, two logs at a time, the engine's defaults gave 1.98–3.37, the same
-covariance 4× too loose ≤ 0.84 and 4× overconfident ≥ 7.9; the band [1.3, 5.2] splits both
-gaps. The 95 % ellipse must also hold most fixes (0.89–1.00 measured; 4× overconfident 0.84–0.90).
+test holds the NEES's 80 % quantile in a band about χ²₂'s (3.22) rather than its mean. On
+pairs of such 20 s logs from seeds 7500–7509 the engine's defaults gave 1.89–3.11, the same
+covariance 4× too loose ≤ 0.78 and 4× overconfident ≥ 7.57 (on whole routes of seeds
+7100–7127, two at a time: 1.98–3.37); the band [1.3, 5.2] splits both gaps by ~1.5×. The
+95 % ellipse must also hold most fixes (0.90–0.97 measured), a gross guard only.
 Seeds 7400–7401 are used nowhere else.
 """
 from __future__ import annotations
