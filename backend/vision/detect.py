@@ -204,8 +204,23 @@ def conic_matrix(c, a, b, theta) -> np.ndarray:
 
 
 def concentric_centre(outer, inner) -> np.ndarray | None:
-    """Image of the common centre of two concentric circles from their image ellipses (see module doc)."""
+    """Image of the common centre of two concentric circles from their image ellipses (see module doc):
+    the eigenvector of C_in⁻¹·C_out with the isolated eigenvalue.
+
+    The 3×3 eigenproblem is solved in closed form (characteristic cubic, then the null vector of
+    C_in⁻¹·C_out − λI as a cross product of two of its rows): numpy's general eig costs ten times
+    more for one 3×3 matrix. Cases where that is delicate (a complex pair, nearly equal roots) go
+    to numpy's eig."""
     Co, Ci = conic_matrix(*outer), conic_matrix(*inner)
+    v = _isolated_eigvec(Ci.tolist(), Co.tolist())
+    if v is None:
+        return _concentric_centre_eig(Co, Ci)
+    if abs(v[2]) < 1e-12:
+        return None
+    return np.array([v[0] / v[2], v[1] / v[2]])
+
+
+def _concentric_centre_eig(Co, Ci) -> np.ndarray | None:
     try:
         w, V = np.linalg.eig(np.linalg.solve(Ci, Co))
     except np.linalg.LinAlgError:
@@ -221,6 +236,69 @@ def concentric_centre(outer, inner) -> np.ndarray | None:
     if abs(v[2]) < 1e-12:
         return None
     return v[:2] / v[2]
+
+
+def _isolated_eigvec(A, B):
+    """Unit eigenvector of A⁻¹·B (3×3 nested lists) for its isolated eigenvalue, or None when the
+    closed form is not clearly well conditioned (the caller then uses numpy's eig)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
+    c00, c01, c02 = a11 * a22 - a12 * a21, a02 * a21 - a01 * a22, a01 * a12 - a02 * a11
+    c10, c11, c12 = a12 * a20 - a10 * a22, a00 * a22 - a02 * a20, a02 * a10 - a00 * a12
+    c20, c21, c22 = a10 * a21 - a11 * a20, a01 * a20 - a00 * a21, a00 * a11 - a01 * a10
+    det = a00 * c00 + a01 * c10 + a02 * c20
+    if det == 0.0 or not math.isfinite(det):
+        return None
+    adj = ((c00, c01, c02), (c10, c11, c12), (c20, c21, c22))
+    M = [[sum(adj[i][k] * B[k][j] for k in range(3)) / det for j in range(3)] for i in range(3)]
+    # characteristic polynomial λ³ − t·λ² + s·λ − d
+    t = M[0][0] + M[1][1] + M[2][2]
+    s_ = (M[0][0] * M[1][1] - M[0][1] * M[1][0] + M[0][0] * M[2][2] - M[0][2] * M[2][0]
+          + M[1][1] * M[2][2] - M[1][2] * M[2][1])
+    d = (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
+         + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
+    # depressed cubic x³ + p·x + q = 0 with λ = x + t/3
+    p = s_ - t * t / 3.0
+    q = -2.0 * t ** 3 / 27.0 + t * s_ / 3.0 - d
+    scale = max(abs(t), abs(s_) ** 0.5, abs(d) ** (1.0 / 3.0), 1e-300)
+    if not (p < -1e-6 * scale * scale) and not (p > 1e-6 * scale * scale):
+        return None  # (nearly) a triple root: leave it to the general solver
+    disc = q * q / 4.0 + p ** 3 / 27.0
+    if disc > 0.0:
+        # one real root and a complex pair (Cardano). numpy's eig rejects the pair when its imaginary
+        # part exceeds 1e-6 of the largest |eigenvalue|; near that threshold numpy decides.
+        sq = math.sqrt(disc)
+        u = math.copysign(abs(-q / 2.0 + sq) ** (1.0 / 3.0), -q / 2.0 + sq)
+        v = math.copysign(abs(-q / 2.0 - sq) ** (1.0 / 3.0), -q / 2.0 - sq)
+        x = u + v
+        imag = math.sqrt(3.0) / 2.0 * abs(u - v)
+        lam = x + t / 3.0
+        pair = -x / 2.0 + t / 3.0
+        biggest = max(abs(lam), math.hypot(pair, imag))
+        if imag > 0.5e-6 * biggest:
+            return None  # a genuine complex pair (or too close to call)
+        if abs(lam - pair) < 1e-6 * biggest:
+            return None
+    else:
+        r = 2.0 * math.sqrt(-p / 3.0)
+        arg = min(1.0, max(-1.0, 3.0 * q / (p * r)))
+        phi = math.acos(arg) / 3.0
+        roots = [r * math.cos(phi - 2.0 * math.pi * k / 3.0) + t / 3.0 for k in range(3)]
+        gaps = sorted((min(abs(roots[i] - roots[j]) for j in range(3) if j != i), i) for i in range(3))
+        biggest = max(abs(x) for x in roots)
+        if gaps[2][0] - gaps[1][0] < 1e-6 * biggest:
+            return None  # no clearly isolated eigenvalue
+        lam = roots[gaps[2][1]]
+    N = [[M[i][j] - (lam if i == j else 0.0) for j in range(3)] for i in range(3)]
+    best, best_n = None, 0.0
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        u, w = N[i], N[j]
+        c = (u[1] * w[2] - u[2] * w[1], u[2] * w[0] - u[0] * w[2], u[0] * w[1] - u[1] * w[0])
+        n = math.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+        if n > best_n:
+            best, best_n = c, n
+    if best is None or not math.isfinite(best_n):
+        return None
+    return (best[0] / best_n, best[1] / best_n, best[2] / best_n)
 
 
 def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
