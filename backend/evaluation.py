@@ -137,8 +137,10 @@ def _vision_job(job):
 
 
 def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = None,
-           pool=None) -> ReplayResult:
+           pool=None, config=None) -> ReplayResult:
     """Run one sensor log through the engine; deterministic for a given log.
+
+    `config`: a `LocalizerConfig` (sensor noise) instead of the defaults, to compare two.
 
     With VISION's own `locate` and `workers` > 1 the stereo pairs are located in a process
     pool ahead of the estimator and consumed in log order, so the poses are the same as a
@@ -163,7 +165,7 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
         workers = min(4, os.cpu_count() or 1)
     pooled = vision and default_locate and (workers > 1 or pool is not None)
     loc = Localizer(robot, map_file or {"tables": []}, calib if vision else None,
-                    locate=locate if vision else None)
+                    locate=locate if vision else None, config=config)
     poses: list[dict] = []
     truth: list[tuple[float, float, float, float]] = []
     first_t = last_t = None

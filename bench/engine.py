@@ -116,28 +116,29 @@ def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0
                         start_t=events[0].t)
 
 
-def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None) -> dict:
+def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None, config=None) -> dict:
     """Replay + score one log; the figures are kept beside the log so a rerun only reports."""
     import numpy as np
     from dataclasses import asdict
     from backend.pipeline import LocalizerConfig
     # A cached run counts only for the engine configuration it ran with (the noise model moves it).
-    config = asdict(LocalizerConfig())
-    cache = Path(logdir) / ("eval-oracle.json" if oracle else "eval.json")
+    key = asdict(config or LocalizerConfig())
+    default = key == asdict(LocalizerConfig())
+    cache = Path(logdir) / (("eval-oracle" if oracle else "eval") + ("" if default else "-override") + ".json")
     if cache.is_file():
         out = json.loads(cache.read_text())
-        if out.get("_config") == config:
+        if out.get("_config") == key:
             out["_samples"] = {k: np.asarray(v) for k, v in out["_samples"].items()}
             return out
-    out = _evaluate_one(logdir, workers, oracle, pool)
-    out["_config"] = config
+    out = _evaluate_one(logdir, workers, oracle, pool, config)
+    out["_config"] = key
     cache.write_text(json.dumps({**out, "_samples": {k: np.asarray(v).tolist() for k, v in out["_samples"].items()}}))
     return out
 
 
-def _evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None) -> dict:
+def _evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None, config=None) -> dict:
     from backend.evaluation import public, replay, score
-    res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers, pool=pool)
+    res = replay_oracle(logdir) if oracle else replay(logdir, workers=workers, pool=pool, config=config)
     run = score(res.poses, res.truth, res.map_file, res.fixes, start_t=res.start_t)
     run["replay_wall_s"] = res.wall_time
     run["log_duration_s"] = res.log_duration
@@ -276,7 +277,7 @@ def sign_nees(samples: list[dict], robot: dict, map_file: dict, scale: float, fl
     if head_sigma is not None:
         cfg.head_sigma = head_sigma
     loc = Localizer(robot, map_file, None, config=cfg)
-    rows = {"cam": [], "fix_true_yaw": [], "fix_est_yaw": [], "err_stereo_only": [], "err_head_only": [],
+    rows = {"cam": [], "cam_z": [], "fix_true_yaw": [], "fix_est_yaw": [], "err_stereo_only": [], "err_head_only": [],
             "err_fix": [], "range": []}
     for r in samples:
         if r["misread"]:
@@ -285,6 +286,7 @@ def sign_nees(samples: list[dict], robot: dict, map_file: dict, scale: float, fl
         C = scale * np.asarray(r["cov_cam"]) + (cfg.min_stereo_sigma ** 2) * np.eye(3)
         e = p - q
         rows["cam"].append(float(e @ np.linalg.solve(C, e)))
+        rows["cam_z"].append(float(q[2]))
         obs, why = loc.sign_observation(_Sign(r), r["pan"], r["tilt"])
         if obs is None:
             continue
@@ -323,14 +325,21 @@ def _q(v, dof_p95: float) -> str:
 def sign_nees_main(args) -> int:
     import numpy as np
     from backend.evaluation import load_log_files
+    from backend.pipeline import LocalizerConfig
 
     logs = args.logs or ROOT / "var" / "bench-engine" / f"signs-fr{args.frame_rate:g}-t{args.tables}"
     seeds = list(range(args.seed0, args.seed0 + args.runs))
     dirs = [logs / f"seed{s}" for s in seeds]
+    lines: list[str] = []
+
+    def say(text: str = "") -> None:
+        print(text, flush=True)
+        lines.append(text)
+
     t0 = time.perf_counter()
     for s, d in zip(seeds, dirs):
         generate_with_sign_truth(s, d, args.frame_rate, args.tables, args.image_ext)
-    print(f"# seeds {seeds[0]}…{seeds[-1]}, generated in {time.perf_counter() - t0:.0f} s", flush=True)
+    gen_s = time.perf_counter() - t0
     samples = []
     for d in dirs:
         cache = d / "sign_samples.json"
@@ -342,28 +351,60 @@ def sign_nees_main(args) -> int:
         samples += got
     robot, map_file, _ = load_log_files(dirs[0])
     misread = sum(r["misread"] for r in samples)
-    print(f"# {len(samples)} signs read with a range, {misread} not matched to one sign in view (misread)")
+    dflt = LocalizerConfig()
+    say("# Sign-fix noise against truth: is the engine's stereo covariance honest?")
+    say()
+    say(f"`bench/engine.py --sign-nees --seed0 {args.seed0} --runs {args.runs} --frame-rate {args.frame_rate:g} "
+        f"--tables {args.tables} --image-ext {args.image_ext}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: "
+        f"seeds {seeds[0]}…{seeds[-1]} (whole service routes, real VISION `locate` on every pair; "
+        f"generation {gen_s:.0f} s, cached beside the logs).")
+    say(f"{len(samples)} signs read with a range; {misread} not matched to exactly one true sign of that number "
+        "in view (misreads, left out). Truth: the renderer's own camera pose and sign centres.")
+    say(f"Engine defaults: stereo_cov_scale {dflt.stereo_cov_scale:g}, min_stereo_sigma {1000 * dflt.min_stereo_sigma:g} mm, "
+        f"head_sigma {math.degrees(dflt.head_sigma):g}°. χ² 95 %: 7.81 (3-D), 5.99 (2-D).")
+    pan = np.array([r["pan"] - r["pan_true"] for r in samples])
+    tilt = np.array([r["tilt"] - r["tilt_true"] for r in samples])
+    say(f"Head read-back error at the frames: pan {math.degrees(float(np.sqrt(np.mean(pan ** 2)))):.3f}° rms, "
+        f"tilt {math.degrees(float(np.sqrt(np.mean(tilt ** 2)))):.3f}° rms.")
+    say()
+    say("## NEES by stereo_cov_scale (each with the default floor, then with none)")
+    say()
     for scale in args.scales:
         for floor in (None, 0.0):
             r = sign_nees(samples, robot, map_file, scale, floor)
-            print(f"scale {scale:g}{'' if floor is None else ' (no floor)'}:")
-            print(f"  (a) camera point, 3-D NEES:            {_q(r['cam'], CHI2_3_95)}")
-            print(f"  (b) sign fix, true yaw, 2-D NEES:       {_q(r['fix_true_yaw'], CHI2_2_95)}")
-            print(f"      sign fix, estimator's yaw + var:    {_q(r['fix_est_yaw'], CHI2_2_95)}")
-    from backend.pipeline import LocalizerConfig
-    dflt = LocalizerConfig()
+            say(f"- scale {scale:g}{'' if floor is None else ', no floor'}:")
+            say(f"  - (a) camera point, 3-D NEES: {_q(r['cam'], CHI2_3_95)}")
+            say(f"  - (b) sign fix, true yaw, 2-D NEES: {_q(r['fix_true_yaw'], CHI2_2_95)}")
+            say(f"  - (b) sign fix, estimator's yaw and its variance: {_q(r['fix_est_yaw'], CHI2_2_95)}")
+    say()
+    say("## By range")
+    say()
+    bands = ((0, 1.5), (1.5, 2.5), (2.5, 3.5), (3.5, 9))
+    raw = sign_nees(samples, robot, map_file, 1.0, 0.0)
+    say("VISION's covariance alone (scale 1, no floor), camera point, by true depth z:")
+    for lo, hi in bands:
+        m = (raw["cam_z"] >= lo) & (raw["cam_z"] < hi)
+        if m.any():
+            v = raw["cam"][m]
+            say(f"- z {lo}–{hi} m: n {m.sum()}, 3-D NEES median {np.median(v):.2f} p95 {np.percentile(v, 95):.1f}, "
+                f"inside 95 % {100 * np.mean(v <= CHI2_3_95):.1f} %")
+    say()
     r = sign_nees(samples, robot, map_file, dflt.stereo_cov_scale)
     rng_ = r["range"]
-    print(f"by range, the engine's defaults (scale {dflt.stereo_cov_scale:g}, floor {1000 * dflt.min_stereo_sigma:g} mm, "
-          f"head {math.degrees(dflt.head_sigma):g} deg):")
-    for lo, hi in ((0, 1.5), (1.5, 2.5), (2.5, 3.5), (3.5, 9)):
+    say("The engine's defaults, sign fix with the true yaw, by range from the robot; the error's parts: the "
+        "stereo point with the true head angles, the true point with the head as read:")
+    for lo, hi in bands:
         m = (rng_ >= lo) & (rng_ < hi)
         if m.any():
             v = r["fix_true_yaw"][m]
-            print(f"  range {lo}-{hi} m: n {m.sum()}, fix error median {1000 * np.median(r['err_fix'][m]):.1f} mm "
-                  f"(stereo only {1000 * np.nanmedian(r['err_stereo_only'][m]):.1f}, head only "
-                  f"{1000 * np.nanmedian(r['err_head_only'][m]):.1f}), 2-D NEES median {np.median(v):.2f} "
-                  f"p95 {np.percentile(v, 95):.2f}, inside 95 % {100 * np.mean(v <= CHI2_2_95):.1f} %")
+            say(f"- range {lo}–{hi} m: n {m.sum()}, fix error median {1000 * np.median(r['err_fix'][m]):.1f} mm "
+                f"(stereo only {1000 * np.nanmedian(r['err_stereo_only'][m]):.1f}, head only "
+                f"{1000 * np.nanmedian(r['err_head_only'][m]):.1f}), 2-D NEES median {np.median(v):.2f} "
+                f"p95 {np.percentile(v, 95):.2f}, inside 95 % {100 * np.mean(v <= CHI2_2_95):.1f} %")
+    if args.sign_report is not None:
+        args.sign_report.parent.mkdir(parents=True, exist_ok=True)
+        args.sign_report.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        print(f"report → {args.sign_report}")
     return 0
 
 
@@ -382,10 +423,14 @@ def main() -> int:
     ap.add_argument("--logs", type=Path, default=None, help="default var/bench-engine/fr<rate>-t<tables>")
     ap.add_argument("--report", type=Path, default=ROOT / "bench" / "reports" / "engine.md")
     ap.add_argument("--plot", type=Path, default=ROOT / "bench" / "reports" / "engine_run0.png")
+    ap.add_argument("--override", action="append", default=[], metavar="FIELD=VALUE",
+                    help="replay with this LocalizerConfig field changed (SI units), to compare with the defaults")
     ap.add_argument("--sign-nees", action="store_true",
                     help="measure the NEES of the stereo points and sign fixes against truth (seeds from --seed0)")
     ap.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.5, 0.25],
                     help="stereo_cov_scale values to score with --sign-nees")
+    ap.add_argument("--sign-report", type=Path, default=None,
+                    help="with --sign-nees: also write the figures to this Markdown file")
     args = ap.parse_args()
     if args.sign_nees:
         return sign_nees_main(args)
@@ -393,6 +438,17 @@ def main() -> int:
     import numpy as np
     from backend.evaluation import aggregate, plot, replay
 
+    from dataclasses import replace as dc_replace
+    from backend.pipeline import LocalizerConfig
+    config = None
+    if args.override:
+        fields = {}
+        for item in args.override:
+            name, _, value = item.partition("=")
+            if not hasattr(LocalizerConfig(), name):
+                ap.error(f"--override: LocalizerConfig has no field {name!r}")
+            fields[name] = float(value)
+        config = dc_replace(LocalizerConfig(), **fields)
     if args.logs is None:
         args.logs = ROOT / "var" / "bench-engine" / f"fr{args.frame_rate:g}-t{args.tables}"
     seeds = list(range(args.seed0, args.seed0 + args.runs))
@@ -412,7 +468,7 @@ def main() -> int:
     # One pool for all logs (its start-up is paid once, as a service would); 1 job = in process.
     vpool = vision_pool(args.jobs) if args.jobs > 1 and not args.oracle_vision else None
     for i, d in enumerate(dirs):
-        runs.append(evaluate_one(d, workers=args.jobs, oracle=args.oracle_vision, pool=vpool))
+        runs.append(evaluate_one(d, workers=args.jobs, oracle=args.oracle_vision, pool=vpool, config=config))
         r = runs[-1]
         print(f"{Path(d).name}: first fix {r.get('time_to_first_fix_s')}, "
               f"p95 {r.get('error_m', {}).get('p95')}, replay {r['replay_wall_s']:.1f} s "
@@ -459,7 +515,8 @@ def main() -> int:
          if args.oracle_vision else "# Engine benchmark: the paper's experiment in the simulator"),
         "",
         f"Generated by `bench/engine.py --runs {args.runs} --seed0 {args.seed0} --frame-rate {args.frame_rate:g} "
-        f"--tables {args.tables} --image-ext {args.image_ext}{' --oracle-vision' if args.oracle_vision else ''}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"--tables {args.tables} --image-ext {args.image_ext}{' --oracle-vision' if args.oracle_vision else ''}"
+        f"{''.join(' --override ' + o for o in args.override)}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
         f"Seeds {seeds[0]}…{seeds[-1]} (`drivers.sim.generate.generate_log(outdir, seed)`): each a random, unknown "
         f"start, {args.tables} tables served, then straight over the pantry's tag grid at the paper's 0.12 m/s.",
         f"Stereo pairs located: {sum(r['frames'] for r in runs)} "
@@ -516,7 +573,7 @@ def main() -> int:
             f"{100 * r['consistency']['inside_95']:.0f} % | {r['fix_rate_hz']:.2f} | {ev} |")
     args.report.parent.mkdir(parents=True, exist_ok=True)
     args.report.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    res0 = replay_oracle(dirs[0]) if args.oracle_vision else replay(dirs[0], workers=args.jobs)
+    res0 = replay_oracle(dirs[0]) if args.oracle_vision else replay(dirs[0], workers=args.jobs, config=config)
     plot(args.plot, res0.map_file, res0.truth, res0.poses, res0.fixes)
     print("\n".join(lines[:20 + len(checks)]))
     print(f"report → {args.report}; plot → {args.plot}")

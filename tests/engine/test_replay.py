@@ -81,3 +81,15 @@ def test_missing_frame_is_a_fault_not_the_end(short_log, tmp_path):
     res = replay(broken, workers=1)
     assert res.diagnostics["counters"]["faults"] >= 2
     assert res.poses
+
+
+def test_replay_takes_a_localizer_config(short_log, replayed):
+    """The bench compares noise models through replay(config=...): a looser stereo model must
+    reach the poses (wider ellipses), not be dropped on the way to the Localizer."""
+    from backend.evaluation import read_poses, replay
+    from backend.pipeline import LocalizerConfig
+    default = read_poses(replayed)
+    loose = replay(short_log, workers=1, config=LocalizerConfig(stereo_cov_scale=16.0, min_stereo_sigma=0.02)).poses
+    assert loose and default
+    var = lambda poses: sum(p["cov"][0] + p["cov"][4] for p in poses) / len(poses)
+    assert var(loose) > 2.0 * var(default)
