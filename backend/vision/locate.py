@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs
@@ -131,8 +131,13 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
 def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Zero-mean NCC over the mask's pixels of `templ` at every horizontal offset in `strip` (same
     rows): what TM_CCOEFF_NORMED with a mask computes (OpenCV's masked mode is many times slower),
-    from three plain correlations. With t the template minus its masked mean (0
-    off the mask), NCC(k) = Σ W_k·t / sqrt((Σ_m W_k² − (Σ_m W_k)²/n) · Σ t²)."""
+    from three plain correlations. With t the template minus its masked mean (0 off the mask),
+    NCC(k) = Σ W_k·t / sqrt((Σ_m W_k² − (Σ_m W_k)²/n) · Σ t²).
+
+    The three correlations come from two matrix products without ever copying the sliding windows:
+    with C[j, x] = Σ_i t[i, j]·S[i, x] (template column j against strip column x), Σ W_k·t =
+    Σ_j C[j, k + j], a sum along C's diagonals (likewise with the mask for Σ_m W_k and Σ_m W_k²).
+    In float64, as the variance is a difference of sums."""
     m = mask.astype(np.float32)
     n = float(m.sum())
     templ = templ.astype(np.float32)
@@ -140,15 +145,26 @@ def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np
     st2 = float((t * t).sum())
     S = strip.astype(np.float32)
     S = S - float(S.mean())  # smaller magnitudes: the variance below is a difference of sums
-    # Direct sums over the sliding windows: for these small, one-row searches faster than
-    # matchTemplate's DFT set-up.
-    W = sliding_window_view(S, t.shape)[0]                    # (offsets, h, w), a view
-    num = np.tensordot(W, t, axes=([1, 2], [0, 1]))
-    s1 = np.tensordot(W, m, axes=([1, 2], [0, 1]))
-    s2 = np.tensordot(sliding_window_view(S * S, t.shape)[0], m, axes=([1, 2], [0, 1]))
+    h, L = S.shape
+    w = t.shape[1]
+    n_off = L - w + 1
+    S = S.astype(np.float64)
+    A = np.empty((2 * w, h))
+    A[:w] = t.T
+    A[w:] = m.T
+    C1 = A @ S            # rows < w: t's columns against S's; rows ≥ w: the mask's
+    C2 = A[w:] @ (S * S)
+    num, s1, s2 = _diagonal_sums(C1[:w], n_off), _diagonal_sums(C1[w:], n_off), _diagonal_sums(C2, n_off)
     var = s2 - s1 * s1 / n
     ok = var > 1e-6 * max(float(var.max()), 1e-6)
     return np.where(ok, num / np.sqrt(np.maximum(var, 1e-12) * max(st2, 1e-12)), -1.0)
+
+
+def _diagonal_sums(C: np.ndarray, n_off: int) -> np.ndarray:
+    """Σ_j C[j, k + j] for k = 0 … n_off − 1 (C of shape (w, n_off + w − 1)), as a strided view."""
+    w = C.shape[0]
+    return as_strided(C, shape=(n_off, w), strides=(C.strides[1], C.strides[0] + C.strides[1]),
+                      writeable=False).sum(axis=1)
 
 
 def measurement_sigmas(radius_px: float, ncc_peak: float) -> tuple[float, float]:
