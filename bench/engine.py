@@ -11,6 +11,17 @@ same log without vision, so the cost of vision is visible.
 
     .venv/bin/python bench/engine.py                   # 60 runs, seeds 1000…1059
     .venv/bin/python bench/engine.py --runs 5 --jobs 2 # a quick look
+    .venv/bin/python bench/engine.py --jobs 2 --override head_sigma=0.005236 --report /tmp/before.md
+                                                       # the same logs with one noise setting changed
+    .venv/bin/python bench/engine.py --sign-nees --seed0 7100 --runs 12 --scales 1.0 0.25 \
+        --sign-report bench/reports/engine_sign_nees.md
+                                                       # NEES of stereo points and sign fixes vs truth
+
+`--sign-nees` generates its own logs (recording the renderer's true camera pose and sign
+centres beside each log) and scores every sign read: (a) the camera-frame point against the
+truth with VISION's covariance × each scale, with and without the floor; (b) the fix it implies
+(paper eq. 13, with the true yaw, and with the estimator's yaw and variance), by range, with the
+error split into its stereo and head parts.
 
 Logs are kept under `var/bench-engine/` (not committed) so a rerun only replays.
 """
