@@ -13,8 +13,7 @@ same log without vision, so the cost of vision is visible.
     .venv/bin/python bench/engine.py --runs 5 --jobs 2 # a quick look
     .venv/bin/python bench/engine.py --jobs 2 --override head_sigma=0.005236 --report /tmp/before.md
                                                        # the same logs with one noise setting changed
-    .venv/bin/python bench/engine.py --sign-nees --seed0 7100 --runs 12 --scales 1.0 0.25 \
-        --sign-report bench/reports/engine_sign_nees.md
+    .venv/bin/python bench/engine.py --sign-nees --seed0 7100 --runs 12 --sign-report bench/reports/engine_sign_nees.md
                                                        # NEES of stereo points and sign fixes vs truth
 
 `--sign-nees` generates its own logs (recording the renderer's true camera pose and sign
@@ -458,7 +457,12 @@ def main() -> int:
             name, _, value = item.partition("=")
             if not hasattr(LocalizerConfig(), name):
                 ap.error(f"--override: LocalizerConfig has no field {name!r}")
-            fields[name] = float(value)
+            try:
+                fields[name] = float(value)
+            except ValueError:
+                ap.error(f"--override {item!r}: the value must be a number (SI units)")
+            if not math.isfinite(fields[name]) or fields[name] < 0:
+                ap.error(f"--override {item!r}: a noise setting must be a finite, non-negative number")
         config = dc_replace(LocalizerConfig(), **fields)
     if args.logs is None:
         args.logs = ROOT / "var" / "bench-engine" / f"fr{args.frame_rate:g}-t{args.tables}"
