@@ -13,6 +13,7 @@ window symmetric about the centre's image measures the disparity at the centre.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -89,11 +90,13 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
             return None, 0.0
         x0, x1, y0, y1 = int(round(u)) - m, int(round(u)) + m + 1, int(round(v)) - m, int(round(v)) + m + 1
     templ = left_grey[y0:y1, x0:x1]
-    Si = np.linalg.inv(det.shape_matrix())
-    Q = Si.T @ Si  # |S⁻¹·(x − c)|² ≤ 1 inside the sign's disk
+    # |S⁻¹·(x − c)|² ≤ 1 inside the sign's disk; S = R·diag(a, b)·Rᵀ, so S⁻ᵀS⁻¹ = R·diag(1/a², 1/b²)·Rᵀ
+    ct, st = math.cos(det.angle), math.sin(det.angle)
+    ia, ib = 1.0 / det.axes_px[0] ** 2, 1.0 / det.axes_px[1] ** 2
+    q00, q01, q11 = ct * ct * ia + st * st * ib, ct * st * (ia - ib), st * st * ia + ct * ct * ib
     dx = (np.arange(x0, x1) - u)[None, :]
     dy = (np.arange(y0, y1) - v)[:, None]
-    mask = (Q[0, 0] * dx * dx + 2.0 * Q[0, 1] * dx * dy + Q[1, 1] * dy * dy <= 1.0).astype(np.uint8)
+    mask = (q00 * dx * dx + 2.0 * q01 * dx * dy + q11 * dy * dy <= 1.0).astype(np.uint8)
     if mask.sum() < 20:
         return None, 0.0
     dmax = int(min(np.ceil(max_disparity), x0))
@@ -201,7 +204,7 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     if not dets:
         return []
     lg = cv2.cvtColor(left_bgr, cv2.COLOR_BGR2GRAY)
-    rg = cv2.cvtColor(right_bgr, cv2.COLOR_BGR2GRAY)
+    rg = _grey_rows(right_bgr, dets)
     read_detections(left_bgr, dets, numbers, grey=lg)
     fx, fy, cx, cy, b = calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline
     max_disp = fx * b / MIN_DEPTH_M
@@ -221,6 +224,22 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
                                    score=det.read_score, position=pos, cov=cov, disparity=disp,
                                    read_margin=det.read_margin, ncc=peak, center_rectified_px=det.center_px))
     return out
+
+
+def _grey_rows(image_bgr: np.ndarray, dets) -> np.ndarray:
+    """The grey image, converted only in the rows `sign_disparity` reads for these detections (the
+    right image is only ever searched along the signs' rows); other rows are 0."""
+    h = image_bgr.shape[0]
+    lo, hi = h, 0
+    for d in dets:
+        r = int(np.ceil(d.radius_px)) + 1
+        v = int(round(d.center_px[1]))
+        lo, hi = min(lo, v - r), max(hi, v + r + 1)
+    lo, hi = max(lo, 0), min(hi, h)
+    grey = np.zeros(image_bgr.shape[:2], np.uint8)
+    if hi > lo:
+        grey[lo:hi] = cv2.cvtColor(image_bgr[lo:hi], cv2.COLOR_BGR2GRAY)
+    return grey
 
 
 def _rectified_to_raw_left(calib: StereoCalibration, centres) -> list[tuple[float, float]]:

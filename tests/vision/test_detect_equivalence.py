@@ -235,3 +235,62 @@ def test_sign_disparity_is_that_of_the_original(kind):
                 assert abs(d_new - d_ref) < 1e-3, (kind, i, d_new, d_ref)
                 compared += 1
     assert compared >= 3
+
+
+def test_concentric_centre_is_that_of_the_general_eigensolver():
+    """The closed-form centre of two concentric circles' images equals numpy's eig route on ellipse
+    pairs like a sign's outer and inner edge (noisy fits, exactly concentric, frontal), and both
+    refuse the same pairs (complex eigenvalues)."""
+    from backend.vision.detect import concentric_centre
+    rng = np.random.default_rng(61500)
+    compared = refused = 0
+    for i in range(3000):
+        c = rng.uniform(0, 500, 2)
+        a = rng.uniform(5, 200)
+        b = a * rng.uniform(0.3, 1.0)
+        th = rng.uniform(-1.6, 1.6)
+        kind = i % 3
+        if kind == 0:
+            inner = (c + rng.normal(0, 0.05 * b, 2), 0.76 * a * rng.uniform(0.97, 1.03),
+                     0.76 * b * rng.uniform(0.97, 1.03), th + rng.normal(0, 0.05))
+        elif kind == 1:
+            inner = (c.copy(), 0.76 * a, 0.76 * b, th)
+        else:  # not concentric at all
+            ai = a * rng.uniform(0.5, 0.9)
+            inner = (c + rng.normal(0, 0.3 * b, 2), ai, min(ai, b * rng.uniform(0.5, 0.9)), rng.uniform(-1.6, 1.6))
+        new, ref = concentric_centre((c, a, b, th), inner), REF.concentric_centre((c, a, b, th), inner)
+        assert (new is None) == (ref is None), (i, new, ref)
+        if ref is None:
+            refused += 1
+        else:
+            np.testing.assert_allclose(new, ref, rtol=1e-9, atol=1e-7)
+            compared += 1
+    assert compared > 2000 and refused > 0
+
+
+def test_locate_end_to_end_is_that_of_the_original_steps():
+    """locate (which now converts only the right image's sign rows to grey) gives the disparities
+    and positions of the original detector + original sign disparity on the full grey images."""
+    from backend.vision.locate import locate
+    from backend.vision.ocr import read_detections
+    rng = np.random.default_rng(61600)
+    max_disp = CALIB.fx * CALIB.baseline / MIN_DEPTH_M
+    compared = 0
+    for i in range(5):
+        left, right = scene(rng, ("bench", "hard", "crowded", "close", "far")[i])
+        obs = locate(left, right, CALIB)
+        dets = REF.detect(left)
+        lg, rg = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+        read_detections(left, dets, None, grey=lg)
+        assert len(obs) == len(dets)
+        for o, d in zip(obs, dets):
+            assert o.number == d.number
+            np.testing.assert_allclose(o.center_rectified_px, d.center_px, rtol=1e-9, atol=1e-9)
+            disp, peak = REF_DISP.sign_disparity(lg, rg, d, max_disp)
+            assert abs(o.ncc - peak) < 1e-4
+            if disp is None or o.disparity is None:
+                assert disp is None and o.disparity is None or abs(peak - REF_DISP.MIN_NCC) < 1e-4
+            else:
+                assert abs(o.disparity - disp) < 1e-3
+                compared += 1
+    assert compared >= 5
