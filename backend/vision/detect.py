@@ -95,6 +95,11 @@ def _finite(c, a, b, th) -> bool:
     return math.isfinite(c[0]) and math.isfinite(c[1]) and math.isfinite(a) and math.isfinite(b) and math.isfinite(th)
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """np.clip of one float (np.clip's array machinery costs ~10 µs a call)."""
+    return float(min(max(x, lo), hi))
+
+
 def _median(x: np.ndarray) -> float:
     """np.median of a 1-D array by partial sort (np.median's generality costs more than the sort here)."""
     x = np.asarray(x, np.float64).ravel()
@@ -435,11 +440,11 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
         if not lo <= inner_ratio <= hi:
             return reject(f"inner ratio {inner_ratio:.3f} not in [{lo:.3f}, {hi:.3f}]")
         scale = (np.sqrt(a * b) + np.sqrt(inner_fit[1] * inner_fit[2])) / (1.0 + RING_INNER_RATIO) / np.sqrt(a * b)
-        scale = float(np.clip(scale, 0.9, 1.25))
+        scale = _clip(float(scale), 0.9, 1.25)
     else:
         scale = float((np.sqrt(a * b) + 0.5) / np.sqrt(a * b))  # typical blur bias of half a pixel
 
-    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
+    fit_q = _clip(1.0 - _median(res) / tol, 0.0, 1.0)
     edge = inner_cov if inner_fit is not None else coverage
     return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge, struct)
 
@@ -467,7 +472,7 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     # the hole's edge sits about half a pixel outside the true inner edge (blur shrinks the mask)
     k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
     outer = (ci, ai * k, bi * k, thi)
-    fit_q = float(np.clip(1.0 - _median(res) / tol, 0, 1))
+    fit_q = _clip(1.0 - _median(res) / tol, 0.0, 1.0)
     return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
 
 
@@ -488,7 +493,7 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
         cc = concentric_centre((c, a, b, th), inner_fit)
         if cc is not None and np.all(np.isfinite(cc)) and np.hypot(*(cc - c)) < 0.2 * b:
             centre = cc
-    score = float(np.clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0, 1))
+    score = _clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0.0, 1.0)
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
                      edge_coverage=float(edge_coverage),
                      axes_px=(float(a * scale), float(b * scale)), angle=float(th), score=score,
@@ -599,7 +604,7 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     counts = np.bincount(idx, minlength=bins)
     ok_bins = counts > 0
     ring_bins = (hits[ok_bins] / counts[ok_bins]) > 0.5
-    ring_frac = float(ring_bins.mean()) if ok_bins.any() else 0.0
+    ring_frac = np.count_nonzero(ring_bins) / ring_bins.size if ring_bins.size else 0.0
     if ring_frac < 0.5:
         return reject(f"ring fraction {ring_frac:.2f}")
 
@@ -618,7 +623,7 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     dark_frac = float(np.count_nonzero(dark) / dark.size)
     if white_frac < 0.35 or not 0.02 <= dark_frac <= 0.55:
         return reject(f"white/dark fractions white={white_frac:.2f} dark={dark_frac:.2f}")
-    quality = float(np.clip(ring_frac, 0, 1) * np.clip(white_frac / 0.6, 0, 1))
+    quality = _clip(ring_frac, 0.0, 1.0) * _clip(white_frac / 0.6, 0.0, 1.0)
     return ring_frac, quality, float(inside_ring)
 
 
