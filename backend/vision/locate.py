@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
+from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs
@@ -152,12 +152,22 @@ def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np
     w = t.shape[1]
     n_off = L - w + 1
     S = S.astype(np.float64)
-    A = np.empty((2 * w, h))
-    A[:w] = t.T
-    A[w:] = m.T
-    C1 = A @ S            # rows < w: t's columns against S's; rows ≥ w: the mask's
-    C2 = A[w:] @ (S * S)
-    num, s1, s2 = _diagonal_sums(C1[:w], n_off), _diagonal_sums(C1[w:], n_off), _diagonal_sums(C2, n_off)
+    if 2 * n_off < w:
+        # Few offsets (the fine pass around a coarse peak): only the band x ∈ [j, j + n_off) of C is
+        # needed, one small product per template column over a view of the strip (no copy).
+        A = np.empty((w, 2, h))
+        A[:, 0] = t.T
+        A[:, 1] = m.T
+        Sw = sliding_window_view(S, n_off, axis=1).transpose(1, 0, 2)   # Sw[j, i, k] = S[i, j + k]
+        num, s1 = np.matmul(A, Sw).sum(axis=0)
+        s2 = np.matmul(A[:, 1:], sliding_window_view(S * S, n_off, axis=1).transpose(1, 0, 2)).sum(axis=0)[0]
+    else:
+        A = np.empty((2 * w, h))
+        A[:w] = t.T
+        A[w:] = m.T
+        C1 = A @ S            # rows < w: t's columns against S's; rows ≥ w: the mask's
+        C2 = A[w:] @ (S * S)
+        num, s1, s2 = _diagonal_sums(C1[:w], n_off), _diagonal_sums(C1[w:], n_off), _diagonal_sums(C2, n_off)
     var = s2 - s1 * s1 / n
     ok = var > 1e-6 * max(float(var.max()), 1e-6)
     return np.where(ok, num / np.sqrt(np.maximum(var, 1e-12) * max(st2, 1e-12)), -1.0)
