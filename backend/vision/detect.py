@@ -524,20 +524,66 @@ def _hull_distance(hull, pts) -> np.ndarray:
 
 def _near_hull(pts: np.ndarray, pts32: np.ndarray, within: float) -> np.ndarray:
     """Which contour points lie within `within` px of their convex hull's boundary: exactly
-    `_hull_distance(hull, pts) > -within`, in fewer passes. Contour and hull points are integer
-    pixels, so every cross product (p − p0)×e = p×e − p0×e is an exact integer in float64 in any
-    order of evaluation, and one matrix product gives them all."""
-    h = cv2.convexHull(pts32).reshape(-1, 2).astype(np.float64)
+    `_hull_distance(hull, pts) > -within`, in fewer passes.
+
+    Contour and hull points are integer pixels, so every cross product (p − p0)×e = p×e − p0×e is
+    an exact integer in float64 in any order of evaluation (and the same for either direction of
+    an edge). A long contour is first measured against its own edge only — the hull edge joining
+    the hull vertices before and after it along the contour, which the minimum over all edges can
+    only undercut — and only the points far from their own edge against every edge."""
+    idx = cv2.convexHull(pts32, returnPoints=False).reshape(-1)
+    n, m = pts.shape[0], idx.size
+    if n * m > 20000 and m >= 3:
+        near = _near_own_edge(pts, idx, within)
+        if near is not None:
+            far = np.flatnonzero(~near)
+            if far.size:
+                near[far] = _near_any_edge(pts[far], pts[idx], within)
+            return near
+    return _near_any_edge(pts, pts[idx], within)
+
+
+def _near_any_edge(pts: np.ndarray, h: np.ndarray, within: float) -> np.ndarray:
+    """min over the polygon h's edges of each point's distance to the edge's line < within."""
     e = np.empty_like(h)
     e[:-1] = h[1:] - h[:-1]
     e[-1] = h[0] - h[-1]
     L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)
-    normal = np.stack([e[:, 1], -e[:, 0]])  # 2×M
+    normal = np.empty((2, h.shape[0]))
+    normal[0] = e[:, 1]
+    normal[1] = -e[:, 0]
     cross = pts @ normal
     cross -= h[:, 0] * e[:, 1] - h[:, 1] * e[:, 0]
     np.abs(cross, out=cross)
     cross /= L
     return cross.min(axis=1) < within
+
+
+def _near_own_edge(pts: np.ndarray, idx: np.ndarray, within: float) -> np.ndarray | None:
+    """Each contour point's distance to its own hull edge < within, or None when the hull's vertices
+    are not met in hull order along the contour (a self-touching contour)."""
+    n, m = pts.shape[0], idx.size
+    if np.count_nonzero(np.diff(idx) < 0) + (idx[0] < idx[-1]) == 1:
+        s = np.roll(idx, -int(np.argmin(idx)))            # increasing along the contour
+    elif np.count_nonzero(np.diff(idx) > 0) + (idx[0] > idx[-1]) == 1:
+        s = np.roll(idx[::-1], -int(np.argmin(idx[::-1])))
+    else:
+        return None
+    lens = np.empty(m, np.intp)
+    lens[:-1] = np.diff(s)
+    lens[-1] = s[0] + n - s[-1]
+    if np.any(lens <= 0):
+        return None
+    edge = np.repeat(np.arange(m), lens)                  # own edge of points s[0], s[0] + 1, … (cyclic)
+    hv = pts[s]
+    e = np.empty_like(hv)
+    e[:-1] = hv[1:] - hv[:-1]
+    e[-1] = hv[0] - hv[-1]
+    L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)
+    P = np.roll(pts, -int(s[0]), axis=0)
+    A, E = hv[edge], e[edge]
+    d = np.abs((P[:, 0] - A[:, 0]) * E[:, 1] - (P[:, 1] - A[:, 1]) * E[:, 0]) / L[edge]
+    return np.roll(d < within, int(s[0]))
 
 
 def _structure(hsv, mask, c, a, b, th, why=None):

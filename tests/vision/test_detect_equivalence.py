@@ -294,3 +294,26 @@ def test_locate_end_to_end_is_that_of_the_original_steps():
                 assert abs(o.disparity - disp) < 1e-3
                 compared += 1
     assert compared >= 5
+
+
+def test_hull_nearness_is_that_of_the_all_edges_distance():
+    """The contour points kept for the outer fit (within 1.25 px of the convex hull) are exactly
+    the original's, for every blob of cluttered and close scenes: long contours take the own-edge
+    route, self-touching ones fall back to all edges."""
+    import backend.vision.detect as D
+    rng = np.random.default_rng(61700)
+    long_ones = 0
+    for kind in ("close", "clutter", "crowded"):
+        for _ in range(2):
+            left, _ = scene(rng, kind)
+            mask = D.ring_mask(cv2.cvtColor(left, cv2.COLOR_BGR2HSV))
+            contours, _h = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+            for cnt in contours:
+                if cnt.shape[0] < 12:
+                    continue
+                p32 = cnt.reshape(-1, 2).astype(np.float32)
+                p = p32.astype(np.float64)
+                ref = REF._hull_distance(cv2.convexHull(p32), p) > -1.25
+                assert np.array_equal(D._near_hull(p, p32, 1.25), ref)
+                long_ones += p.shape[0] > 300
+    assert long_ones >= 3
