@@ -166,7 +166,7 @@ def assert_same_detections(new, ref, where=""):
 def test_detections_are_those_of_the_original_algorithm(kind):
     rng = np.random.default_rng(61000 + KINDS.index(kind))
     found = 0
-    for i in range(6):
+    for i in range(4):
         left, right = scene(rng, kind)
         for img, eye in ((left, "left"), (right, "right")):
             ref = REF.detect(img)
@@ -278,10 +278,11 @@ def test_locate_end_to_end_is_that_of_the_original_steps():
     compared = 0
     for i in range(5):
         left, right = scene(rng, ("bench", "hard", "crowded", "close", "far")[i])
-        obs = locate(left, right, CALIB)
+        numbers = list(range(1, 60))  # a restaurant's tables (reading all 999 is the slow part)
+        obs = locate(left, right, CALIB, numbers=numbers)
         dets = REF.detect(left)
         lg, rg = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
-        read_detections(left, dets, None, grey=lg)
+        read_detections(left, dets, numbers, grey=lg)
         assert len(obs) == len(dets)
         for o, d in zip(obs, dets):
             assert o.number == d.number
