@@ -126,10 +126,12 @@ class _EllipseCoords:
     angle both come from these, so a fit's points are transformed once, not once per use."""
     __slots__ = ("xa", "yb", "_rho")
 
-    def __init__(self, pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float):
-        d = pts - c
+    def __init__(self, pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float, cols=None):
+        # cols: pts' x and y columns as contiguous arrays, when the caller transforms the same
+        # points several times (strided column arithmetic costs more)
+        px, py = (pts[:, 0], pts[:, 1]) if cols is None else cols
+        d0, d1 = px - c[0], py - c[1]
         ct, st = np.cos(theta), np.sin(theta)
-        d0, d1 = d[:, 0], d[:, 1]
         self.xa = (d0 * ct + d1 * st) / a
         self.yb = (-d0 * st + d1 * ct) / b
         self._rho = None
@@ -174,23 +176,24 @@ def _fit_robust(pts: np.ndarray, tol_px: float, pts32: np.ndarray | None = None)
     c, a, b, th = _ellipse_params(cv2.fitEllipse(pts32))
     if not _finite(c, a, b, th) or b <= 0.5:
         return None
+    cols = (np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]))
     coords = None
-    used = None  # the points the current fit was made on (None: all of them)
+    used, n_used = None, pts.shape[0]  # the points the current fit was made on (None: all of them)
     for _ in range(2):
-        coords = _EllipseCoords(pts, c, a, b, th)
+        coords = _EllipseCoords(pts, c, a, b, th, cols)
         inl = np.abs(coords.rho - 1.0) * b <= tol_px
         n_in = int(np.count_nonzero(inl))
         if n_in < 6 or n_in == inl.size:
             break
-        if used is not None and np.array_equal(inl, used):
+        if n_in == n_used and used is not None and np.array_equal(inl, used):
             break  # converged: refitting the same points would return this very fit
         c, a, b, th = _ellipse_params(cv2.fitEllipse(pts32[inl]))
-        used = inl
+        used, n_used = inl, n_in
         coords = None
         if not _finite(c, a, b, th) or b <= 0.5:
             return None
     if coords is None:
-        coords = _EllipseCoords(pts, c, a, b, th)
+        coords = _EllipseCoords(pts, c, a, b, th, cols)
     return c, a, b, th, coords
 
 
