@@ -75,10 +75,12 @@ class Detection:
                 "radius_px": round(float(self.radius_px), 3), "score": round(float(self.read_score), 4)}
 
 
+_RING_LO = np.array([RING_HUE_OPENCV - HUE_HALF_WIDTH, MIN_SATURATION, MIN_VALUE], np.uint8)
+_RING_HI = np.array([RING_HUE_OPENCV + HUE_HALF_WIDTH, 255, 255], np.uint8)
+
+
 def ring_mask(hsv: np.ndarray) -> np.ndarray:
-    lo = np.array([RING_HUE_OPENCV - HUE_HALF_WIDTH, MIN_SATURATION, MIN_VALUE], np.uint8)
-    hi = np.array([RING_HUE_OPENCV + HUE_HALF_WIDTH, 255, 255], np.uint8)
-    return cv2.inRange(hsv, lo, hi)
+    return cv2.inRange(hsv, _RING_LO, _RING_HI)
 
 
 def _ellipse_params(box) -> tuple[np.ndarray, float, float, float]:
@@ -98,6 +100,34 @@ def _finite(c, a, b, th) -> bool:
 def _clip(x: float, lo: float, hi: float) -> float:
     """np.clip of one float (np.clip's array machinery costs ~10 µs a call)."""
     return float(min(max(x, lo), hi))
+
+
+def _sq_below(t: float) -> float:
+    """Q with sqrt(q) < t ⟺ q < Q for every double q ≥ 0 (sqrt is correctly rounded and monotonic):
+    a radius compared with t is the squared radius compared with Q, without the square root."""
+    q = t * t
+    while math.sqrt(q) >= t:
+        q = float(np.nextafter(q, 0.0))
+    while math.sqrt(q) < t:
+        q = float(np.nextafter(q, np.inf))
+    return q
+
+
+def _sq_above(t: float) -> float:
+    """Q with sqrt(q) > t ⟺ q > Q for every double q ≥ 0."""
+    q = t * t
+    while math.sqrt(q) <= t:
+        q = float(np.nextafter(q, np.inf))
+    while math.sqrt(q) > t:
+        q = float(np.nextafter(q, 0.0))
+    return q
+
+
+# squared forms of the normalised-radius bands of the inner-edge search and the structure check
+_BAND_LO, _BAND_HI = _sq_above(RING_INNER_RATIO - 0.13), _sq_below(RING_INNER_RATIO + 0.12)
+_INSIDE = _sq_below(0.62)
+_ANNULUS = (_sq_above(0.82), _sq_below(0.95))
+_ANNULUS_WIDE = (_sq_above(0.78), _sq_below(0.98))
 
 
 def _median(x: np.ndarray) -> float:
@@ -139,9 +169,13 @@ class _EllipseCoords:
     @property
     def rho(self) -> np.ndarray:
         if self._rho is None:
-            xa, yb = self.xa, self.yb
-            self._rho = np.sqrt(xa * xa + yb * yb)
+            self._rho = np.sqrt(self.rho2)
         return self._rho
+
+    @property
+    def rho2(self) -> np.ndarray:
+        xa, yb = self.xa, self.yb
+        return xa * xa + yb * yb
 
     def angles(self, where=None) -> np.ndarray:
         if where is None:
@@ -345,7 +379,7 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return []
-    hierarchy = hierarchy[0]
+    hierarchy = hierarchy[0].tolist()  # plain ints: numpy scalar indexing costs more than the checks
     min_area = 0.5 * np.pi * min_radius_px ** 2 * (1 - RING_INNER_RATIO ** 2) * MIN_AXIS_RATIO
     out: list[Detection] = []
     for i, cnt in enumerate(contours):
@@ -423,8 +457,8 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
 
     # Inner edge of the ring: hole contours (closed ring) or the concave part of a C-shaped blob.
     allp = np.vstack([pts] + holes) if holes else pts
-    rho = _EllipseCoords(allp, c, a, b, th).rho
-    band = (rho > RING_INNER_RATIO - 0.13) & (rho < RING_INNER_RATIO + 0.12)
+    rho2 = _EllipseCoords(allp, c, a, b, th).rho2
+    band = (rho2 > _BAND_LO) & (rho2 < _BAND_HI)  # 0.63 < rho < 0.88
     inner_fit = None
     inner_ratio = None
     inner_cov = 0.0
@@ -627,10 +661,10 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     dy = (np.arange(ys, ye, k, dtype=np.float64) - c[1])[:, None]
     ex = (dx * ct + dy * st) / a
     ey = (dy * ct - dx * st) / b
-    rho = np.sqrt(ex * ex + ey * ey)
+    rho2 = ex * ex + ey * ey  # the squared normalised radius, compared via _sq_below/_sq_above
     m = mask[ys:ye:k, xs:xe:k] > 0
 
-    inside = rho < 0.62
+    inside = rho2 < _INSIDE  # rho < 0.62
     n_in = int(np.count_nonzero(inside))
     if n_in < 10:
         return reject("inside too small")
@@ -639,9 +673,9 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     if inside_ring > 0.12:
         return reject(f"inside is ring-coloured ({inside_ring:.2f})")  # a violet disk, not a ring
 
-    annulus = (rho > 0.82) & (rho < 0.95)
+    annulus = (rho2 > _ANNULUS[0]) & (rho2 < _ANNULUS[1])  # 0.82 < rho < 0.95
     if np.count_nonzero(annulus) < 8:
-        annulus = (rho > 0.78) & (rho < 0.98)
+        annulus = (rho2 > _ANNULUS_WIDE[0]) & (rho2 < _ANNULUS_WIDE[1])  # 0.78 < rho < 0.98
     if np.count_nonzero(annulus) < 6:
         return reject("annulus too small")
     # ring fraction by angle bins: occlusion removes whole sectors

@@ -325,3 +325,15 @@ def test_hull_nearness_is_that_of_the_all_edges_distance():
                 assert np.array_equal(D._near_hull(p, p32, 1.25), ref)
                 long_ones += p.shape[0] > 300
     assert long_ones >= 3
+
+
+def test_squared_radius_thresholds_compare_exactly_like_the_radius():
+    """sqrt(q) < t ⟺ q < _sq_below(t) and sqrt(q) > t ⟺ q > _sq_above(t), also for the doubles
+    right next to t², so dropping the square root changes no pixel's band."""
+    import backend.vision.detect as D
+    rng = np.random.default_rng(61800)
+    for t in (0.62, 0.82, 0.95, 0.78, 0.98, D.RING_INNER_RATIO - 0.13, D.RING_INNER_RATIO + 0.12):
+        near = t * t + np.arange(-200, 201) * np.spacing(t * t)
+        q = np.concatenate([rng.uniform(0, 2, 20000), near])
+        assert np.array_equal(np.sqrt(q) < t, q < D._sq_below(t))
+        assert np.array_equal(np.sqrt(q) > t, q > D._sq_above(t))
