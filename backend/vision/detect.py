@@ -233,6 +233,10 @@ def _fit_robust(pts: np.ndarray, tol_px: float, pts32: np.ndarray | None = None)
 
 def conic_matrix(c, a, b, theta) -> np.ndarray:
     """C with xᵀ·C·x = 0 on the ellipse (x homogeneous): Q = R·diag(1/a², 1/b²)·Rᵀ about centre c."""
+    return np.array(_conic_rows(c, a, b, theta))
+
+
+def _conic_rows(c, a, b, theta) -> list[list[float]]:
     ct, st = math.cos(theta), math.sin(theta)
     ia, ib = 1.0 / (a * a), 1.0 / (b * b)
     q00 = ct * ct * ia + st * st * ib
@@ -241,8 +245,7 @@ def conic_matrix(c, a, b, theta) -> np.ndarray:
     cx, cy = float(c[0]), float(c[1])
     l0 = -(q00 * cx + q01 * cy)
     l1 = -(q01 * cx + q11 * cy)
-    return np.array([[q00, q01, l0], [q01, q11, l1],
-                     [l0, l1, q00 * cx * cx + 2.0 * q01 * cx * cy + q11 * cy * cy - 1.0]])
+    return [[q00, q01, l0], [q01, q11, l1], [l0, l1, q00 * cx * cx + 2.0 * q01 * cx * cy + q11 * cy * cy - 1.0]]
 
 
 def concentric_centre(outer, inner) -> np.ndarray | None:
@@ -253,10 +256,10 @@ def concentric_centre(outer, inner) -> np.ndarray | None:
     C_in⁻¹·C_out − λI as a cross product of two of its rows): numpy's general eig costs ten times
     more for one 3×3 matrix. Cases where that is delicate (a complex pair, nearly equal roots) go
     to numpy's eig."""
-    Co, Ci = conic_matrix(*outer), conic_matrix(*inner)
-    v = _isolated_eigvec(Ci.tolist(), Co.tolist())
+    Co, Ci = _conic_rows(*outer), _conic_rows(*inner)
+    v = _isolated_eigvec(Ci, Co)
     if v is None:
-        return _concentric_centre_eig(Co, Ci)
+        return _concentric_centre_eig(np.array(Co), np.array(Ci))
     if abs(v[2]) < 1e-12:
         return None
     return np.array([v[0] / v[2], v[1] / v[2]])
@@ -528,7 +531,8 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
     centre = c
     if inner_fit is not None:
         cc = concentric_centre((c, a, b, th), inner_fit)
-        if cc is not None and np.all(np.isfinite(cc)) and np.hypot(*(cc - c)) < 0.2 * b:
+        if (cc is not None and math.isfinite(cc[0]) and math.isfinite(cc[1])
+                and math.hypot(cc[0] - c[0], cc[1] - c[1]) < 0.2 * b):
             centre = cc
     score = _clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0.0, 1.0)
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
@@ -568,9 +572,10 @@ def _near_hull(pts: np.ndarray, pts32: np.ndarray, within: float) -> np.ndarray:
     an edge). A long contour is first measured against its own edge only — the hull edge joining
     the hull vertices before and after it along the contour, which the minimum over all edges can
     only undercut — and only the points far from their own edge against every edge."""
+    if pts.shape[0] < 400:  # a short contour: all edges at once is cheaper than the bookkeeping
+        return _near_any_edge(pts, cv2.convexHull(pts32).reshape(-1, 2).astype(np.float64), within)
     idx = cv2.convexHull(pts32, returnPoints=False).reshape(-1)
-    n, m = pts.shape[0], idx.size
-    if n * m > 20000 and m >= 3:
+    if idx.size >= 3:
         near = _near_own_edge(pts, idx, within)
         if near is not None:
             far = np.flatnonzero(~near)

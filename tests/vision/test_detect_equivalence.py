@@ -323,7 +323,7 @@ def test_hull_nearness_is_that_of_the_all_edges_distance():
                 p = p32.astype(np.float64)
                 ref = REF._hull_distance(cv2.convexHull(p32), p) > -1.25
                 assert np.array_equal(D._near_hull(p, p32, 1.25), ref)
-                long_ones += p.shape[0] > 300
+                long_ones += p.shape[0] >= 400  # the own-edge route
     assert long_ones >= 3
 
 
