@@ -80,7 +80,7 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
     """(disparity px, peak NCC) of one detected sign, or (None, peak) when no reliable match."""
     h, w = left_grey.shape
     u, v = det.center_px
-    r = int(np.ceil(det.radius_px)) + 1
+    r = math.ceil(det.radius_px) + 1
     x0, x1 = int(round(u)) - r, int(round(u)) + r + 1
     y0, y1 = int(round(v)) - r, int(round(v)) + r + 1
     if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
@@ -97,9 +97,9 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
     dx = (np.arange(x0, x1) - u)[None, :]
     dy = (np.arange(y0, y1) - v)[:, None]
     mask = (q00 * dx * dx + 2.0 * q01 * dx * dy + q11 * dy * dy <= 1.0).astype(np.uint8)
-    if mask.sum() < 20:
+    if np.count_nonzero(mask) < 20:
         return None, 0.0
-    dmax = int(min(np.ceil(max_disparity), x0))
+    dmax = int(min(math.ceil(max_disparity), x0))
     strip = right_grey[y0:y1, x0 - dmax:x1]
     if strip.shape[1] < templ.shape[1] + 2:
         return None, 0.0
@@ -142,7 +142,7 @@ def masked_ncc_row(strip: np.ndarray, templ: np.ndarray, mask: np.ndarray) -> np
     Σ_j C[j, k + j], a sum along C's diagonals (likewise with the mask for Σ_m W_k and Σ_m W_k²).
     In float64, as the variance is a difference of sums."""
     m = mask.astype(np.float32)
-    n = float(m.sum())
+    n = float(np.count_nonzero(mask))
     templ = templ.astype(np.float32)
     t = (templ - float((templ * m).sum()) / n) * m
     st2 = float((t * t).sum())
