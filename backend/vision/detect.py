@@ -163,7 +163,7 @@ class _EllipseCoords:
         d0, d1 = px - c[0], py - c[1]
         ct, st = np.cos(theta), np.sin(theta)
         self.xa = (d0 * ct + d1 * st) / a
-        self.yb = (-d0 * st + d1 * ct) / b
+        self.yb = (d1 * ct - d0 * st) / b  # = (−d0·st + d1·ct)/b exactly: x + (−y) is x − y in IEEE
         self._rho = None
 
     @property
