@@ -117,7 +117,7 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
         g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
         for d in detect(left):
             if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5 and ocr.wholly_visible(d):
-                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px)))
+                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, None, d.ellipse_center_px)))
     return rows
 
 

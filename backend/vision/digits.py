@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from backend.vision.signs import render_digit_sign
+from backend.vision.signs import _render_text_sign, render_digit_sign
 
 _SIGN_PX = 64           # templates are rendered at 2·CANON_RADIUS
 _CROP_OFFSET = 6        # the 52-px view's pixel 0 is the sign's pixel 6 (see ocr)
@@ -37,6 +37,11 @@ SEG_MAX_X = 20.0        # and columns within ±20 px: the widest number's ink re
 SEG_MIN_SPECK = 4       # ink components smaller than this (px) are noise
 SEG_MIN_CONTRAST = 0.2  # ink at least 20 % darker than the paper (gain-invariant); noise on blank paper is not ink
 SEG_TOLERANCE_PX = 4.0  # ink width this far outside every layout's range: no count
+# Glyphs that are not digits, matched in each cell beside the ten digits: a letter in the ring
+# ("S", "B", "T", "J" look like 5, 8, 7, 3) or a mirror-image digit (a single-sided print seen
+# from behind, a wall mirror) is no table number. All of A–Z and a–z in the sign's font, and each
+# digit mirrored where a mirrored number puts it (cell j shows the mirror of cell k−1−j).
+NON_DIGIT_LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz"
 
 
 def _grey(rgba: np.ndarray) -> np.ndarray:
@@ -155,6 +160,31 @@ class DigitRead:
     score: float        # S of the best digit
     margin: float       # min relative margin over the other digits
     runner_up: str
+    letter_gap: float = -1.0   # best letter's S − the digit's S (> 0: a letter fits better)
+    mirror_gap: float = -1.0   # best mirror-image digit's S − the digit's S
+
+
+@lru_cache(maxsize=512)
+def _glyph_crop(n_digits: int, position: int, glyph: str, mirrored: bool) -> np.ndarray:
+    """A non-digit glyph's view crop in one cell: a letter at `position`, or (mirrored) the mirror
+    image of the sign with the digit `glyph` at position k−1−j."""
+    text = [" "] * n_digits
+    text[n_digits - 1 - position if mirrored else position] = glyph
+    g = _grey(_render_text_sign("".join(text), _SIGN_PX))
+    if mirrored:
+        g = g[:, ::-1]
+    return np.ascontiguousarray(g[_CROP_OFFSET:_CROP_OFFSET + _VIEW, _CROP_OFFSET:_CROP_OFFSET + _VIEW])
+
+
+@lru_cache(maxsize=1024)
+def _non_digit_templates(n_digits: int, position: int, sigma_q: int) -> tuple[np.ndarray, np.ndarray]:
+    """(letters, mirror-image digits): normalised template vectors of one cell at one blur."""
+    cell = layout(n_digits)[position]
+    def vecs(glyphs, mirrored):
+        V = [cv2.GaussianBlur(_glyph_crop(n_digits, position, ch, mirrored), (0, 0), sigma_q / 20.0)
+             [cell.y0:cell.y1, cell.x0:cell.x1].ravel() for ch in glyphs]
+        return _normalise(np.stack(V)).astype(np.float32)
+    return vecs(NON_DIGIT_LETTERS, False), vecs("0123456789", True)
 
 
 @lru_cache(maxsize=64)
@@ -212,5 +242,9 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         rivals = np.arange(nd) != k
         t = (S[k] - S[rivals]) / np.maximum(1.0 - T[rivals] @ T[k], 1e-3)
         r = int(np.flatnonzero(rivals)[int(np.argmin(t))])
-        out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r]))
+        # The non-digit glyphs at the blur the digits chose: does something else fit better?
+        T_letters, T_mirrored = _non_digit_templates(n_digits, j, qs[b])
+        letter_gap = float((T_letters @ O.T).max()) - float(S[k])
+        mirror_gap = float((T_mirrored @ O.T).max()) - float(S[k])
+        out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r], letter_gap, mirror_gap))
     return out

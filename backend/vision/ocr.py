@@ -108,15 +108,39 @@ READ_SMALL_SPAN_PX = 6.0
 # signs rolled past ~25° in their plane, upside down or seen at the limit of perspective, read as
 # other numbers at 0.35–0.61 (the adversarial set of 2026-12-14).
 DIGIT_LAMBDA = 0.65
-MARGIN_SIMILARITY_FLOOR = 1e-3
-MIRROR_MARGIN = 0.02  # by how much the flipped view must fit better to count as a mirror image  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
+MARGIN_SIMILARITY_FLOOR = 1e-3  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
+MIRROR_MARGIN = 0.02  # by how much the flipped view must fit better to count as a mirror image
+# A sign turned a quarter or half turn in its plane (hung upside down) reads as other numbers
+# ("69" upside down fits "99" at S 0.76): when the view turned by 90°, 180° or 270° fits a
+# candidate better by this much than the view as it is, the sign is not upright and is not read.
+# Upright signs read correctly scored the turned view ≥ 0.03 lower (1200 signs, including 69/96/
+# 88/808-like numbers that look alike turned; see the calibration notes above).
+UPRIGHT_MARGIN = 0.03
+# Per-cell non-digit glyphs (`digits.NON_DIGIT_LETTERS`, mirror-image digits): a read is refused
+# when one fits a cell better than its digit by more than this. On 775 correct reads (seeds
+# 9701–9703 and an adversarial set) the best letter fitted better by > 0.02 for 8 of them (1 %,
+# mostly signs < 19 px or close and oblique: an "8" next to "B"), by > 0.08 for none; rings around
+# letters (29) were caught 25 times at 0.02 and 16 at 0.08. Mirror-image digits: correct reads up
+# to +0.016 (0, 8 and 1 are nearly symmetric); mirrored numbers 0.03–0.11 unless made of those.
+LETTER_GAP = 0.02
+MIRRORED_DIGIT_GAP = 0.03
+# Below this effective radius (√(a·b) of the sign's ellipse: a sign turned 60° shows half its
+# width) both rules must accept: the one-digit variants' blurred templates nearly coincide, so
+# the whole-sign relative margin t says little ("74" read "79" at 12.3 px with t = 0.94).
+BOTH_RULES_RADIUS_PX = 13.0
+# A sign smaller than this (px) is not read when its digit reading is all but indifferent (every
+# cell's margin over the other nine digits ≥ this floor), whatever the whole-sign rule says: the
+# simulator's blurred 5s and 6s at 15–16 px were whole-sign "8"s (S 0.96, t 0.62–0.68) with digit
+# margins 0.04–0.13. Costs 11 of 744 correct reads (seeds 9701–9703 and the adversarial set).
+SMALL_SIGN_RADIUS_PX = 20.0
+SMALL_SIGN_DIGIT_MARGIN = 0.15
 DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
 DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
 DIGIT_MARGIN_RADIUS_PX = 22.0
 DIGIT_MARGIN_SPAN_PX = 10.0
-READ_MIN_RADIUS_PX = 12.0     # below this the digits are ~6 px tall: never read
+READ_MIN_RADIUS_PX = 14.0     # below this the digits are ≤ 8 px tall: never read (the simulator blurred a 4 at 12.3 px into a sure 6)
 # Occlusion-aware reading: a sign is read only when it is wholly visible. A partly covered sign can
 # look exactly like another number (a "9" whose lower arc is hidden by a nearer sign is a "6"'s
 # template minus the same pixels), and no score on the visible part can tell. Clean signs lose at
@@ -142,6 +166,15 @@ STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
 STAGE2_TOP = 12
 SIGMA_TRIAL_TOP = 3                # the template blur is chosen on stage 1's best 3 (the rival search then covers all)
 IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px
+# A view that a template blurred by this much (image px) fits better than every candidate blur is
+# not read: the calibration saw camera blur ≤ 1.6 px; the simulator's turning robot blurs up to
+# 3–4 px, which turned blurred 5s and 6s into confident 8s (S 0.93–0.95, t 0.52–0.58).
+TOO_BLURRED_SIGMA_PX = 2.0
+# Signs at least this large (image px) are read from their projective rectification
+# (`sign_homography`); below it the affine map's error is under a pixel (0.6 px at 30 px radius
+# turned 55°) and the true centre's estimate, from the fitted inner edge, is noisier than that.
+PROJECTIVE_MIN_RADIUS_PX = 30.0
+TOO_BLURRED_MIN_CANON_PX = 3.5  # … and at least this, canonical px (a large sign blurred 2 px still reads)
 READ_SCALES = (1.0, 0.95, 1.05)    # candidate corrections of the fitted sign size
 SCALE_TRIAL_SIGMA = 0.8            # image px: the template blur the scale is judged with
 SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
@@ -173,6 +206,11 @@ _SHIFTED_MASK_IDX = np.stack([(np.nonzero(_MASK)[0] + dy) * (2 * (_HALF + _PAD))
 _STAGE1_MASK_IDX = ((np.nonzero(_MASK)[0] + _PAD) * (2 * (_HALF + _PAD)) + np.nonzero(_MASK)[1] + _PAD)[None, :]
 _MASK_POS = {(int(y), int(x)): k for k, (y, x) in enumerate(zip(*np.nonzero(_MASK)))}
 _MIRROR_PERM = np.array([_MASK_POS[(int(y), 2 * _HALF - 1 - int(x))] for y, x in zip(*np.nonzero(_MASK))])
+# … and the view turned by 90°, 180° and 270° (the disk is symmetric under those too).
+_LAST = 2 * _HALF - 1
+_TURN_PERMS = [np.array([_MASK_POS[f(int(y), int(x))] for y, x in zip(*np.nonzero(_MASK))])
+               for f in (lambda y, x: (x, _LAST - y), lambda y, x: (_LAST - y, _LAST - x), lambda y, x: (_LAST - x, y))]
+_TRANSFORM_PERMS = [_MIRROR_PERM] + _TURN_PERMS
 
 
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
@@ -228,19 +266,58 @@ def rectify_sign(grey: np.ndarray, center, shape_matrix: np.ndarray, rotation: f
                           borderMode=cv2.BORDER_REPLICATE)
 
 
-def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None) -> np.ndarray:
+def sign_homography(center, shape_matrix: np.ndarray, ellipse_center=None) -> np.ndarray:
+    """H (3×3): points q of the sign's unit disk (its centre at 0) → image pixels, H·(q, 1).
+
+    The outer edge's ellipse (centre e, symmetric shape S: image = e + S·u for u on the unit
+    circle) and the image c of the sign's true centre fix the sign's plane up to a rotation about
+    its centre: H = [S e; 0 1]·B(p), with B(p) the projective map of the unit disk onto itself (a
+    Lorentz boost of x² + y² − w²) taking 0 to p = S⁻¹(c − e). Under perspective the near half of
+    a sign is larger than the far half — by 40 % at 0.7 m turned 50°, 12 % at 2 m — which the
+    affine map (c = e, B = I) leaves in the view as a distortion of the digits.
+    """
+    S = np.asarray(shape_matrix, float)
+    c = np.asarray(center, float)
+    e = c if ellipse_center is None else np.asarray(ellipse_center, float)
+    p = np.linalg.solve(S, c - e)
+    v2 = float(p @ p)
+    B = np.eye(3)
+    if 1e-12 < v2 < 0.5:  # |p| ≥ 0.7 would be a sign seen nearly edge-on: no such detection
+        g = 1.0 / np.sqrt(1.0 - v2)
+        B[:2, :2] += (g - 1.0) * np.outer(p, p) / v2
+        B[:2, 2] = g * p
+        B[2, :2] = g * p
+        B[2, 2] = g
+    A = np.eye(3)
+    A[:2, :2] = S
+    A[:2, 2] = e
+    return A @ B
+
+
+def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None,
+                  ellipse_center=None) -> np.ndarray:
     """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane
-    rotation (or only the rotations indexed by `which`)."""
+    rotation (or only the rotations indexed by `which`). With the outer ellipse's centre the view
+    is the sign's projective rectification (`sign_homography`), without it the affine one."""
     c0 = np.asarray(center, float)
     n = 2 * (_HALF + _PAD)
     mid = n / 2.0 - 0.5
     rots = _ROTATION_CS if which is None else [_ROTATION_CS[i] for i in which]
     out = np.empty((len(rots), n, n), np.float32)
+    H = None if ellipse_center is None else sign_homography(center, shape_matrix, ellipse_center)
     for i, (c, s) in enumerate(rots):
-        A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
-        M = np.hstack([A, (c0 - A @ np.array([mid, mid])).reshape(2, 1)])
-        cv2.warpAffine(grey, M, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_REPLICATE)
+        if H is None:
+            A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
+            M = np.hstack([A, (c0 - A @ np.array([mid, mid])).reshape(2, 1)])
+            cv2.warpAffine(grey, M, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_REPLICATE)
+        else:
+            R = np.array([[c, -s], [s, c]]) / CANON_RADIUS
+            P = np.eye(3)
+            P[:2, :2] = R
+            P[:2, 2] = -R @ np.array([mid, mid])
+            cv2.warpPerspective(grey, H @ P, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_REPLICATE)
     return out
 
 
@@ -286,14 +363,14 @@ def _templates(numbers, sigma: float) -> np.ndarray:
 
 
 def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
-                numbers=None) -> tuple[int | None, float, float]:
+                numbers=None, ellipse_center=None) -> tuple[int | None, float, float]:
     """(number or None, S_best, margin) of one detected sign in a grey image (float32 or uint8).
 
     The number is None (rejected) unless `decide` accepts what the two readers say.
     """
     if radius_px < READ_MIN_RADIUS_PX:
         return None, 0.0, 0.0
-    details = read_details(grey, center, shape_matrix, radius_px, numbers)
+    details = read_details(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     number = decide(details)
     margin = details.whole_margin
     if number is not None and details.digit_number == number:
@@ -335,20 +412,31 @@ def decide_digits(d: "ReadDetails") -> int | None:
     return d.whole
 
 
+def looks_like_digits(d: "ReadDetails") -> bool:
+    """Every cell looks like its digit (S ≥ λ_d) and like no letter or mirror-image digit more."""
+    return (bool(d.digits) and d.digit_score >= DIGIT_LAMBDA and d.letter_gap <= LETTER_GAP
+            and d.mirror_gap <= MIRRORED_DIGIT_GAP)
+
+
 def decide(d: "ReadDetails") -> int | None:
-    """The number reported for a sign, or None. The readers must agree (number and digit count);
-    then either the whole-sign rule (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts."""
-    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or d.digit_score < DIGIT_LAMBDA:
+    """The number reported for a sign, or None. The readers must agree (number and digit count)
+    and every cell must look like its digit (`looks_like_digits`); then either the whole-sign rule
+    (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts — both of them for a small sign
+    (effective radius < BOTH_RULES_RADIUS_PX)."""
+    if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or not looks_like_digits(d):
         return None
-    if decide_whole(d) is not None or decide_digits(d) is not None:
-        return d.whole
-    return None
+    if d.radius_px < SMALL_SIGN_RADIUS_PX and d.digit_margin < SMALL_SIGN_DIGIT_MARGIN:
+        return None
+    whole, by_digits = decide_whole(d) is not None, decide_digits(d) is not None
+    if d.effective_radius_px < BOTH_RULES_RADIUS_PX:
+        return d.whole if whole and by_digits else None
+    return d.whole if whole or by_digits else None
 
 
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
-                   numbers=None) -> tuple[int | None, float, float]:
+                   numbers=None, ellipse_center=None) -> tuple[int | None, float, float]:
     """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
-    number, best, margin, _views, _sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers)
+    number, best, margin, _views, _sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     return number, best, margin
 
 
@@ -363,6 +451,14 @@ class ReadDetails:
     seg_width: float
     digits: list                # digits.DigitRead per digit of the whole-sign number's layout (or seg's)
     sigma: float = 0.0          # the whole-sign template blur that fitted best, canonical px
+    minor_px: float = 0.0       # the sign ellipse's minor semi-axis (0: unknown, taken as radius_px)
+
+    @property
+    def effective_radius_px(self) -> float:
+        """√(a·b): the radius of the disk with the sign image's area (foreshortening halves a
+        sign's width at 60°, and its digits' pixels with it)."""
+        b = self.minor_px if self.minor_px > 0.0 else self.radius_px
+        return float(np.sqrt(self.radius_px * min(b, self.radius_px)))
 
     @property
     def image_sigma(self) -> float | None:
@@ -386,22 +482,33 @@ class ReadDetails:
     def digit_margin(self) -> float:
         return min((d.margin for d in self.digits), default=0.0)
 
+    @property
+    def letter_gap(self) -> float:
+        """How much better the best letter fits some cell than that cell's digit (> 0: better)."""
+        return max((d.letter_gap for d in self.digits), default=-1.0)
+
+    @property
+    def mirror_gap(self) -> float:
+        """The same for mirror-image digits."""
+        return max((d.mirror_gap for d in self.digits), default=-1.0)
+
 
 def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
-                 numbers=None) -> ReadDetails:
+                 numbers=None, ellipse_center=None) -> ReadDetails:
     """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers)
+    number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    minor = float(max(np.linalg.eigvalsh(np.asarray(shape_matrix, float))[0], 0.0))  # S = R·diag(a, b)·Rᵀ
     if views is None:
-        return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0)
+        return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0, minor)
     centred = views[len(views) // 2]  # rotation 0
     seg, width = _digits.segment(centred)
     k = seg if seg is not None else (len(str(number)) if number is not None else None)
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
-    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma)
+    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor)
 
 
 def _gather_normalised(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -415,11 +522,13 @@ def _gather_normalised(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, 
     return G, norms
 
 
-def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
+def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    views = rectify_views(grey, center, shape_matrix)
+    if radius_px < PROJECTIVE_MIN_RADIUS_PX:
+        ellipse_center = None  # the affine view is as good as the projective one, and less noisy
+    views = rectify_views(grey, center, shape_matrix, ellipse_center=ellipse_center)
     # Stage 1: blurred, centred, three rotations (one multi-channel blur).
     blurred = cv2.GaussianBlur(np.ascontiguousarray(views[_STAGE1_VIEWS].transpose(1, 2, 0)), (0, 0), STAGE1_SIGMA)
     O1, norms = _gather_normalised(np.ascontiguousarray(blurred.transpose(2, 0, 1)), _STAGE1_MASK_IDX)
@@ -429,9 +538,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
-    S1 = _mm(bank.stage1, np.vstack([O1, O1[:, _MIRROR_PERM]]))
-    s1 = S1[:, :len(O1)].max(axis=1)
-    if float(S1[:, len(O1):].max()) > float(s1.max()) + MIRROR_MARGIN:
+    k = len(O1)
+    S1 = _mm(bank.stage1, np.vstack([O1] + [O1[:, p] for p in _TRANSFORM_PERMS]))
+    s1 = S1[:, :k].max(axis=1)
+    if float(S1[:, k:2 * k].max()) > float(s1.max()) + MIRROR_MARGIN:
+        return None, 0.0, 0.0, None, None
+    # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
+    if float(S1[:, 2 * k:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
         return None, 0.0, 0.0, None, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
@@ -442,19 +555,25 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers):
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
     centre_views = np.stack([views[_CENTRE_VIEW] if scale == 1.0 else
-                             rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,))[0]
+                             rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
                              for scale in READ_SCALES])
     O0, _ = _gather_normalised(centre_views, _SHIFTED_MASK_IDX)
     per_scale = _mm(T_scale, O0).reshape(len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
     best_scale = READ_SCALES[int(np.argmax(per_scale))]  # the first of equals, in READ_SCALES' order
     if best_scale != 1.0:
-        views = rectify_views(grey, center, shape_matrix * best_scale)
+        views = rectify_views(grey, center, shape_matrix * best_scale, ellipse_center=ellipse_center)
     O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     trial = top_numbers[:SIGMA_TRIAL_TOP]
     sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
-    sc = _mm(np.vstack([_templates(trial, sig) for sig in sigmas]), O2).max(axis=1).reshape(len(sigmas), len(trial))
+    blurred = float(np.clip(TOO_BLURRED_SIGMA_PX * to_canon, TOO_BLURRED_MIN_CANON_PX, 8.0))
+    sc = _mm(np.vstack([_templates(trial, sig) for sig in sigmas + [blurred]]), O2).max(axis=1).reshape(-1, len(trial))
+    if float(sc[-1].max()) > float(sc[:-1].max()):
+        # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
+        # ink fits the blurred "8" best. Nothing sure can be read from it.
+        return None, 0.0, 0.0, None, None
+    sc = sc[:-1]
     b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
     sigma, s2 = sigmas[b], sc[b]
     number = top_numbers[int(np.argmax(s2))]
@@ -492,7 +611,8 @@ def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.nd
         if not wholly_visible(d):
             d.number, d.read_score, d.read_margin = None, 0.0, 0.0
             continue
-        d.number, d.read_score, d.read_margin = read_number(g, d.center_px, d.shape_matrix(), d.radius_px, numbers)
+        d.number, d.read_score, d.read_margin = read_number(g, d.center_px, d.shape_matrix(), d.radius_px, numbers,
+                                                            getattr(d, "ellipse_center_px", None))
     return detections
 
 

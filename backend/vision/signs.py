@@ -53,10 +53,17 @@ def check_number(number) -> int:
     return n
 
 
-@lru_cache(maxsize=16)
+@lru_cache(maxsize=1)
+def _advance() -> tuple[int, int]:
+    """(advance width, height) of a digit at the large scale (getTextSize costs milliseconds)."""
+    (adv, h), _ = cv2.getTextSize("8", _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    return int(adv), int(h)
+
+
+@lru_cache(maxsize=128)
 def _glyph(ch: str) -> np.ndarray:
     """One digit drawn at the large scale in a cell of one advance width (white ink on black)."""
-    (adv, h), _ = cv2.getTextSize("8", _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    adv, h = _advance()
     pad = _FONT_THICKNESS // 2 + 2
     cell = np.zeros((h + 2 * pad, adv + 2 * pad), np.uint8)
     if ch == "0":
@@ -81,7 +88,7 @@ def _glyph(ch: str) -> np.ndarray:
 def _text_canvas(text: str) -> np.ndarray:
     """The number drawn once at a large scale (white ink on black, uint8); its box is the digits'
     advance widths (Hershey digits are monospaced), so the layout depends only on the digit count."""
-    (adv, h), _ = cv2.getTextSize("8", _FONT, _FONT_SCALE, _FONT_THICKNESS)
+    adv, h = _advance()
     pad = _FONT_THICKNESS // 2 + 2  # just enough to hold the stroke's half-width
     canvas = np.zeros((h + 2 * pad, len(text) * adv + 2 * pad), np.uint8)
     for j, ch in enumerate(text):

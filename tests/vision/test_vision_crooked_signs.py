@@ -1,9 +1,13 @@
-"""A sign hung crooked or upside down is never read as another number.
+"""A sign hung crooked or upside down, a mirror image of a sign, or a ring around letters is never
+read as a table number.
 
 The reader searches in-plane rotations of only ±8°; past ~25° a sign's digits, turned, look like
 other digits (an adversarial sweep on 2026-12-14 read 838 as 639, 880 as 689, 909 as 607, 65 as
 69 with whole-sign scores 0.61–0.84). Each digit must then also look like the digit it is read as
-(ocr.DIGIT_LAMBDA), which such views fail. A rejection only waits for a straighter view.
+(ocr.DIGIT_LAMBDA), which such views fail; a view that fits better turned by a quarter or half turn
+is not upright (ocr.UPRIGHT_MARGIN). Letters and mirror-image digits are matched in every digit
+cell beside the digits (digits.NON_DIGIT_LETTERS; ocr.LETTER_GAP, MIRRORED_DIGIT_GAP). A rejection
+only waits for a better view.
 """
 from __future__ import annotations
 
@@ -12,16 +16,14 @@ import pytest
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.locate import locate
-from backend.vision.synth import facing_camera, render_stereo_pair
+from backend.vision.synth import Patch, facing_camera, render_stereo_pair, texture_px_for
 
 CALIB = StereoCalibration.ideal()
 # Numbers whose digits turn into other digits: 6/9, 0/6/9, 3/8, 5/8, 1/7.
 NUMBERS = [838, 65, 68, 880, 909, 960, 606, 5, 18, 69]
 
 
-@pytest.mark.parametrize("roll_deg", [26, 30, 180, pytest.param(35, marks=pytest.mark.xfail(
-    strict=True, reason="known (issue 3 note): a lone 5 rolled 35 deg and turned 40 deg reads as 8 through the "
-                        "whole-sign rule (digit margin 0.19); needs an uprightness check"))])
+@pytest.mark.parametrize("roll_deg", [26, 30, 35, 90, 180])
 def test_a_crooked_or_upside_down_sign_is_read_right_or_not_at_all(roll_deg):
     wrong, read = [], 0
     for n in NUMBERS:
@@ -42,12 +44,12 @@ def test_a_crooked_or_upside_down_sign_is_read_right_or_not_at_all(roll_deg):
 # Mirror images of numbers whose digits, flipped, look like other digits or numbers.
 MIRRORED = [10, 960, 560, 693, 27, 34, 57, 12, 49, 23]
 # In this font a flipped "6" is so like a "6" that the flipped view of 68, 86 or 65 fits another
-# number (86, 68) as well as the view itself fits its own: the left-right check cannot tell.
-MIRROR_LOOKALIKES = [68, 86, 65]
+# number (86, 68) as well as the view itself fits its own: the whole-sign left-right check cannot
+# tell; the mirror-image digits matched in each cell can.
+MIRROR_LOOKALIKES = [68, 86, 65, 96, 56, 85]
 
 
-@pytest.mark.parametrize("numbers", [MIRRORED, pytest.param(MIRROR_LOOKALIKES, marks=pytest.mark.xfail(
-    strict=True, reason="known (issue 3 note): mirrored 68/86/65 read as 86/68; needs a handedness check"))])
+@pytest.mark.parametrize("numbers", [MIRRORED, MIRROR_LOOKALIKES])
 def test_a_mirror_image_of_a_sign_is_not_read(numbers):
     # A wall mirror (or a single-sided print seen through) shows the ring as it is and the number
     # flipped; left to right that is some other number's shape. Whatever is read must not be one.
@@ -62,3 +64,26 @@ def test_a_mirror_image_of_a_sign_is_not_read(numbers):
                 if d.number is not None:
                     wrong.append((n, yaw_deg, d.number, round(d.read_score, 3)))
     assert wrong == [], f"mirror images read as numbers: {wrong}"
+
+
+# Letters that, in the sign's font and at a few metres, look like digits (J/3, T/7, q/6, b/6, E/5,
+# L/1, Z/2, O/0) alone and in strings. Not here: "S" and "B", which in this font fit a 5 and an 8
+# within 0.02 of the digits themselves at 2–3 m (no score on the view tells them apart).
+LETTER_SIGNS = ["J", "T", "q", "b", "E", "L", "TT", "ZO", "JOD", "OTB", "Lg", "bT"]
+
+
+@pytest.mark.parametrize("text", LETTER_SIGNS)
+def test_a_ring_around_letters_is_not_a_table_number(text):
+    from backend.vision import signs
+    wrong = []
+    for z, yaw_deg in ((1.2, 0), (2.2, 30), (3.0, -20)):
+        rng = np.random.default_rng([sum(map(ord, text)), int(z * 10), yaw_deg + 90, 29])
+        tex, sigma = texture_px_for(0.3, z, CALIB.fx)
+        bgra = np.ascontiguousarray(signs._render_text_sign(text, max(tex, 16))[..., [2, 1, 0, 3]])
+        T = facing_camera([0.04, -0.03, z], yaw=np.deg2rad(yaw_deg), aim=True)
+        left, right = render_stereo_pair(CALIB, [], rng=rng, conditions=dict(noise_sigma=2, blur_sigma=0.5, jpeg_quality=90),
+                                         extra_patches=[Patch(bgra, T, 0.3, 0.3, antialias_sigma=sigma)])
+        found = locate(left, right, CALIB)
+        assert found, f"the ring around {text!r} at {z} m was not even detected"
+        wrong += [(z, yaw_deg, o.number, round(o.score, 3)) for o in found if o.number is not None]
+    assert wrong == [], f"{text!r} read as a table number: {wrong}"

@@ -103,6 +103,36 @@ def test_decision_needs_both_readers_to_agree():
     assert ocr.required_digit_margin(18.0, None) == ocr.required_digit_margin(18.0, 1.2)
 
 
+def test_small_or_foreshortened_signs_need_both_rules():
+    # effective radius √(a·b) = 12.6 px: the whole-sign rule alone (a small digit margin) is not enough
+    assert ocr.decide(_details(radius_px=20.0, minor_px=8.0)) == 42
+    weak_digits = [digits.DigitRead("4", 0.95, 0.1, "9"), digits.DigitRead("2", 0.95, 0.1, "7")]
+    assert ocr.decide(_details(radius_px=20.0, digits=weak_digits)) == 42            # seen face-on
+    assert ocr.decide(_details(radius_px=20.0, minor_px=8.0, digits=weak_digits)) is None  # turned 66°
+    # … nor the digit rule alone (a small whole-sign margin)
+    assert ocr.decide(_details(radius_px=20.0, whole_margin=0.05)) == 42
+    assert ocr.decide(_details(radius_px=20.0, minor_px=8.0, whole_margin=0.05)) is None
+
+
+def test_a_cell_that_fits_a_letter_or_a_mirrored_digit_better_is_refused():
+    def cells(letter_gap=-0.2, mirror_gap=-0.2):
+        return [digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("2", 0.95, 0.6, "7", letter_gap, mirror_gap)]
+    assert ocr.decide(_details(digits=cells())) == 42
+    assert ocr.decide(_details(digits=cells(letter_gap=0.01))) == 42   # e.g. an "8" next to "B": within the gap
+    assert ocr.decide(_details(digits=cells(letter_gap=ocr.LETTER_GAP + 0.01))) is None
+    assert ocr.decide(_details(digits=cells(mirror_gap=ocr.MIRRORED_DIGIT_GAP + 0.01))) is None
+
+
+def test_non_digit_glyph_templates_are_the_letters_and_the_mirrored_digits_of_each_cell():
+    letters, mirrored = digits._non_digit_templates(2, 0, 16)
+    assert letters.shape[0] == len(digits.NON_DIGIT_LETTERS) and mirrored.shape[0] == 10
+    assert np.allclose(np.linalg.norm(letters, axis=1), 1.0, atol=1e-4)
+    # the mirror of "2" in cell 0 of a 2-digit sign is the flipped sign with "2" in cell 1
+    flipped = digits._glyph_crop(2, 0, "2", True)
+    assert np.array_equal(flipped, digits._grey(render_digit_sign(2, 1, "2", digits._SIGN_PX))[
+        digits._CROP_OFFSET:digits._CROP_OFFSET + digits._VIEW, ::-1][:, digits._CROP_OFFSET:digits._CROP_OFFSET + digits._VIEW])
+
+
 def test_far_blurred_signs_are_refused_rather_than_guessed():
     """Harsh blur, noise and JPEG at 4-5.5 m on seeds no threshold saw: whatever is read is right."""
     rng = np.random.default_rng(6061)
@@ -118,3 +148,12 @@ def test_far_blurred_signs_are_refused_rather_than_guessed():
         read = ocr.read_number(g, d.center_px, d.shape_matrix(), d.radius_px)[0]
         wrong += read is not None and read != n
     assert wrong == 0
+
+
+def test_a_small_sign_whose_digits_are_all_but_indifferent_is_not_read():
+    # the whole-sign rule accepts (S 0.96, t 0.7) but the digit reading is nearly a tie: a blurred
+    # blob reads as an "8" on its whole; refused below SMALL_SIGN_RADIUS_PX, read above it
+    unsure = [digits.DigitRead("4", 0.97, 0.12, "9"), digits.DigitRead("2", 0.97, 0.6, "7")]
+    assert ocr.decide(_details(radius_px=19.0, whole_score=0.96, whole_margin=0.7, digits=unsure)) is None
+    assert ocr.decide(_details(radius_px=24.0, whole_score=0.96, whole_margin=0.7, digits=unsure)) == 42
+    assert ocr.decide(_details(radius_px=13.5)) is None  # below the reading radius
