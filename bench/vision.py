@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 from backend.vision.calibration import StereoCalibration  # noqa: E402
 from backend.vision.detect import detect  # noqa: E402
 from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
-from backend.vision.locate import locate  # noqa: E402
+from backend.vision.locate import MIN_DEPTH_M, locate, sign_disparity  # noqa: E402
 from backend.vision import ocr  # noqa: E402
 from backend.vision.synth import facing_camera, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
 
@@ -75,10 +75,21 @@ def bench(n_pairs: int, seed: int) -> None:
     ocr.template_bank(None)
     for left, right in pairs:  # warm caches (templates of the numbers seen)
         locate(left, right, CALIB, numbers=map_numbers)
+    # The sign disparity step alone, on the signs the detector found (images converted beforehand).
+    prepared = {id(l): (cv2.cvtColor(l, cv2.COLOR_BGR2GRAY), cv2.cvtColor(r, cv2.COLOR_BGR2GRAY), detect(l))
+                for l, r in pairs}
+    max_disparity = CALIB.fx * CALIB.baseline / MIN_DEPTH_M
+
+    def disparity_only(l, r):
+        lg, rg, dets = prepared[id(l)]
+        for d in dets:
+            sign_disparity(lg, rg, d, max_disparity)
+
     steps = [
         ("locate (map's 59 numbers)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers), 1),
         ("locate (all 999 numbers)", lambda l, r: locate(l, r, CALIB), 1),
         ("detect only (left image)", lambda l, r: detect(l), 1),
+        ("sign disparity (its signs)", disparity_only, 1),
         ("StereoSGBM (64 d)", lambda l, r: sgbm_disparity(l, r, 64), 1),
         ("dense NCC disparity (64 d)", lambda l, r: dense_disparity(l, r, 64), 4),
     ]

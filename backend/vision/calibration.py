@@ -140,14 +140,14 @@ class StereoCalibration:
             P1 = np.hstack([self.K1, np.zeros((3, 1))])
             P2 = P1.copy()
             P2[0, 3] = self.K1[0, 0] * self.T[0]
-            rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "maps": None}
+            rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "maps": None, "identity": True}
         else:
             R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
                 self.K1, self.D1, self.K2, self.D2, size, self.R, self.T.reshape(3, 1),
                 flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
             if abs(P2[0, 3]) < abs(P2[1, 3]):
                 raise CalibrationError("vertical stereo pairs are not supported (the baseline must be along x)")
-            rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "maps": None}
+            rect = {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "maps": None, "identity": False}
         self._rect = rect
         return rect
 
@@ -188,7 +188,7 @@ class StereoCalibration:
     def rectification_maps(self):
         """(map1x, map1y, map2x, map2y) for cv2.remap, or None when the images are already rectified."""
         rect = self._rectification()
-        if self.is_rectified:
+        if rect["identity"]:  # decided once with the rest of the rectification (is_rectified costs ~0.1 ms)
             return None
         if rect["maps"] is None:
             size = (self.image_width, self.image_height)

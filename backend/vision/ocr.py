@@ -77,6 +77,30 @@ Verification on seeds the rule never saw, test-like scenes (tests/vision `_scene
 map), 2–4 m: seeds 9001–9003 94.8 % (229 signs), 9201–9203 93.2 % (234); development seeds
 8001–8003 94.4 % (252). Zero misreads in all of them and in harsh scenes 0.6–5 m (seeds
 9101–9102 and 9301–9302, 309 signs, 61–66 % read at 2–4 m).
+
+Round 4 (2026-12-15): what the rules above still accepted, and the checks that refuse it.
+Data: 786 single signs on seeds 9701–9703 (half harsh, pitch ±20°, roll ±15°, all 999 numbers), an
+adversarial set of 1297 signs and non-signs (fresh seeds of the 2026-12-14 hunt: look-alike
+numbers, other cameras, upside down and rolled 12–40°, rings around letters and mirrored
+numbers), and the simulator's own frames (the engine bench's 60 logs, 3024 reads, truth known).
+* The simulator's turning robot blurs signs by 2–4 px; blurred 4s, 5s and 6s read as confident 6s
+  and 8s (21 misreads in 3024 reads; S 0.93–0.96, t 0.52–0.68). Refused: a view that a template
+  blurred by TOO_BLURRED_SIGMA_PX fits better than every calibrated blur; a sign under
+  SMALL_SIGN_RADIUS_PX whose digit reading is all but a tie (margin < SMALL_SIGN_DIGIT_MARGIN);
+  a view whose best-fitting blur is MAX_READ_BLUR_CANON_PX or more on the canonical view;
+  anything under READ_MIN_RADIUS_PX = 14 px (a 4 at 12.3 px became a sure 6).
+* Close oblique signs: the affine view leaves the near half of the sign up to 40 % larger than
+  the far half; signs ≥ PROJECTIVE_MIN_RADIUS_PX are rectified projectively (`sign_homography`).
+* Not upright: the views turned by 90°, 180°, 270° (UPRIGHT_MARGIN); rings around letters and
+  mirror images: letters A–Z, a–z and mirror-image digits matched per digit cell (LETTER_GAP,
+  MIRRORED_DIGIT_GAP; `digits.NON_DIGIT_LETTERS`).
+* Small or foreshortened signs (effective radius √(a·b) < BOTH_RULES_RADIUS_PX) need both rules:
+  74 read as 79 at 12.3 px (t = 0.94 from nearly equal templates) and 3 as 2 at 16 px turned 60°.
+After: zero misreads on valid signs in all three sets (simulator: 21 → 0); non-signs given a
+number 43 → 10 of 352 (left: "S" and "B", and mirror images of 8, 88, 868, 6, which look the
+same in this font); read rates on seeds 9701–9703 < 2 m 0.870 → 0.875, 2–4 m 0.625 → 0.599;
+test-like scenes 2–4 m 104 of 108. Held-out seeds 9501–9502 (`--calibrate-reader --samples 300
+--seeds 2`): 0 misreads, < 2 m 1.000, 2–4 m 0.78 (0.80 before).
 """
 from __future__ import annotations
 
@@ -134,6 +158,11 @@ BOTH_RULES_RADIUS_PX = 13.0
 # margins 0.04–0.13. Costs 11 of 744 correct reads (seeds 9701–9703 and the adversarial set).
 SMALL_SIGN_RADIUS_PX = 20.0
 SMALL_SIGN_DIGIT_MARGIN = 0.15
+# … and no sign is read whose best-fitting camera blur, in canonical px (the 32-px-radius view),
+# is this large: a digit ~18 canonical px tall blurred by 2.4 px is a blob that fits the blurred
+# "8" best (a simulator 5 at 15 px, σ 1.2 px: 8 at digit S 0.99, margin 0.26). Costs 2 of 721
+# correct reads on the round-4 sets (their blur ≤ 1.6 px).
+MAX_READ_BLUR_CANON_PX = 2.4
 DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
@@ -426,6 +455,8 @@ def decide(d: "ReadDetails") -> int | None:
     if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or not looks_like_digits(d):
         return None
     if d.radius_px < SMALL_SIGN_RADIUS_PX and d.digit_margin < SMALL_SIGN_DIGIT_MARGIN:
+        return None
+    if d.sigma >= MAX_READ_BLUR_CANON_PX:
         return None
     whole, by_digits = decide_whole(d) is not None, decide_digits(d) is not None
     if d.effective_radius_px < BOTH_RULES_RADIUS_PX:

@@ -157,3 +157,8 @@ def test_a_small_sign_whose_digits_are_all_but_indifferent_is_not_read():
     assert ocr.decide(_details(radius_px=19.0, whole_score=0.96, whole_margin=0.7, digits=unsure)) is None
     assert ocr.decide(_details(radius_px=24.0, whole_score=0.96, whole_margin=0.7, digits=unsure)) == 42
     assert ocr.decide(_details(radius_px=13.5)) is None  # below the reading radius
+
+
+def test_a_view_blurrier_than_the_calibration_saw_is_not_read():
+    assert ocr.decide(_details(sigma=ocr.MAX_READ_BLUR_CANON_PX - 0.1)) == 42
+    assert ocr.decide(_details(sigma=ocr.MAX_READ_BLUR_CANON_PX)) is None
