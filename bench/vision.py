@@ -5,6 +5,7 @@ by pair; wall-clock and the thread's own CPU time, OpenCV held to one thread for
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
     .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234 --seeds 1] [--zmin 0.5 --zmax 6]
     .venv/bin/python bench/vision.py --stereo-noise [--samples 60] [--seed 3000 --seeds 2]
+    .venv/bin/python bench/vision.py --logs var/bench-engine/fr2-t1/seed*   (misreads on simulator logs)
 
 The second form is the λ/μ calibration procedure documented in backend/vision/ocr.py: it prints the
 misreads and read rates of candidate rules on freshly rendered signs.
@@ -190,6 +191,46 @@ def stereo_noise(samples: int, seeds) -> None:
                   f"disparity rms {np.sqrt(np.mean(a[m, 3] ** 2)):.3f} px, robust {np.median(np.abs(a[m, 3])) / 0.6745:.3f}")
 
 
+def sim_logs(logdirs) -> None:
+    """Misreads on recorded sensor logs with truth (the simulator's, e.g. the engine bench's
+    var/bench-engine/*/seed*): every read sign is put on the map with the true pose and head
+    angles; a read whose table is > 0.6 m away while another table is where the sign is, is a misread."""
+    import json
+    from backend.localization.frames import SE2, RobotGeometry, T_map_base
+    total_reads = total_bad = 0
+    for base in logdirs:
+        base = Path(base)
+        calib = StereoCalibration.load(base / "calib.yaml")
+        tables = {int(t["number"]): t for t in json.loads((base / "map.json").read_text())["tables"]}
+        geo = RobotGeometry.from_robot_file(json.loads((base / "robot.json").read_text()))
+        truth = head = None
+        reads = bad = 0
+        for line in (base / "log.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if rec["type"] == "truth":
+                truth = rec
+            elif rec["type"] == "head":
+                head = rec
+            elif rec["type"] == "stereo" and truth and head:
+                left, right = cv2.imread(str(base / rec["left"])), cv2.imread(str(base / rec["right"]))
+                T = T_map_base(SE2(truth["x"], truth["y"], truth["yaw"])) @ geo.T_base_camera(head["pan"], head["tilt"])
+                for o in locate(left, right, calib, numbers=sorted(tables)):
+                    if o.number is None or o.position is None:
+                        continue
+                    reads += 1
+                    p = T.apply(np.asarray(o.position))
+                    dist = {n: float(np.hypot(p[0] - t["x"], p[1] - t["y"])) for n, t in tables.items()}
+                    near = min(dist, key=dist.get)
+                    if near != o.number and dist[o.number] > 0.6:
+                        bad += 1
+                        print(f"  {base.name} t {rec['t']:.2f} {rec['left']}: read {o.number}, it is table {near} "
+                              f"({dist[near]:.2f} m away); radius {o.radius_px:.1f} px, score {o.score:.3f}")
+        print(f"{base}: {reads} reads, {bad} misreads")
+        total_reads += reads
+        total_bad += bad
+    print(f"# {len(logdirs)} logs: {total_reads} reads, {total_bad} misreads")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=20)
@@ -202,8 +243,11 @@ def main() -> None:
     ap.add_argument("--harsh-share", type=float, default=0.5, help="share of renders under harsh conditions")
     ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
     ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
+    ap.add_argument("--logs", nargs="+", metavar="LOGDIR", help="count misreads on sensor logs with truth")
     args = ap.parse_args()
-    if args.stereo_noise:
+    if args.logs:
+        sim_logs(args.logs)
+    elif args.stereo_noise:
         seed = args.seed if args.seed != 3 else 3000
         stereo_noise(args.samples if args.samples != 400 else 60, range(seed, seed + args.seeds))
     elif args.calibrate_reader:
