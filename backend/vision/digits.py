@@ -177,14 +177,15 @@ def _glyph_crop(n_digits: int, position: int, glyph: str, mirrored: bool) -> np.
 
 
 @lru_cache(maxsize=1024)
-def _non_digit_templates(n_digits: int, position: int, sigma_q: int) -> tuple[np.ndarray, np.ndarray]:
-    """(letters, mirror-image digits): normalised template vectors of one cell at one blur."""
+def _non_digit_templates(n_digits: int, position: int, sigma_q: int) -> np.ndarray:
+    """The letters' then the mirror-image digits' normalised template vectors of one cell at one
+    blur, stacked (len(NON_DIGIT_LETTERS) + 10, cell px)."""
     cell = layout(n_digits)[position]
     def vecs(glyphs, mirrored):
         V = [cv2.GaussianBlur(_glyph_crop(n_digits, position, ch, mirrored), (0, 0), sigma_q / 20.0)
              [cell.y0:cell.y1, cell.x0:cell.x1].ravel() for ch in glyphs]
         return _normalise(np.stack(V)).astype(np.float32)
-    return vecs(NON_DIGIT_LETTERS, False), vecs("0123456789", True)
+    return np.ascontiguousarray(np.vstack([vecs(NON_DIGIT_LETTERS, False), vecs("0123456789", True)]))
 
 
 @lru_cache(maxsize=64)
@@ -242,9 +243,10 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         rivals = np.arange(nd) != k
         t = (S[k] - S[rivals]) / np.maximum(1.0 - T[rivals] @ T[k], 1e-3)
         r = int(np.flatnonzero(rivals)[int(np.argmin(t))])
-        # The non-digit glyphs at the blur the digits chose: does something else fit better?
-        T_letters, T_mirrored = _non_digit_templates(n_digits, j, qs[b])
-        letter_gap = float((T_letters @ O.T).max()) - float(S[k])
-        mirror_gap = float((T_mirrored @ O.T).max()) - float(S[k])
+        # The non-digit glyphs at the blur the digits chose: does something else fit better, in any
+        # rotation and shift? (Judged in the digit's best rotation only, a "T" passed as a 7.)
+        G_max = (_non_digit_templates(n_digits, j, qs[b]) @ O.T).max(axis=1)
+        letter_gap = float(G_max[:len(NON_DIGIT_LETTERS)].max()) - float(S[k])
+        mirror_gap = float(G_max[len(NON_DIGIT_LETTERS):].max()) - float(S[k])
         out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r], letter_gap, mirror_gap))
     return out
