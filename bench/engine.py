@@ -126,14 +126,26 @@ def replay_oracle(logdir: str, sigma_px: float = 0.5, sigma_disparity: float = 0
                         start_t=events[0].t)
 
 
+def _code_digest() -> str:
+    """SHA-256 of the sources a replay's figures depend on: vision, estimation, the pipeline."""
+    import hashlib
+    h = hashlib.sha256()
+    files = sorted((ROOT / "backend" / "vision").glob("*.py")) + sorted((ROOT / "backend" / "localization").glob("*.py"))
+    for f in files + [ROOT / "backend" / "pipeline.py", ROOT / "backend" / "evaluation.py"]:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
 def evaluate_one(logdir: str, workers: int = 1, oracle: bool = False, pool=None, config=None) -> dict:
     """Replay + score one log; the figures are kept beside the log so a rerun only reports."""
     import numpy as np
     from dataclasses import asdict
     from backend.pipeline import LocalizerConfig
-    # A cached run counts only for the engine configuration it ran with (the noise model moves it).
+    # A cached run counts only for the engine configuration it ran with (the noise model moves it)
+    # and for the code that made it (a change to the reader moves every figure).
     key = asdict(config or LocalizerConfig())
     default = key == asdict(LocalizerConfig())
+    key["_code"] = _code_digest()
     cache = Path(logdir) / (("eval-oracle" if oracle else "eval") + ("" if default else "-override") + ".json")
     if cache.is_file():
         out = json.loads(cache.read_text())
