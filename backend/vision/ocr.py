@@ -585,15 +585,21 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # turn a far "3" into a "1". Judged on the unrotated view (±1 px shifts) with stage 1's best few.
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
-    centre_views = np.stack([views[_CENTRE_VIEW] if scale == 1.0 else
-                             rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
-                             for scale in READ_SCALES])
-    O0, _ = _gather_normalised(centre_views, _SHIFTED_MASK_IDX)
-    per_scale = _mm(T_scale, O0).reshape(len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
+    # All rotations × shifts at the fitted scale (needed whichever scale wins: its centre rows are
+    # the scale trial's ×1), then the other scales' unrotated views only.
+    O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
+    n_shifts = len(_SHIFTED_MASK_IDX)
+    other = np.stack([rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
+                      for scale in READ_SCALES if scale != 1.0])
+    O_other, _ = _gather_normalised(other, _SHIFTED_MASK_IDX)
+    O0 = {1.0: O2[_CENTRE_VIEW * n_shifts:(_CENTRE_VIEW + 1) * n_shifts]}
+    O0.update(zip([sc for sc in READ_SCALES if sc != 1.0], np.split(O_other, len(other))))
+    per_scale = _mm(T_scale, np.vstack([O0[sc] for sc in READ_SCALES])).reshape(
+        len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
     best_scale = READ_SCALES[int(np.argmax(per_scale))]  # the first of equals, in READ_SCALES' order
     if best_scale != 1.0:
         views = rectify_views(grey, center, shape_matrix * best_scale, ellipse_center=ellipse_center)
-    O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
+        O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     trial = top_numbers[:SIGMA_TRIAL_TOP]
