@@ -530,7 +530,8 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
     number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
-    minor = float(max(np.linalg.eigvalsh(np.asarray(shape_matrix, float))[0], 0.0))  # S = R·diag(a, b)·Rᵀ
+    (s00, s01), (_s10, s11) = np.asarray(shape_matrix, float)  # S = R·diag(a, b)·Rᵀ: its smaller eigenvalue
+    minor = max(0.5 * (s00 + s11) - float(np.hypot(0.5 * (s00 - s11), s01)), 0.0)
     if views is None:
         return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0, minor)
     centred = views[len(views) // 2]  # rotation 0
@@ -561,8 +562,10 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         ellipse_center = None  # the affine view is as good as the projective one, and less noisy
     views = rectify_views(grey, center, shape_matrix, ellipse_center=ellipse_center)
     # Stage 1: blurred, centred, three rotations (one multi-channel blur).
-    blurred = cv2.GaussianBlur(np.ascontiguousarray(views[_STAGE1_VIEWS].transpose(1, 2, 0)), (0, 0), STAGE1_SIGMA)
-    O1, norms = _gather_normalised(np.ascontiguousarray(blurred.transpose(2, 0, 1)), _STAGE1_MASK_IDX)
+    blurred = np.empty((len(_STAGE1_VIEWS),) + views.shape[1:], np.float32)
+    for i, k in enumerate(_STAGE1_VIEWS):
+        cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
+    O1, norms = _gather_normalised(blurred, _STAGE1_MASK_IDX)
     if float(norms.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
         return None, 0.0, 0.0, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
