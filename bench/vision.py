@@ -92,6 +92,9 @@ def bench(n_pairs: int, seed: int) -> None:
         ("detect only (left image)", lambda l, r: detect(l), 1),
         ("sign disparity (its signs)", disparity_only, 1),
         ("StereoSGBM (64 d)", lambda l, r: sgbm_disparity(l, r, 64), 1),
+        # locate searches every sign down to MIN_DEPTH_M (0.4 m: 126 px of disparity at fx 420, b 0.12);
+        # SGBM needs 128 disparities to see that near. Context only: the ratios above are against 64.
+        ("StereoSGBM (128 d, same depths)", lambda l, r: sgbm_disparity(l, r, 128), 2),
         ("dense NCC disparity (64 d)", lambda l, r: dense_disparity(l, r, 64), 4),
     ]
     res = _time_interleaved(steps, pairs)
