@@ -99,8 +99,9 @@ numbers), and the simulator's own frames (the engine bench's 60 logs, 3024 reads
 After: zero misreads on valid signs in all three sets (simulator: 21 → 0); non-signs given a
 number 43 → 10 of 352 (left: "S" and "B", and mirror images of 8, 88, 868, 6, which look the
 same in this font); read rates on seeds 9701–9703 < 2 m 0.870 → 0.875, 2–4 m 0.625 → 0.599;
-test-like scenes 2–4 m 104 of 108. Held-out seeds 9501–9502 (`--calibrate-reader --samples 300
---seeds 2`): 0 misreads, < 2 m 1.000, 2–4 m 0.78 (0.80 before).
+test-like scenes 2–4 m 104 of 108; the simulator's 60 logs 2805 reads, 0 misreads. Held-out seeds
+9501–9502 and 9601–9603 (`--calibrate-reader --samples 300`, 1300 signs, half harsh): 0 misreads,
+< 2 m 1.000, 2–4 m 0.75–0.76 (0.80 on 9501–9502 before: mostly the blur and small-sign checks).
 """
 from __future__ import annotations
 
