@@ -532,7 +532,7 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
     if inner_fit is not None:
         cc = concentric_centre((c, a, b, th), inner_fit)
         if (cc is not None and math.isfinite(cc[0]) and math.isfinite(cc[1])
-                and math.hypot(cc[0] - c[0], cc[1] - c[1]) < 0.2 * b):
+                and _centre_plausible(cc, (c, a, b, th), mask.shape[1])):
             centre = cc
     score = _clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0.0, 1.0)
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
@@ -540,6 +540,27 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
                      axes_px=(float(a * scale), float(b * scale)), angle=float(th), score=score,
                      inner_ratio=inner_ratio, occluded=float(1.0 - ring_frac), inside_ring=inside_ring,
                      in_image=_ellipse_in_image(c, a, b, th, mask.shape))
+
+
+def _centre_plausible(cc, outer, image_width: int) -> bool:
+    """Whether the concentric-conic centre can be the image of the sign's centre, given how far
+    perspective can move it from the outer ellipse's centre.
+
+    A circle of image semi-axes a ≥ b, seen by a camera of focal length f, has its centre's image
+    about ½·a·√(a² − b²)/f from its ellipse's centre — 22 px for a sign 0.65 m away turned 65° on
+    a 900-px lens, where reading from the ellipse's centre drops a digit ("121" read as "21"); a
+    fixed guard of 0.2·b threw those centres away. f is not known here: half the image width (a
+    90° field of view, wider than a robot's stereo head) bounds it from below, and the offset may
+    be twice the estimate plus a pixel. The old guard still admits any centre within 0.2·b (a
+    small sign's centre noise); beyond both, the inner edge's fit is corrupt (clutter touching
+    the white disk moved one by 5 px) and the ellipse's centre is kept.
+    """
+    c, a, b, _th = outer
+    offset = math.hypot(cc[0] - c[0], cc[1] - c[1])
+    if offset < 0.2 * b:
+        return True
+    expected = 0.5 * a * math.sqrt(max(a * a - b * b, 0.0)) / (0.5 * image_width)
+    return offset <= 2.0 * expected + 1.0
 
 
 def _ellipse_in_image(c, a, b, th, shape) -> bool:
