@@ -94,6 +94,9 @@ numbers), and the simulator's own frames (the engine bench's 60 logs, 3024 reads
 * Not upright: the views turned by 90°, 180°, 270° (UPRIGHT_MARGIN); rings around letters and
   mirror images: letters A–Z, a–z and mirror-image digits matched per digit cell (LETTER_GAP,
   MIRRORED_DIGIT_GAP; `digits.NON_DIGIT_LETTERS`).
+* A covered digit (a finger over one cell reads as a blurred "8" at S 0.70): DIGIT_LAMBDA 0.75
+  and DIGIT_SPREAD_MAX. A negative whole-sign margin (a variant outside the map fits better)
+  vetoes the digit rule (a 16 rolled 24° against tables 1–30 read as 26).
 * Small or foreshortened signs (effective radius √(a·b) < BOTH_RULES_RADIUS_PX) need both rules:
   74 read as 79 at 12.3 px (t = 0.94 from nearly equal templates) and 3 as 2 at 16 px turned 60°.
 After: zero misreads on valid signs in all three sets (simulator: 21 → 0); non-signs given a
@@ -131,8 +134,13 @@ READ_SMALL_SPAN_PX = 6.0
 # Per-digit S floor, for either rule: each digit must look like the digit it is read as. Correct
 # reads' weakest digit scored ≥ 0.68 on every calibration and held-out set (0.5 % quantile 0.82);
 # signs rolled past ~25° in their plane, upside down or seen at the limit of perspective, read as
-# other numbers at 0.35–0.61 (the adversarial set of 2026-12-14).
-DIGIT_LAMBDA = 0.65
+# other numbers at 0.35–0.61 (the adversarial set of 2026-12-14). Raised from 0.65 in round 4.
+DIGIT_LAMBDA = 0.75
+# … and the cells of one sign, printed alike, fit alike: a cell fitting this much worse than the
+# best one is covered or soiled (a finger or fork over one digit reads as an "8" at S 0.70–0.71
+# beside cells at 0.97–0.98: 11 read as 18, 886 as 888, 74 as 78). Round 4: on 720 correct reads
+# the weakest digit scored ≥ 0.82 (λ_d was 0.65 before the blur checks) and the spread ≤ 0.12.
+DIGIT_SPREAD_MAX = 0.20
 MARGIN_SIMILARITY_FLOOR = 1e-3  # floor of a relative margin's denominator 1 − NCC(T_best, T_rival)
 MIRROR_MARGIN = 0.02  # by how much the flipped view must fit better to count as a mirror image
 # A sign turned a quarter or half turn in its plane (hung upside down) reads as other numbers
@@ -444,7 +452,8 @@ def decide_digits(d: "ReadDetails") -> int | None:
 
 def looks_like_digits(d: "ReadDetails") -> bool:
     """Every cell looks like its digit (S ≥ λ_d) and like no letter or mirror-image digit more."""
-    return (bool(d.digits) and d.digit_score >= DIGIT_LAMBDA and d.letter_gap <= LETTER_GAP
+    return (bool(d.digits) and d.digit_score >= DIGIT_LAMBDA and d.digit_spread <= DIGIT_SPREAD_MAX
+            and d.letter_gap <= LETTER_GAP
             and d.mirror_gap <= MIRRORED_DIGIT_GAP)
 
 
@@ -458,6 +467,11 @@ def decide(d: "ReadDetails") -> int | None:
     if d.radius_px < SMALL_SIGN_RADIUS_PX and d.digit_margin < SMALL_SIGN_DIGIT_MARGIN:
         return None
     if d.sigma >= MAX_READ_BLUR_CANON_PX:
+        return None
+    if d.whole_margin < 0.0:
+        # Some rival (a one-digit variant, maybe outside the map's numbers) fits the whole sign
+        # better than the number read: the digit rule must not outvote that. A sign rolled 24°
+        # read 16 as 26 so (digit margin 0.3, whole-sign margin −0.4 to −0.6).
         return None
     whole, by_digits = decide_whole(d) is not None, decide_digits(d) is not None
     if d.effective_radius_px < BOTH_RULES_RADIUS_PX:
@@ -513,6 +527,11 @@ class ReadDetails:
     @property
     def digit_margin(self) -> float:
         return min((d.margin for d in self.digits), default=0.0)
+
+    @property
+    def digit_spread(self) -> float:
+        """Best cell's S minus the weakest cell's."""
+        return max((d.score for d in self.digits), default=0.0) - self.digit_score
 
     @property
     def letter_gap(self) -> float:

@@ -87,3 +87,44 @@ def test_a_ring_around_letters_is_not_a_table_number(text):
         assert found, f"the ring around {text!r} at {z} m was not even detected"
         wrong += [(z, yaw_deg, o.number, round(o.score, 3)) for o in found if o.number is not None]
     assert wrong == [], f"{text!r} read as a table number: {wrong}"
+
+
+@pytest.mark.parametrize("n", [16, 12])
+def test_a_crooked_sign_read_against_a_small_map_is_not_taken_for_a_neighbour(n):
+    # With few candidates (tables 1-30), a 16 rolled 23-26 deg off to the side of the view read as
+    # 26 by the digit rule alone, while a one-digit variant outside the map fitted the whole sign
+    # better (whole-sign margin -0.4 to -0.6; an adversarial tester's case, 2026-12-15).
+    from test_vision_locate import _textured_background
+    p = np.array([-0.82, -0.41, 1.70])
+    wrong = []
+    for roll_deg in (-26.0, -24.6, -23.0):
+        for yaw_deg in (30.0, 34.8, 40.0):
+            rng = np.random.default_rng(3)
+            T = facing_camera(p, yaw=np.deg2rad(yaw_deg), pitch=np.deg2rad(-7.5), roll=np.deg2rad(roll_deg), aim=True)
+            left, right = render_stereo_pair(CALIB, [(n, T, 0.3)], background=_textured_background(rng), rng=rng,
+                                             conditions=dict(gain=0.72, gamma=0.86, blur_sigma=0.28, noise_sigma=1.1,
+                                                             jpeg_quality=86))
+            wrong += [(roll_deg, yaw_deg, o.number) for o in locate(left, right, CALIB, numbers=list(range(1, 31)))
+                      if o.number is not None and o.number != n]
+    assert wrong == [], f"{n} read as {wrong}"
+
+
+@pytest.mark.parametrize("n", [11, 14, 74, 886, 171])
+def test_a_digit_covered_by_a_dark_object_is_not_read_as_another(n):
+    # A finger or a fork over one digit, the ring intact: the covered cell looks like a blurred "8"
+    # (11 read as 18, 886 as 888) unless the cells must fit alike (ocr.DIGIT_SPREAD_MAX, DIGIT_LAMBDA).
+    canon_m = 0.15 / 32.0  # metres per canonical px (32 px = the sign's radius)
+    cells = {2: (-7.0, 8.0), 3: (-12.0, 0.5, 13.0)}[len(str(n))]
+    wrong = []
+    for j, x_canon in enumerate(cells):
+        for z in (1.0, 2.0):
+            rng = np.random.default_rng([n, j, int(z * 10), 47])
+            T = facing_camera([rng.uniform(-0.2, 0.2) * z, rng.uniform(-0.1, 0.1) * z, z], yaw=rng.uniform(-0.5, 0.5), aim=True)
+            off = np.eye(4)
+            off[0, 3], off[2, 3] = x_canon * canon_m, 0.004   # just in front of the sign, over cell j
+            tex = np.full((16, 16, 3), int(rng.uniform(20, 70)), np.uint8)
+            patch = Patch(tex, T @ off, 15 * canon_m * rng.uniform(0.8, 1.1), 19 * canon_m * rng.uniform(0.9, 1.2))
+            left, right = render_stereo_pair(CALIB, [(n, T, 0.3)], rng=rng, extra_patches=[patch],
+                                             conditions=dict(blur_sigma=0.5, noise_sigma=2, jpeg_quality=85))
+            wrong += [(j, z, o.number) for o in locate(left, right, CALIB) if o.number is not None and o.number != n]
+    assert wrong == [], f"{n} with a covered digit read as {wrong}"
