@@ -459,9 +459,11 @@ def looks_like_digits(d: "ReadDetails") -> bool:
 
 def decide(d: "ReadDetails") -> int | None:
     """The number reported for a sign, or None. The readers must agree (number and digit count)
-    and every cell must look like its digit (`looks_like_digits`); then either the whole-sign rule
-    (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts — both of them for a small sign
-    (effective radius < BOTH_RULES_RADIUS_PX)."""
+    and every cell must look like its digit (`looks_like_digits`); a sign under
+    SMALL_SIGN_RADIUS_PX needs a digit reading that is not a near tie, no view blurrier than
+    MAX_READ_BLUR_CANON_PX is read, and no rival may fit the whole sign better (margin ≥ 0). Then
+    either the whole-sign rule (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts — both of them
+    for a small or foreshortened sign (effective radius < BOTH_RULES_RADIUS_PX)."""
     if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or not looks_like_digits(d):
         return None
     if d.radius_px < SMALL_SIGN_RADIUS_PX and d.digit_margin < SMALL_SIGN_DIGIT_MARGIN:
