@@ -356,12 +356,19 @@ def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
     found on the image halved, quartered, ... as long as one could fit in it wholly, and mapped
     back to full resolution; a robot's 512×384 frames never need that pass.
     """
+    return detect_at_scales(_detect_at_scale, image_bgr, min_radius_px, max_radius_px, why)
+
+
+def detect_at_scales(at_scale, image_bgr: np.ndarray, min_radius_px: float, max_radius_px: float,
+                     why: list | None = None) -> list[Detection]:
+    """`detect`'s multi-scale pass around one single-scale detector `at_scale(img, min_r, max_r,
+    why)` (the tests' frozen reference detector runs through it too)."""
     img = _check_image(image_bgr)
-    out = _detect_at_scale(img, min_radius_px, max_radius_px, why)
+    out = at_scale(img, min_radius_px, max_radius_px, why)
     f = 2
     while min(img.shape[:2]) >= 2 * max_radius_px * f / 2:
         small = cv2.resize(img, (img.shape[1] // f, img.shape[0] // f), interpolation=cv2.INTER_AREA)
-        for det in _detect_at_scale(small, max(min_radius_px, max_radius_px / f), max_radius_px, why):
+        for det in at_scale(small, max(min_radius_px, max_radius_px / f), max_radius_px, why):
             if det.radius_px * f > max_radius_px:       # the finer passes could not see this one
                 out.append(_scaled(det, f))
         f *= 2

@@ -1,60 +1,24 @@
-"""FROZEN reference copy of backend/vision/detect.py at commit c8d51ba, before the speed work of
-issue 3 (DETECT). Do not edit: tests/vision/test_detect_equivalence.py checks that the optimised
-detector finds exactly what this copy finds (centre, axes, angle, occlusion, coverage, inner ratio).
+"""FROZEN reference copy of the functions of backend/vision/detect.py that its speed work changed
+(issue 3, DETECT), as they were at commit c8d51ba. Do not edit: tests/vision/test_detect_equivalence.py
+checks that the optimised detector finds exactly what this copy finds (centre, axes, angle, occlusion,
+coverage, inner ratio). What the speed work left alone (the constants, `Detection`, the multi-scale
+pass, the image checks, medians, coverage, hull distance, duplicate suppression) is imported, not
+copied. One rule is taken from the current detector on purpose: which concentric-conic centre is
+plausible (`_centre_plausible`, changed in 740fa89 to keep a close oblique sign's perspective centre).
 See backend/vision/detect.py for what the algorithm does and why.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
 
+from backend.vision.detect import (HUE_HALF_WIDTH, MAX_RADIUS_PX, MIN_AXIS_RATIO, MIN_RADIUS_PX,  # noqa: F401
+                                   MIN_SATURATION, MIN_VALUE,
+                                   STRUCTURE_SAMPLES_ACROSS, Detection, _centre_plausible,
+                                   _coverage, _ellipse_in_image, _hull_distance, _median, _percentile,
+                                   _suppress_duplicates, detect_at_scales)
 from backend.vision.signs import RING_HUE_OPENCV, RING_INNER_RATIO
-
-# Segmentation band. Hue ±20 OpenCV units (±40°) keeps blue (≤ 120) and red/pink (≥ 165) out
-# while tolerating white-balance and gamma shifts of the violet.
-HUE_HALF_WIDTH = 19
-MIN_SATURATION = 100
-MIN_VALUE = 60
-MIN_RADIUS_PX = 6.0
-MAX_RADIUS_PX = 220.0
-STRUCTURE_SAMPLES_ACROSS = 48  # pixels sampled across a sign's diameter for the ring-structure checks
-MIN_AXIS_RATIO = 0.33  # a sign turned 60° still shows b/a ≈ 0.5; perspective and blur lower it a bit
-
-
-@dataclass
-class Detection:
-    """One sign found in an image (pixel coordinates, origin at the top-left pixel's centre)."""
-    center_px: tuple[float, float]          # image of the sign's centre (perspective-corrected)
-    ellipse_center_px: tuple[float, float]  # centre of the fitted outer ellipse
-    axes_px: tuple[float, float]            # semi-axes (a ≥ b) of the sign's outer edge, bias-corrected
-    angle: float                            # direction of the major axis, radians from image x
-    score: float                            # detection quality in [0, 1]
-    inner_ratio: float | None = None        # measured inner/outer radius ratio (None: edge not visible)
-    number: int | None = None
-    read_score: float = 0.0
-    read_margin: float = 0.0
-    occluded: float = 0.0                   # fraction of the ring not visible
-    inside_ring: float = 0.0                # fraction of the inner disk that is ring-coloured (an overlapping sign)
-    in_image: bool = True                   # the whole outer ellipse lies inside the image
-    edge_coverage: float = 1.0              # fraction of 24 sectors with points on the ring's inner edge (the
-                                            # white disk's boundary; the outer edge when the inner is not fitted)
-
-    @property
-    def radius_px(self) -> float:
-        return float(self.axes_px[0])
-
-    def shape_matrix(self) -> np.ndarray:
-        """S with image point = centre + S·q for q on the unit circle (symmetric, no extra rotation)."""
-        c, s = np.cos(self.angle), np.sin(self.angle)
-        Rm = np.array([[c, -s], [s, c]])
-        return Rm @ np.diag(self.axes_px) @ Rm.T
-
-    def to_json(self) -> dict:
-        return {"number": self.number, "center_px": [round(float(self.center_px[0]), 3),
-                                                      round(float(self.center_px[1]), 3)],
-                "radius_px": round(float(self.radius_px), 3), "score": round(float(self.read_score), 4)}
 
 
 def ring_mask(hsv: np.ndarray) -> np.ndarray:
@@ -73,27 +37,6 @@ def _ellipse_params(box) -> tuple[np.ndarray, float, float, float]:
     return np.array([cx, cy]), a, b, float(np.mod(theta + np.pi / 2, np.pi) - np.pi / 2)
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D array by partial sort (np.median's generality costs more than the sort here)."""
-    x = np.asarray(x, np.float64).ravel()
-    n = x.size
-    h = n // 2
-    if n % 2:
-        return float(np.partition(x, h)[h])
-    p = np.partition(x, (h - 1, h))
-    return float(0.5 * (p[h - 1] + p[h]))
-
-
-def _percentile(x: np.ndarray, q: float) -> float:
-    """np.percentile (linear interpolation) of a 1-D array by partial sort."""
-    x = np.asarray(x, np.float64).ravel()
-    pos = (x.size - 1) * q / 100.0
-    lo = int(np.floor(pos))
-    hi = min(lo + 1, x.size - 1)
-    p = np.partition(x, (lo, hi))
-    return float(p[lo] + (pos - lo) * (p[hi] - p[lo]))
-
-
 def _normalized_radius(pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float) -> np.ndarray:
     d = pts - c
     ct, st = np.cos(theta), np.sin(theta)
@@ -108,13 +51,6 @@ def _param_angles(pts, c, a, b, theta) -> np.ndarray:
     x = d[:, 0] * ct + d[:, 1] * st
     y = -d[:, 0] * st + d[:, 1] * ct
     return np.arctan2(y / b, x / a)
-
-
-def _coverage(angles: np.ndarray, bins: int = 24) -> float:
-    if angles.size == 0:
-        return 0.0
-    idx = ((angles + np.pi) / (2 * np.pi) * bins).astype(int) % bins
-    return float(np.count_nonzero(np.bincount(idx, minlength=bins))) / bins
 
 
 def _fit_robust(pts: np.ndarray, tol_px: float):
@@ -170,36 +106,6 @@ def concentric_centre(outer, inner) -> np.ndarray | None:
     return v[:2] / v[2]
 
 
-def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
-           max_radius_px: float = MAX_RADIUS_PX, why: list | None = None) -> list[Detection]:
-    """All signs in one BGR image (numbers not read yet: see `ocr.read_detections` / `locate.detect`).
-
-    `why`, if given, collects the reason each rejected blob was rejected (for diagnostics).
-
-    Signs larger than `max_radius_px` (a photo of a print, a high-resolution camera close up) are
-    found on the image halved, quartered, ... as long as one could fit in it wholly, and mapped
-    back to full resolution; a robot's 512×384 frames never need that pass.
-    """
-    img = _check_image(image_bgr)
-    out = _detect_at_scale(img, min_radius_px, max_radius_px, why)
-    f = 2
-    while min(img.shape[:2]) >= 2 * max_radius_px * f / 2:
-        small = cv2.resize(img, (img.shape[1] // f, img.shape[0] // f), interpolation=cv2.INTER_AREA)
-        for det in _detect_at_scale(small, max(min_radius_px, max_radius_px / f), max_radius_px, why):
-            if det.radius_px * f > max_radius_px:       # the finer passes could not see this one
-                out.append(_scaled(det, f))
-        f *= 2
-    return _suppress_duplicates(out) if f > 2 else out
-
-
-def _scaled(det: Detection, f: int) -> Detection:
-    """A detection on the image shrunk by `f` (INTER_AREA) in full-resolution pixels: coarse pixel
-    i covers full pixels f·i … f·i + f − 1, so a coordinate maps to f·u + (f − 1)/2."""
-    up = lambda p: (f * float(p[0]) + (f - 1) / 2.0, f * float(p[1]) + (f - 1) / 2.0)
-    return replace(det, center_px=up(det.center_px), ellipse_center_px=up(det.ellipse_center_px),
-                   axes_px=(f * det.axes_px[0], f * det.axes_px[1]))
-
-
 def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float, why) -> list[Detection]:
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     mask = ring_mask(hsv)
@@ -230,20 +136,6 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
         else:
             out.append(det)
     return _suppress_duplicates(out)
-
-
-def _check_image(image) -> np.ndarray:
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
-        raise ValueError("expected a uint8 BGR image")
-    if image.ndim == 2:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ValueError("expected an H×W×3 BGR image")
-    if image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
-    if min(image.shape[:2]) < 8:
-        raise ValueError("image too small")
-    return image
 
 
 def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | None:
@@ -341,7 +233,7 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
     centre = c
     if inner_fit is not None:
         cc = concentric_centre((c, a, b, th), inner_fit)
-        if cc is not None and np.all(np.isfinite(cc)) and np.hypot(*(cc - c)) < 0.2 * b:
+        if cc is not None and np.all(np.isfinite(cc)) and _centre_plausible(cc, (c, a, b, th), mask.shape[1]):
             centre = cc
     score = float(np.clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0, 1))
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),
@@ -349,27 +241,6 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
                      axes_px=(float(a * scale), float(b * scale)), angle=float(th), score=score,
                      inner_ratio=inner_ratio, occluded=float(1.0 - ring_frac), inside_ring=inside_ring,
                      in_image=_ellipse_in_image(c, a, b, th, mask.shape))
-
-
-def _ellipse_in_image(c, a, b, th, shape) -> bool:
-    """Whether the ellipse's bounding box lies inside the image (a sign cut by the border is not wholly seen)."""
-    H, W = shape
-    ct, st = np.cos(th), np.sin(th)
-    hx = np.hypot(a * ct, b * st)
-    hy = np.hypot(a * st, b * ct)
-    return bool(c[0] - hx >= 0.5 and c[1] - hy >= 0.5 and c[0] + hx <= W - 1.5 and c[1] + hy <= H - 1.5)
-
-
-def _hull_distance(hull, pts) -> np.ndarray:
-    """Signed distance of points to a convex polygon (negative inside), vectorised over hull edges."""
-    h = hull.reshape(-1, 2).astype(np.float64)
-    p0, p1 = h, np.roll(h, -1, axis=0)
-    e = p1 - p0
-    L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)
-    # Every contour point is inside its own hull, and inside a convex polygon the distance to the
-    # boundary is the smallest distance to an edge's line.
-    d = np.abs((pts[:, None, 0] - p0[None, :, 0]) * e[None, :, 1] - (pts[:, None, 1] - p0[None, :, 1]) * e[None, :, 0]) / L
-    return -np.min(d, axis=1)
 
 
 def _structure(hsv, mask, c, a, b, th, why=None):
@@ -448,12 +319,7 @@ def _structure(hsv, mask, c, a, b, th, why=None):
     return ring_frac, quality, float(m[inside].mean())
 
 
-def _suppress_duplicates(dets: list[Detection]) -> list[Detection]:
-    dets = sorted(dets, key=lambda d: -d.radius_px)
-    kept: list[Detection] = []
-    for d in dets:
-        if any(np.hypot(d.center_px[0] - k.center_px[0], d.center_px[1] - k.center_px[1]) < 0.5 * k.radius_px
-               for k in kept):
-            continue
-        kept.append(d)
-    return kept
+def detect(image_bgr: np.ndarray, min_radius_px: float = MIN_RADIUS_PX,
+           max_radius_px: float = MAX_RADIUS_PX, why: list | None = None) -> list[Detection]:
+    """The frozen single-scale detector run through the current multi-scale pass."""
+    return detect_at_scales(_detect_at_scale, image_bgr, min_radius_px, max_radius_px, why)
