@@ -17,6 +17,24 @@ def element_centre(page, selector: str) -> tuple[float, float]:
     return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
 
 
+def wait_for_settled_view(page, frames: int = 3) -> None:
+    """Until the map's view (scale, offset) and its box have not changed for `frames` animation
+    frames. After a save the side panel can change size; the map then re-fits itself (a
+    ResizeObserver, a frame or two later), and page coordinates computed before that point at the
+    wrong metres (a drag under load once landed 0.16 m short)."""
+    page.evaluate("""(frames) => new Promise(resolve => {
+        let last = null, same = 0;
+        const tick = () => {
+          const v = window.tableside.mapView.view, r = document.querySelector('#map').getBoundingClientRect();
+          const key = [v.scale, v.tx, v.ty, r.left, r.top, r.width, r.height].join();
+          same = key === last ? same + 1 : 0;
+          last = key;
+          if (same >= frames) resolve(); else requestAnimationFrame(tick);
+        };
+        requestAnimationFrame(tick);
+      })""", frames)
+
+
 def drag(page, start: tuple[float, float], end: tuple[float, float], steps: int = 12) -> None:
     page.mouse.move(*start)
     page.mouse.down()

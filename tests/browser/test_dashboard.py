@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, world_to_client
+from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, wait_for_settled_view, world_to_client
 
 pytestmark = pytest.mark.browser
 
@@ -165,6 +165,7 @@ def save_and_wait(page) -> str:
     page.click("#save")
     page.wait_for_function("() => /Saved as version|Not saved/.test(document.querySelector('#banner-title').textContent)",
                            timeout=30000)
+    wait_for_settled_view(page)  # the next step's page coordinates must be those of the settled map
     return page.text_content("#banner-title")
 
 
