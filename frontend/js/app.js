@@ -431,6 +431,9 @@ $('#save').addEventListener('click', async () => {
     return;
   }
   $('#save').disabled = true;
+  // The service announces the new version on the stream while this save is still loading it;
+  // that announcement is this save, not someone else's (see onMapChanged).
+  state.saving = true;
   try {
     const message = d.summary().join('; ');
     const { version } = await d.save(message);
@@ -452,7 +455,11 @@ $('#save').addEventListener('click', async () => {
       showError(err, 'Not saved');
     } else showError(err, 'Not saved');
   } finally {
+    state.saving = false;
     $('#save').disabled = !state.draft?.dirty;
+    const later = state.announcedVersion;
+    state.announcedVersion = undefined;
+    if (later !== undefined) onMapChanged(later);  // a version saved by someone else meanwhile
   }
 });
 
@@ -816,6 +823,7 @@ function scheduleReconnect() {
 function setConnection(s, text) { const c = $('#connection'); c.dataset.state = s; c.textContent = text; }
 
 async function onMapChanged(version) {
+  if (state.saving) { state.announcedVersion = version; return; }  // handled when the save ends
   if (state.map && String(version) === String(state.map.version)) return;
   if (state.editing && state.draft?.dirty) {
     showBanner('info', `Someone saved map version ${version} while you edit version ${state.draft.version}.`,
