@@ -224,18 +224,20 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
     """
     flat = views.reshape(len(views), -1)
     qs = tuple(int(round(s * 20.0)) for s in sigmas)
-    # Every cell's pixels at every shift in one gather; each (view, shift, cell) row normalised in
-    # place (the reader's cost is in these array passes, not in the products).
+    # Every cell's pixels at every shift in one gather. The rows are not centred or scaled: the
+    # templates are zero-mean and unit-norm, so NCC = T·O / ‖O − Ō‖ (the reader's cost is in these
+    # array passes, not in the products).
     bounds = _cell_bounds(n_digits)
     G = np.take(flat, _layout_gather(n_digits), axis=1)  # (views, shifts, all cells' px)
     out = []
     for j in range(n_digits):
         O = G[:, :, bounds[j]:bounds[j + 1]].reshape(-1, bounds[j + 1] - bounds[j])
-        O -= O.mean(axis=1, keepdims=True)
-        O /= np.maximum(np.sqrt(np.einsum("ij,ij->i", O, O)), 1e-6)[:, None]
+        s = O.sum(axis=1).astype(np.float64)
+        var = np.einsum("ij,ij->i", O, O).astype(np.float64) - s * s / O.shape[1]
+        inv = (1.0 / np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-6)).astype(np.float32)
         digits, T_all = _stacked_templates(n_digits, j, qs, j == 0)
         nd = len(digits)
-        S_all = (T_all @ O.T).max(axis=1).reshape(len(qs), nd)
+        S_all = ((T_all @ O.T) * inv).max(axis=1).reshape(len(qs), nd)
         b = int(np.argmax(S_all.max(axis=1)))  # the blur whose best digit fits best
         S = S_all[b]
         T = T_all[b * nd:(b + 1) * nd]
@@ -245,7 +247,7 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         r = int(np.flatnonzero(rivals)[int(np.argmin(t))])
         # The non-digit glyphs at the blur the digits chose: does something else fit better, in any
         # rotation and shift? (Judged in the digit's best rotation only, a "T" passed as a 7.)
-        G_max = (_non_digit_templates(n_digits, j, qs[b]) @ O.T).max(axis=1)
+        G_max = ((_non_digit_templates(n_digits, j, qs[b]) @ O.T) * inv).max(axis=1)
         letter_gap = float(G_max[:len(NON_DIGIT_LETTERS)].max()) - float(S[k])
         mirror_gap = float(G_max[len(NON_DIGIT_LETTERS):].max()) - float(S[k])
         out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r], letter_gap, mirror_gap))

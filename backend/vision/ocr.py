@@ -565,15 +565,25 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor)
 
 
-def _gather_normalised(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rows of `views` (V, P) at the pixel indices `idx` (K, M), each made zero-mean and unit-norm:
-    (V·K, M) float32, with the rows' centred norms (V·K,). In place on one copy: the reader's cost
-    is in these small array passes, not in the products."""
+def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of `views` (V, P) at the pixel indices `idx` (K, M): (V·K, M) float32, not centred,
+    and each row's centred norm ‖G − Ḡ‖ (V·K,). Every template is zero-mean and unit-norm, so
+    T·(G − Ḡ) = T·G and the NCC is T·G / ‖G − Ḡ‖ (`_ncc`): the rows are never rewritten (the
+    reader's cost is in these small array passes, not in the products)."""
     G = np.take(views.reshape(len(views), -1), idx, axis=1).reshape(-1, idx.shape[-1])
-    G -= G.mean(axis=1, keepdims=True)
-    norms = np.sqrt(np.einsum("ij,ij->i", G, G))
-    G /= np.maximum(norms, 1e-6)[:, None]
-    return G, norms
+    return G, _centred_norms(G)
+
+
+def _centred_norms(G: np.ndarray) -> np.ndarray:
+    """‖row − its mean‖ of each row (sums in float32, fast; their difference in float64)."""
+    s = G.sum(axis=1).astype(np.float64)
+    var = np.einsum("ij,ij->i", G, G).astype(np.float64) - s * s / G.shape[1]
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def _ncc(T: np.ndarray, G: np.ndarray, norms: np.ndarray) -> np.ndarray:
+    """NCC of zero-mean unit-norm templates T (rows) with the raw rows G: (len(T), len(G))."""
+    return _mm(T, G) / np.maximum(norms, 1e-6).astype(np.float32)
 
 
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
@@ -587,15 +597,16 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     blurred = np.empty((len(_STAGE1_VIEWS),) + views.shape[1:], np.float32)
     for i, k in enumerate(_STAGE1_VIEWS):
         cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
-    O1, norms = _gather_normalised(blurred, _STAGE1_MASK_IDX)
-    if float(norms.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
+    O1, norms1 = _gather(blurred, _STAGE1_MASK_IDX)
+    if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
         return None, 0.0, 0.0, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
     k = len(O1)
-    S1 = _mm(bank.stage1, np.vstack([O1] + [O1[:, p] for p in _TRANSFORM_PERMS]))
+    S1 = _ncc(bank.stage1, np.vstack([O1] + [O1[:, p] for p in _TRANSFORM_PERMS]),
+              np.tile(norms1, 1 + len(_TRANSFORM_PERMS)))
     s1 = S1[:, :k].max(axis=1)
     if float(S1[:, k:2 * k].max()) > float(s1.max()) + MIRROR_MARGIN:
         return None, 0.0, 0.0, None, None
@@ -612,25 +623,28 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
     # All rotations × shifts at the fitted scale (needed whichever scale wins: its centre rows are
     # the scale trial's ×1), then the other scales' unrotated views only.
-    O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
+    O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
     n_shifts = len(_SHIFTED_MASK_IDX)
     other = np.stack([rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
                       for scale in READ_SCALES if scale != 1.0])
-    O_other, _ = _gather_normalised(other, _SHIFTED_MASK_IDX)
-    O0 = {1.0: O2[_CENTRE_VIEW * n_shifts:(_CENTRE_VIEW + 1) * n_shifts]}
-    O0.update(zip([sc for sc in READ_SCALES if sc != 1.0], np.split(O_other, len(other))))
-    per_scale = _mm(T_scale, np.vstack([O0[sc] for sc in READ_SCALES])).reshape(
+    O_other, norms_other = _gather(other, _SHIFTED_MASK_IDX)
+    centre = slice(_CENTRE_VIEW * n_shifts, (_CENTRE_VIEW + 1) * n_shifts)
+    O0 = {1.0: (O2[centre], norms2[centre])}
+    O0.update(zip([sc for sc in READ_SCALES if sc != 1.0],
+                  zip(np.split(O_other, len(other)), np.split(norms_other, len(other)))))
+    per_scale = _ncc(T_scale, np.vstack([O0[sc][0] for sc in READ_SCALES]),
+                     np.concatenate([O0[sc][1] for sc in READ_SCALES])).reshape(
         len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
     best_scale = READ_SCALES[int(np.argmax(per_scale))]  # the first of equals, in READ_SCALES' order
     if best_scale != 1.0:
         views = rectify_views(grey, center, shape_matrix * best_scale, ellipse_center=ellipse_center)
-        O2, _ = _gather_normalised(views, _SHIFTED_MASK_IDX)
+        O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     trial = top_numbers[:SIGMA_TRIAL_TOP]
     sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
     blurred = float(np.clip(TOO_BLURRED_SIGMA_PX * to_canon, TOO_BLURRED_MIN_CANON_PX, 8.0))
-    sc = _mm(np.vstack([_templates(trial, sig) for sig in sigmas + [blurred]]), O2).max(axis=1).reshape(-1, len(trial))
+    sc = _ncc(np.vstack([_templates(trial, sig) for sig in sigmas + [blurred]]), O2, norms2).max(axis=1).reshape(-1, len(trial))
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
         # ink fits the blurred "8" best. Nothing sure can be read from it.
@@ -648,7 +662,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     for _ in range(4):
         rivals = sorted((set(top_numbers) | set(one_digit_variants(number))) - {number})
         T = _templates([number] + rivals, sigma)
-        S = _mm(T, O2).max(axis=1)
+        S = _ncc(T, O2, norms2).max(axis=1)
         k = int(np.argmax(S))
         if k == 0:
             break
