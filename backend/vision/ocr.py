@@ -188,6 +188,16 @@ READ_MAX_OCCLUDED = 0.10          # ring-colour sectors missing in the annulus (
 READ_MIN_EDGE_COVERAGE = 0.90     # outer-edge sectors carrying edge points (≥ 22 of 24)
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """float(np.clip(x, lo, hi)) for one finite number, without numpy's per-call cost."""
+    return min(max(float(x), lo), hi)
+
+
+def _canon_sigma(image_sigma: float, to_canon: float) -> float:
+    """A camera blur (image px) on the canonical view (CANON_RADIUS px = the sign's radius)."""
+    return _clip(image_sigma * to_canon, 0.4, 4.0)
+
+
 def required_score(radius_px: float) -> float:
     """λ(r): near signs keep λ = 0.60 (perspective makes a close sign's S lower, ~0.82 at 0.7 m turned
     60°, yet no wrong top-1 read of a sign ≥ 28 px had t ≥ 0.30); small signs need S ≥ 0.85."""
@@ -196,8 +206,7 @@ def required_score(radius_px: float) -> float:
 
 def required_margin(radius_px: float) -> float:
     """μ(r): the relative margin a read needs, larger for small (far) signs whose pixels say less."""
-    return READ_MARGIN + READ_MARGIN_SMALL * float(np.clip((READ_SMALL_RADIUS_PX - radius_px) / READ_SMALL_SPAN_PX,
-                                                           0.0, 1.0))
+    return READ_MARGIN + READ_MARGIN_SMALL * _clip((READ_SMALL_RADIUS_PX - radius_px) / READ_SMALL_SPAN_PX, 0.0, 1.0)
 STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
@@ -249,6 +258,8 @@ _LAST = 2 * _HALF - 1
 _TURN_PERMS = [np.array([_MASK_POS[f(int(y), int(x))] for y, x in zip(*np.nonzero(_MASK))])
                for f in (lambda y, x: (x, _LAST - y), lambda y, x: (_LAST - y, _LAST - x), lambda y, x: (_LAST - x, y))]
 _TRANSFORM_PERMS = [_MIRROR_PERM] + _TURN_PERMS
+# Stage 1's gather of the view as it is, flipped and turned, in one index array (transform, px).
+_STAGE1_TRANSFORM_IDX = np.vstack([_STAGE1_MASK_IDX] + [_STAGE1_MASK_IDX[:, p] for p in _TRANSFORM_PERMS])
 
 
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
@@ -271,7 +282,7 @@ class TemplateBank:
         self.allowed = frozenset(int(n) for n in self.numbers)
         self.crops = np.stack(crops)  # (N, 36, 36), sign centre at (17.5, 17.5)
         s1 = np.stack([cv2.GaussianBlur(c, (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD] for c in self.crops])
-        self.stage1 = _normalise_rows(s1.reshape(len(s1), -1)[:, _MASK_IDX]).astype(np.float32)
+        self.stage1 = np.ascontiguousarray(_normalise_rows(s1.reshape(len(s1), -1)[:, _MASK_IDX]), np.float32)
 
     def stage2(self, idx: np.ndarray, sigma: float) -> np.ndarray:
         t = np.stack([cv2.GaussianBlur(self.crops[i], (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for i in idx])
@@ -396,8 +407,15 @@ def _template_vec(number: int, sigma_q: int) -> np.ndarray:
 
 def _templates(numbers, sigma: float) -> np.ndarray:
     """Normalised, blurred template vectors (sigma quantised to 0.05 px so repeated frames hit the cache)."""
-    q = int(round(sigma * 20.0))
-    return np.stack([_template_vec(int(n), q) for n in numbers])
+    return _template_stack(tuple(int(n) for n in numbers), int(round(sigma * 20.0)))
+
+
+@lru_cache(maxsize=64)  # ≤ 64 × ~40 rivals × 1788 px × 4 B ≈ 18 MB
+def _template_stack(numbers: tuple, sigma_q: int) -> np.ndarray:
+    # A sign seen frame after frame asks for the same rivals at the same blur: one stacked matrix.
+    out = np.stack([_template_vec(n, sigma_q) for n in numbers])
+    out.flags.writeable = False
+    return out
 
 
 def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
@@ -436,7 +454,7 @@ def required_digit_margin(radius_px: float, image_sigma: float | None = None) ->
     for blurred views (σ: the camera blur, image px, the whole-sign templates fitted best; None =
     assume blurred)."""
     base = DIGIT_MARGIN_SHARP if image_sigma is not None and image_sigma < DIGIT_SHARP_SIGMA_PX else DIGIT_MARGIN
-    return base + DIGIT_MARGIN_SLOPE * float(np.clip(DIGIT_MARGIN_RADIUS_PX - radius_px, 0.0, DIGIT_MARGIN_SPAN_PX))
+    return base + DIGIT_MARGIN_SLOPE * _clip(DIGIT_MARGIN_RADIUS_PX - radius_px, 0.0, DIGIT_MARGIN_SPAN_PX)
 
 
 def decide_digits(d: "ReadDetails") -> int | None:
@@ -514,7 +532,7 @@ class ReadDetails:
         if self.sigma <= 0.0:
             return None
         to_canon = CANON_RADIUS / max(self.radius_px, 1.0)
-        return min(IMAGE_SIGMAS, key=lambda s: abs(float(np.clip(s * to_canon, 0.4, 4.0)) - self.sigma))
+        return min(IMAGE_SIGMAS, key=lambda s: abs(_canon_sigma(s, to_canon) - self.sigma))
 
     @property
     def digit_number(self) -> int | None:
@@ -560,7 +578,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     seg, width = _digits.segment(centred)
     k = seg if seg is not None else (len(str(number)) if number is not None else None)
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
-    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
+    sigmas = [_canon_sigma(s, to_canon) for s in IMAGE_SIGMAS]
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor)
 
@@ -597,21 +615,20 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     blurred = np.empty((len(_STAGE1_VIEWS),) + views.shape[1:], np.float32)
     for i, k in enumerate(_STAGE1_VIEWS):
         cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
-    O1, norms1 = _gather(blurred, _STAGE1_MASK_IDX)
+    n_tf = len(_STAGE1_TRANSFORM_IDX)
+    O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
     if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
         return None, 0.0, 0.0, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
-    k = len(O1)
-    S1 = _ncc(bank.stage1, np.vstack([O1] + [O1[:, p] for p in _TRANSFORM_PERMS]),
-              np.tile(norms1, 1 + len(_TRANSFORM_PERMS)))
-    s1 = S1[:, :k].max(axis=1)
-    if float(S1[:, k:2 * k].max()) > float(s1.max()) + MIRROR_MARGIN:
+    S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
+    s1 = S1[:, :, 0].max(axis=1)
+    if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
         return None, 0.0, 0.0, None, None
     # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
-    if float(S1[:, 2 * k:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
+    if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
         return None, 0.0, 0.0, None, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
@@ -620,7 +637,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # The sign's scale first: the fitted ring's size is biased by blur by a few per cent, enough to
     # turn a far "3" into a "1". Judged on the unrotated view (±1 px shifts) with stage 1's best few.
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
-    T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], float(np.clip(SCALE_TRIAL_SIGMA * to_canon, 0.4, 4.0)))
+    T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], _canon_sigma(SCALE_TRIAL_SIGMA, to_canon))
     # All rotations × shifts at the fitted scale (needed whichever scale wins: its centre rows are
     # the scale trial's ×1), then the other scales' unrotated views only.
     O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
@@ -642,8 +659,8 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     trial = top_numbers[:SIGMA_TRIAL_TOP]
-    sigmas = [float(np.clip(s * to_canon, 0.4, 4.0)) for s in IMAGE_SIGMAS]
-    blurred = float(np.clip(TOO_BLURRED_SIGMA_PX * to_canon, TOO_BLURRED_MIN_CANON_PX, 8.0))
+    sigmas = [_canon_sigma(s, to_canon) for s in IMAGE_SIGMAS]
+    blurred = _clip(TOO_BLURRED_SIGMA_PX * to_canon, TOO_BLURRED_MIN_CANON_PX, 8.0)
     sc = _ncc(np.vstack([_templates(trial, sig) for sig in sigmas + [blurred]]), O2, norms2).max(axis=1).reshape(-1, len(trial))
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
