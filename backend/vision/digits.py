@@ -179,13 +179,13 @@ def _glyph_crop(n_digits: int, position: int, glyph: str, mirrored: bool) -> np.
 @lru_cache(maxsize=1024)
 def _non_digit_templates(n_digits: int, position: int, sigma_q: int) -> np.ndarray:
     """The letters' then the mirror-image digits' normalised template vectors of one cell at one
-    blur, stacked (len(NON_DIGIT_LETTERS) + 10, cell px)."""
+    blur, one per column (cell px, len(NON_DIGIT_LETTERS) + 10)."""
     cell = layout(n_digits)[position]
     def vecs(glyphs, mirrored):
         V = [cv2.GaussianBlur(_glyph_crop(n_digits, position, ch, mirrored), (0, 0), sigma_q / 20.0)
              [cell.y0:cell.y1, cell.x0:cell.x1].ravel() for ch in glyphs]
         return _normalise(np.stack(V)).astype(np.float32)
-    return np.ascontiguousarray(np.vstack([vecs(NON_DIGIT_LETTERS, False), vecs("0123456789", True)]))
+    return np.ascontiguousarray(np.vstack([vecs(NON_DIGIT_LETTERS, False), vecs("0123456789", True)]).T)
 
 
 @lru_cache(maxsize=64)
@@ -197,23 +197,13 @@ def _cell_gather(n_digits: int, position: int) -> np.ndarray:
                      for dy in range(-_PAD, _PAD + 1) for dx in range(-_PAD, _PAD + 1)])
 
 
-@lru_cache(maxsize=4)
-def _layout_gather(n_digits: int) -> np.ndarray:
-    """All cells' gathers of a layout side by side: (shifts, Σ cell px)."""
-    return np.ascontiguousarray(np.hstack([_cell_gather(n_digits, j) for j in range(n_digits)]))
-
-
-@lru_cache(maxsize=4)
-def _cell_bounds(n_digits: int) -> tuple[int, ...]:
-    """Column bounds of each cell in `_layout_gather`."""
-    return tuple(int(b) for b in np.cumsum([0] + [_cell_gather(n_digits, j).shape[1] for j in range(n_digits)]))
-
-
 @lru_cache(maxsize=4096)
-def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray]:
-    """The cell's digit templates at each blur of `sigma_qs`, stacked (len(sigma_qs)·digits, px)."""
+def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray, np.ndarray]:
+    """The cell's digit templates at each blur of `sigma_qs`, stacked (len(sigma_qs)·digits, px),
+    and the same transposed, contiguous (px, ·): the products run as O·Tᵀ, BLAS's faster shape here."""
     parts = [_digit_templates(n_digits, position, q, leading) for q in sigma_qs]
-    return parts[0][0], np.ascontiguousarray(np.vstack([p[1] for p in parts]))
+    T = np.ascontiguousarray(np.vstack([p[1] for p in parts]))
+    return parts[0][0], T, np.ascontiguousarray(T.T)
 
 
 def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
@@ -224,20 +214,19 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
     """
     flat = views.reshape(len(views), -1)
     qs = tuple(int(round(s * 20.0)) for s in sigmas)
-    # Every cell's pixels at every shift in one gather. The rows are not centred or scaled: the
-    # templates are zero-mean and unit-norm, so NCC = T·O / ‖O − Ō‖ (the reader's cost is in these
-    # array passes, not in the products).
-    bounds = _cell_bounds(n_digits)
-    G = np.take(flat, _layout_gather(n_digits), axis=1)  # (views, shifts, all cells' px)
     out = []
     for j in range(n_digits):
-        O = G[:, :, bounds[j]:bounds[j + 1]].reshape(-1, bounds[j + 1] - bounds[j])
+        # The cell's pixels at every shift and rotation, one row each (view, shift). The rows are not
+        # centred or scaled: the templates are zero-mean and unit-norm, so NCC = O·T / ‖O − Ō‖
+        # (the reader's cost is in these array passes, not in the products).
+        idx = _cell_gather(n_digits, j)
+        O = np.take(flat, idx, axis=1).reshape(-1, idx.shape[1])
         s = O.sum(axis=1).astype(np.float64)
         var = np.einsum("ij,ij->i", O, O).astype(np.float64) - s * s / O.shape[1]
-        inv = (1.0 / np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-6)).astype(np.float32)
-        digits, T_all = _stacked_templates(n_digits, j, qs, j == 0)
+        inv = (1.0 / np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-6)).astype(np.float32)[:, None]
+        digits, T_all, Tt_all = _stacked_templates(n_digits, j, qs, j == 0)
         nd = len(digits)
-        S_all = ((T_all @ O.T) * inv).max(axis=1).reshape(len(qs), nd)
+        S_all = ((O @ Tt_all) * inv).max(axis=0).reshape(len(qs), nd)
         b = int(np.argmax(S_all.max(axis=1)))  # the blur whose best digit fits best
         S = S_all[b]
         T = T_all[b * nd:(b + 1) * nd]
@@ -247,7 +236,7 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         r = int(np.flatnonzero(rivals)[int(np.argmin(t))])
         # The non-digit glyphs at the blur the digits chose: does something else fit better, in any
         # rotation and shift? (Judged in the digit's best rotation only, a "T" passed as a 7.)
-        G_max = ((_non_digit_templates(n_digits, j, qs[b]) @ O.T) * inv).max(axis=1)
+        G_max = ((O @ _non_digit_templates(n_digits, j, qs[b])) * inv).max(axis=0)
         letter_gap = float(G_max[:len(NON_DIGIT_LETTERS)].max()) - float(S[k])
         mirror_gap = float(G_max[len(NON_DIGIT_LETTERS):].max()) - float(S[k])
         out.append(DigitRead(digits[k], float(S[k]), float(t.min()), digits[r], letter_gap, mirror_gap))

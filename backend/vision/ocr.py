@@ -108,6 +108,7 @@ test-like scenes 2–4 m 104 of 108; the simulator's 60 logs 2805 reads, 0 misre
 """
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -325,22 +326,21 @@ def sign_homography(center, shape_matrix: np.ndarray, ellipse_center=None) -> np
     a sign is larger than the far half — by 40 % at 0.7 m turned 50°, 12 % at 2 m — which the
     affine map (c = e, B = I) leaves in the view as a distortion of the digits.
     """
-    S = np.asarray(shape_matrix, float)
-    c = np.asarray(center, float)
-    e = c if ellipse_center is None else np.asarray(ellipse_center, float)
-    p = np.linalg.solve(S, c - e)
-    v2 = float(p @ p)
-    B = np.eye(3)
+    # In plain floats (2×2 and 3×3): numpy's per-call cost was most of this function's.
+    (s00, s01), (s10, s11) = [[float(x) for x in row] for row in np.asarray(shape_matrix, float)]
+    cx, cy = float(center[0]), float(center[1])
+    ex, ey = (cx, cy) if ellipse_center is None else (float(ellipse_center[0]), float(ellipse_center[1]))
+    det = s00 * s11 - s01 * s10
+    dx, dy = cx - ex, cy - ey
+    px, py = (s11 * dx - s01 * dy) / det, (s00 * dy - s10 * dx) / det  # p = S⁻¹(c − e)
+    v2 = px * px + py * py
+    B = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     if 1e-12 < v2 < 0.5:  # |p| ≥ 0.7 would be a sign seen nearly edge-on: no such detection
-        g = 1.0 / np.sqrt(1.0 - v2)
-        B[:2, :2] += (g - 1.0) * np.outer(p, p) / v2
-        B[:2, 2] = g * p
-        B[2, :2] = g * p
-        B[2, 2] = g
-    A = np.eye(3)
-    A[:2, :2] = S
-    A[:2, 2] = e
-    return A @ B
+        g = 1.0 / math.sqrt(1.0 - v2)
+        k = (g - 1.0) / v2
+        B = [[1.0 + k * px * px, k * px * py, g * px], [k * py * px, 1.0 + k * py * py, g * py], [g * px, g * py, g]]
+    A = [[s00, s01, ex], [s10, s11, ey], [0.0, 0.0, 1.0]]
+    return np.array([[sum(A[i][m] * B[m][j] for m in range(3)) for j in range(3)] for i in range(3)])
 
 
 def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None,
@@ -348,26 +348,41 @@ def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None
     """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane
     rotation (or only the rotations indexed by `which`). With the outer ellipse's centre the view
     is the sign's projective rectification (`sign_homography`), without it the affine one."""
-    c0 = np.asarray(center, float)
     n = 2 * (_HALF + _PAD)
-    mid = n / 2.0 - 0.5
-    rots = _ROTATION_CS if which is None else [_ROTATION_CS[i] for i in which]
+    rots = range(len(_ROTATIONS)) if which is None else which
     out = np.empty((len(rots), n, n), np.float32)
-    H = None if ellipse_center is None else sign_homography(center, shape_matrix, ellipse_center)
-    for i, (c, s) in enumerate(rots):
-        if H is None:
-            A = shape_matrix @ np.array([[c, -s], [s, c]]) / CANON_RADIUS
-            M = np.hstack([A, (c0 - A @ np.array([mid, mid])).reshape(2, 1)])
+    if ellipse_center is None:
+        S = np.asarray(shape_matrix, float)
+        c0 = np.asarray(center, float)
+        M = np.empty((2, 3))
+        for i, k in enumerate(rots):
+            A = S @ _ROTATIONS[k] / CANON_RADIUS
+            M[:, :2] = A
+            M[:, 2] = c0 - A @ _VIEW_MID
             cv2.warpAffine(grey, M, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                            borderMode=cv2.BORDER_REPLICATE)
-        else:
-            R = np.array([[c, -s], [s, c]]) / CANON_RADIUS
-            P = np.eye(3)
-            P[:2, :2] = R
-            P[:2, 2] = -R @ np.array([mid, mid])
-            cv2.warpPerspective(grey, H @ P, (n, n), dst=out[i], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REPLICATE)
+    else:
+        H = sign_homography(center, shape_matrix, ellipse_center)
+        for i, k in enumerate(rots):
+            cv2.warpPerspective(grey, H @ _VIEW_FROM_UNIT_DISK[k], (n, n), dst=out[i],
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
     return out
+
+
+_ROTATIONS = [np.array([[c, -s], [s, c]]) for c, s in _ROTATION_CS]
+_VIEW_MID = np.array([_HALF + _PAD - 0.5, _HALF + _PAD - 0.5])  # the view's centre pixel
+
+
+def _view_from_unit_disk(rotation: np.ndarray) -> np.ndarray:
+    """The view's pixels → the sign's unit disk, turned by `rotation` (3×3, homogeneous)."""
+    R = rotation / CANON_RADIUS
+    P = np.eye(3)
+    P[:2, :2] = R
+    P[:2, 2] = -R @ _VIEW_MID
+    return P
+
+
+_VIEW_FROM_UNIT_DISK = [_view_from_unit_disk(R) for R in _ROTATIONS]
 
 
 def _crop(number: int) -> np.ndarray:

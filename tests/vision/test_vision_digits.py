@@ -124,7 +124,7 @@ def test_a_cell_that_fits_a_letter_or_a_mirrored_digit_better_is_refused():
 
 
 def test_non_digit_glyph_templates_are_the_letters_and_the_mirrored_digits_of_each_cell():
-    glyphs = digits._non_digit_templates(2, 0, 16)
+    glyphs = digits._non_digit_templates(2, 0, 16).T  # stored one template per column
     letters, mirrored = glyphs[:len(digits.NON_DIGIT_LETTERS)], glyphs[len(digits.NON_DIGIT_LETTERS):]
     assert letters.shape[0] == len(digits.NON_DIGIT_LETTERS) and mirrored.shape[0] == 10
     assert np.allclose(np.linalg.norm(letters, axis=1), 1.0, atol=1e-4)
