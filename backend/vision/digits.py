@@ -198,12 +198,11 @@ def _cell_gather(n_digits: int, position: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=4096)
-def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray, np.ndarray]:
-    """The cell's digit templates at each blur of `sigma_qs`, stacked (len(sigma_qs)·digits, px),
-    and the same transposed, contiguous (px, ·): the products run as O·Tᵀ, BLAS's faster shape here."""
+def _stacked_templates(n_digits: int, position: int, sigma_qs: tuple, leading: bool) -> tuple[str, np.ndarray]:
+    """The cell's digit templates at each blur of `sigma_qs`, one per column (px, len(sigma_qs)·digits),
+    contiguous: the products run as O·Tᵀ, BLAS's faster shape here."""
     parts = [_digit_templates(n_digits, position, q, leading) for q in sigma_qs]
-    T = np.ascontiguousarray(np.vstack([p[1] for p in parts]))
-    return parts[0][0], T, np.ascontiguousarray(T.T)
+    return parts[0][0], np.ascontiguousarray(np.vstack([p[1] for p in parts]).T)
 
 
 def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
@@ -224,12 +223,12 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         s = O.sum(axis=1).astype(np.float64)
         var = np.einsum("ij,ij->i", O, O).astype(np.float64) - s * s / O.shape[1]
         inv = (1.0 / np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-6)).astype(np.float32)[:, None]
-        digits, T_all, Tt_all = _stacked_templates(n_digits, j, qs, j == 0)
+        digits, Tt_all = _stacked_templates(n_digits, j, qs, j == 0)
         nd = len(digits)
         S_all = ((O @ Tt_all) * inv).max(axis=0).reshape(len(qs), nd)
         b = int(np.argmax(S_all.max(axis=1)))  # the blur whose best digit fits best
         S = S_all[b]
-        T = T_all[b * nd:(b + 1) * nd]
+        T = Tt_all[:, b * nd:(b + 1) * nd].T
         k = int(np.argmax(S))
         rivals = np.arange(nd) != k
         t = (S[k] - S[rivals]) / np.maximum(1.0 - T[rivals] @ T[k], 1e-3)
