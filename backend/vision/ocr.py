@@ -56,7 +56,7 @@ by a few per cent, which turned a far "443" into a confident "441" before this s
 `decide`: a number is reported only if the readers agree (digit reading = whole-sign top-1,
 digit count = segmentation) and then either the round-2 whole-sign rule or the digit rule
 accepts: S_best ≥ λ(r) and every digit's t_d ≥ μ_d(r, σ) = μ₀(σ) + 0.02·clip(22 − r, 0, 10),
-with μ₀ = 0.25 when the best-fitting camera blur σ is 1.2 px and 0.15 when it is ≤ 0.8 px (a
+with μ₀ = 0.25 (0.35 since round 5) when the best-fitting camera blur σ is 1.2 px and 0.15 when it is ≤ 0.8 px (a
 sharper view says more at the same margin), radius ≥ 12 px. Why agreement always: all five
 misreads the round-2 rule made on the round-3 calibration data disagreed with the digit reader.
 Calibration (`bench/vision.py --calibrate-reader --samples 300 --seeds 2 --dump F`, all 999
@@ -156,8 +156,11 @@ UPRIGHT_MARGIN = 0.03
 # mostly signs < 19 px or close and oblique: an "8" next to "B"), by > 0.08 for none; rings around
 # letters (29) were caught 25 times at 0.02 and 16 at 0.08. Mirror-image digits: correct reads up
 # to +0.016 (0, 8 and 1 are nearly symmetric); mirrored numbers 0.03–0.11 unless made of those.
+# Round 5: a mirrored 6 and a mirrored 86 (read as 68) showed gaps of 0.028 and 0.0215, mirrored
+# 98/688/988 0.019–0.027, while 605 fresh correct reads (seeds 6363–6666) stayed ≤ 0.0158: the
+# mirror gap is now 0.02 (a lower gap only refuses more; it cost none of those reads).
 LETTER_GAP = 0.02
-MIRRORED_DIGIT_GAP = 0.03
+MIRRORED_DIGIT_GAP = 0.02
 # Below this effective radius (√(a·b) of the sign's ellipse: a sign turned 60° shows half its
 # width) both rules must accept: the one-digit variants' blurred templates nearly coincide, so
 # the whole-sign relative margin t says little ("74" read "79" at 12.3 px with t = 0.94).
@@ -173,10 +176,26 @@ SMALL_SIGN_DIGIT_MARGIN = 0.15
 # "8" best (a simulator 5 at 15 px, σ 1.2 px: 8 at digit S 0.99, margin 0.26). Costs 2 of 721
 # correct reads on the round-4 sets (their blur ≤ 1.6 px).
 MAX_READ_BLUR_CANON_PX = 2.4
-DIGIT_MARGIN = 0.25           # per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX, blurred views
+# Specular glare (a glossy print under a lamp) adds light: where it lies on the digits their ink
+# turns white and an 8 becomes a 3, a 9 a 7, a 28 a 20 — with digit scores of 0.8–0.93, as sure as
+# many clean reads. A sign is not read when part of its white disk is brighter than the paper by
+# GLARE_EXCESS (and by GLARE_SIGMAS of the paper's own noise) over more than GLARE_MAX_FRACTION of
+# the read disk. On 896 renders without glare (seeds 4242, 5151, 5252; half harsh: gradient,
+# white balance, noise ≤ 7, JPEG ≥ 45) the largest such fraction was 0.0006; with added-light glare
+# near the digits (seed 4343) 42 % of the signs exceed 0.004 (the rest have the paper itself at the
+# sensor's maximum, where no glare can be seen: an overexposed sign hides it).
+GLARE_EXCESS = 0.10
+GLARE_SIGMAS = 6.0
+GLARE_MAX_FRACTION = 0.004
+# Per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX for blurred views. 0.25 from
+# round 3 (wrong digit readings there reached 0.22); raised in round 5 (2026-12-15): a fresh seed of
+# the calibration's own generator (6363, 0.6–5 m, half harsh) read a blurred 750 as 780 by the digit
+# rule alone, the 5's cell at t_d 0.299 (σ 1.2 px, 24 px). At 0.35, on 1042 fresh signs (seeds
+# 6363–6666) 9 of 614 correct reads are lost (2–4 m: 0.730 → 0.708) and none was wrong.
+DIGIT_MARGIN = 0.35
 DIGIT_MARGIN_SHARP = 0.15     # … and for views sharper than DIGIT_SHARP_SIGMA_PX (calibrated below)
 DIGIT_SHARP_SIGMA_PX = 1.0
-DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (0.30 at 17 px, 0.40 at 12 px)
+DIGIT_MARGIN_SLOPE = 0.02     # … growing by this per px below it (blurred: 0.45 at 17 px, 0.55 at 12 px)
 DIGIT_MARGIN_RADIUS_PX = 22.0
 DIGIT_MARGIN_SPAN_PX = 10.0
 READ_MIN_RADIUS_PX = 14.0     # below this the digits are ≤ 8 px tall: never read (the simulator blurred a 4 at 12.3 px into a sure 6)
@@ -208,6 +227,18 @@ def required_score(radius_px: float) -> float:
 def required_margin(radius_px: float) -> float:
     """μ(r): the relative margin a read needs, larger for small (far) signs whose pixels say less."""
     return READ_MARGIN + READ_MARGIN_SMALL * _clip((READ_SMALL_RADIUS_PX - radius_px) / READ_SMALL_SPAN_PX, 0.0, 1.0)
+def glare_fraction(view: np.ndarray) -> float:
+    """The share of the read disk of a centred canonical view (52×52) brighter than its paper by
+    GLARE_EXCESS and GLARE_SIGMAS of the paper's noise. The paper is the 70th percentile of the
+    disk (the ink covers well under 30 % of it); its noise, the spread of the disk's upper half
+    (the interquartile range of the pixels above the median, as a Gaussian σ)."""
+    v = view.reshape(-1)[_STAGE1_MASK_IDX[0]]
+    lo, paper, hi = _digits._percentiles(v, (62.5, 70.0, 87.5))
+    sigma = (hi - lo) / 1.349
+    tau = paper + max(GLARE_EXCESS * paper, GLARE_SIGMAS * sigma)
+    return float(np.count_nonzero(v > tau)) / v.size
+
+
 STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
@@ -494,7 +525,7 @@ def decide(d: "ReadDetails") -> int | None:
     """The number reported for a sign, or None. The readers must agree (number and digit count)
     and every cell must look like its digit (`looks_like_digits`); a sign under
     SMALL_SIGN_RADIUS_PX needs a digit reading that is not a near tie, no view blurrier than
-    MAX_READ_BLUR_CANON_PX is read, and no rival may fit the whole sign better (margin ≥ 0). Then
+    MAX_READ_BLUR_CANON_PX or with glare on its white disk (GLARE_MAX_FRACTION) is read, and no rival may fit the whole sign better (margin ≥ 0). Then
     either the whole-sign rule (λ(r), μ(r)) or the digit rule (λ_d, μ_d(r)) accepts — both of them
     for a small or foreshortened sign (effective radius < BOTH_RULES_RADIUS_PX)."""
     if d.radius_px < READ_MIN_RADIUS_PX or not readers_agree(d) or not looks_like_digits(d):
@@ -503,6 +534,8 @@ def decide(d: "ReadDetails") -> int | None:
         return None
     if d.sigma >= MAX_READ_BLUR_CANON_PX:
         return None
+    if d.glare > GLARE_MAX_FRACTION:
+        return None  # glare may have whitened ink: the digits seen are not all the digits printed
     if d.whole_margin < 0.0:
         # Some rival (a one-digit variant, maybe outside the map's numbers) fits the whole sign
         # better than the number read: the digit rule must not outvote that. A sign rolled 24°
@@ -533,6 +566,7 @@ class ReadDetails:
     digits: list                # digits.DigitRead per digit of the whole-sign number's layout (or seg's)
     sigma: float = 0.0          # the whole-sign template blur that fitted best, canonical px
     minor_px: float = 0.0       # the sign ellipse's minor semi-axis (0: unknown, taken as radius_px)
+    glare: float = 0.0          # `glare_fraction` of the centred view
 
     @property
     def effective_radius_px(self) -> float:
@@ -595,7 +629,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     sigmas = [_canon_sigma(s, to_canon) for s in IMAGE_SIGMAS]
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
-    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor)
+    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred))
 
 
 def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

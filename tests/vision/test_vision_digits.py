@@ -103,6 +103,26 @@ def test_decision_needs_both_readers_to_agree():
     assert ocr.required_digit_margin(18.0, None) == ocr.required_digit_margin(18.0, 1.2)
 
 
+def test_a_blurred_view_read_by_the_digit_rule_alone_needs_a_clear_digit_margin():
+    # A fresh calibration seed read a blurred 750 as 780 (σ 1.2 px, 24 px, whole-sign margin 0.14):
+    # its 5's cell, taken for an 8, had a margin of 0.299 over the other digits.
+    to_canon = ocr.CANON_RADIUS / 24.0
+    blurred = 1.2 * to_canon  # the canonical blur that `image_sigma` maps back to 1.2 px
+    def sign(margin):
+        cells = [digits.DigitRead("7", 0.93, 0.37, "6"), digits.DigitRead("8", 0.94, margin, "9"),
+                 digits.DigitRead("0", 0.85, 0.37, "6")]
+        return _details(radius_px=24.0, whole=780, whole_score=0.968, whole_margin=0.141, seg_count=3,
+                        digits=cells, sigma=blurred)
+    assert sign(0.299).image_sigma == 1.2
+    assert ocr.decide(sign(0.299)) is None
+    assert ocr.decide(sign(ocr.DIGIT_MARGIN + 0.01)) == 780
+
+
+def test_glare_on_the_white_disk_refuses_the_read():
+    assert ocr.decide(_details(glare=ocr.GLARE_MAX_FRACTION / 2)) == 42
+    assert ocr.decide(_details(glare=ocr.GLARE_MAX_FRACTION * 2)) is None
+
+
 def test_small_or_foreshortened_signs_need_both_rules():
     # effective radius √(a·b) = 12.6 px: the whole-sign rule alone (a small digit margin) is not enough
     assert ocr.decide(_details(radius_px=20.0, minor_px=8.0)) == 42
