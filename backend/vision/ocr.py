@@ -105,6 +105,18 @@ same in this font); read rates on seeds 9701–9703 < 2 m 0.870 → 0.875, 2–4
 test-like scenes 2–4 m 104 of 108; the simulator's 60 logs 2805 reads, 0 misreads. Held-out seeds
 9501–9502 and 9601–9603 (`--calibrate-reader --samples 300`, 1300 signs, half harsh): 0 misreads,
 < 2 m 1.000, 2–4 m 0.75–0.76 (0.80 on 9501–9502 before: mostly the blur and small-sign checks).
+
+Round 5 (2026-12-15): a fresh adversarial hunt (about 9,000 signs on seeds ≥ 100000: glare,
+off-hue rings, low light, colour casts, other sign sizes, a tilted rig, crowded and border-cut
+signs, straws across the digits, the simulator's frames) and fresh calibration seeds 6363–6666.
+* Glare whitening ink read 8 as 3, 9 as 7, 28 as 20: a view with part of its white disk brighter
+  than the paper is not read (GLARE_EXCESS, GLARE_MAX_FRACTION). Not caught, and not detectable
+  from the pixels: glare on an overexposed sign (paper already at the sensor's maximum) and ink
+  whitened only to the paper's level (worn or covered strokes).
+* A blurred 750 read as 780 by the digit rule alone (t_d 0.299): DIGIT_MARGIN 0.25 → 0.35.
+* Mirrored 6 and 86 at mirror gaps 0.028 and 0.0215: MIRRORED_DIGIT_GAP 0.03 → 0.02.
+Left: a dark straw along or across the digits can add or hide a stroke (4 misreads in 3,100
+placements aimed at it: 969→989, 606→686, 909→989, 16→26).
 """
 from __future__ import annotations
 
