@@ -137,6 +137,14 @@ def segment(view: np.ndarray) -> tuple[int | None, float]:
     return (best if best_dist <= SEG_TOLERANCE_PX else None), width
 
 
+def centred_norms(G: np.ndarray) -> np.ndarray:
+    """‖row − its mean‖ of each row of G (sums in float32, fast; their difference in float64): with
+    zero-mean unit-norm templates T, NCC(T, row) = T·row / this, and the rows are never rewritten."""
+    s = G.sum(axis=1).astype(np.float64)
+    var = np.einsum("ij,ij->i", G, G).astype(np.float64) - s * s / G.shape[1]
+    return np.sqrt(np.maximum(var, 0.0))
+
+
 def _normalise(X: np.ndarray) -> np.ndarray:
     X = X - X.mean(axis=-1, keepdims=True)
     return X / np.maximum(np.linalg.norm(X, axis=-1, keepdims=True), 1e-6)
@@ -220,9 +228,7 @@ def read_digits(views: np.ndarray, n_digits: int, sigmas) -> list[DigitRead]:
         # (the reader's cost is in these array passes, not in the products).
         idx = _cell_gather(n_digits, j)
         O = np.take(flat, idx, axis=1).reshape(-1, idx.shape[1])
-        s = O.sum(axis=1).astype(np.float64)
-        var = np.einsum("ij,ij->i", O, O).astype(np.float64) - s * s / O.shape[1]
-        inv = (1.0 / np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-6)).astype(np.float32)[:, None]
+        inv = (1.0 / np.maximum(centred_norms(O), 1e-6)).astype(np.float32)[:, None]
         digits, Tt_all = _stacked_templates(n_digits, j, qs, j == 0)
         nd = len(digits)
         S_all = ((O @ Tt_all) * inv).max(axis=0).reshape(len(qs), nd)

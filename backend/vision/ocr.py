@@ -650,14 +650,7 @@ def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     T·(G − Ḡ) = T·G and the NCC is T·G / ‖G − Ḡ‖ (`_ncc`): the rows are never rewritten (the
     reader's cost is in these small array passes, not in the products)."""
     G = np.take(views.reshape(len(views), -1), idx, axis=1).reshape(-1, idx.shape[-1])
-    return G, _centred_norms(G)
-
-
-def _centred_norms(G: np.ndarray) -> np.ndarray:
-    """‖row − its mean‖ of each row (sums in float32, fast; their difference in float64)."""
-    s = G.sum(axis=1).astype(np.float64)
-    var = np.einsum("ij,ij->i", G, G).astype(np.float64) - s * s / G.shape[1]
-    return np.sqrt(np.maximum(var, 0.0))
+    return G, _digits.centred_norms(G)
 
 
 def _ncc(T: np.ndarray, G: np.ndarray, norms: np.ndarray) -> np.ndarray:
