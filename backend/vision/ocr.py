@@ -387,18 +387,25 @@ def sign_homography(center, shape_matrix: np.ndarray, ellipse_center=None) -> np
 
 
 def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None,
-                  ellipse_center=None) -> np.ndarray:
+                  ellipse_center=None, out: np.ndarray | None = None) -> np.ndarray:
     """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane
     rotation (or only the rotations indexed by `which`). With the outer ellipse's centre the view
-    is the sign's projective rectification (`sign_homography`), without it the affine one."""
+    is the sign's projective rectification (`sign_homography`), without it the affine one.
+
+    With `out` ((len(STAGE2_ROTATIONS), 52, 52) float32), view k is written to out[k] and the
+    others are left as they are (the reader fills the rotations it needs as it needs them)."""
     n = 2 * (_HALF + _PAD)
     rots = range(len(_ROTATIONS)) if which is None else which
-    out = np.empty((len(rots), n, n), np.float32)
+    if out is None:
+        out = np.empty((len(rots), n, n), np.float32)
+        slots = range(len(rots))
+    else:
+        slots = rots
     if ellipse_center is None:
         S = np.asarray(shape_matrix, float)
         c0 = np.asarray(center, float)
         M = np.empty((2, 3))
-        for i, k in enumerate(rots):
+        for i, k in zip(slots, rots):
             A = S @ _ROTATIONS[k] / CANON_RADIUS
             M[:, :2] = A
             M[:, 2] = c0 - A @ _VIEW_MID
@@ -406,7 +413,7 @@ def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None
                            borderMode=cv2.BORDER_REPLICATE)
     else:
         H = sign_homography(center, shape_matrix, ellipse_center)
-        for i, k in enumerate(rots):
+        for i, k in zip(slots, rots):
             cv2.warpPerspective(grey, H @ _VIEW_FROM_UNIT_DISK[k], (n, n), dst=out[i],
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
     return out
@@ -664,7 +671,11 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         grey = grey.astype(np.float32)
     if radius_px < PROJECTIVE_MIN_RADIUS_PX:
         ellipse_center = None  # the affine view is as good as the projective one, and less noisy
-    views = rectify_views(grey, center, shape_matrix, ellipse_center=ellipse_center)
+    # The views are made as they are needed: stage 1's three rotations now, the other two once the
+    # sign's scale is known (at that scale), so a scale other than the fitted one costs no extra views.
+    n_views = len(_ROTATIONS)
+    views = np.empty((n_views, 2 * (_HALF + _PAD), 2 * (_HALF + _PAD)), np.float32)
+    rectify_views(grey, center, shape_matrix, _STAGE1_VIEWS, ellipse_center, out=views)
     # Stage 1: blurred, centred, three rotations (one multi-channel blur).
     blurred = np.empty((len(_STAGE1_VIEWS),) + views.shape[1:], np.float32)
     for i, k in enumerate(_STAGE1_VIEWS):
@@ -692,24 +703,20 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # turn a far "3" into a "1". Judged on the unrotated view (±1 px shifts) with stage 1's best few.
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     T_scale = _templates(top_numbers[:SIGMA_TRIAL_TOP], _canon_sigma(SCALE_TRIAL_SIGMA, to_canon))
-    # All rotations × shifts at the fitted scale (needed whichever scale wins: its centre rows are
-    # the scale trial's ×1), then the other scales' unrotated views only.
+    at_scale = np.empty((len(READ_SCALES),) + views.shape[1:], np.float32)  # the unrotated view per scale
+    at_scale[0] = views[_CENTRE_VIEW]  # READ_SCALES[0] is the fitted scale
+    for i, scale in enumerate(READ_SCALES[1:], 1):
+        at_scale[i] = rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
+    O0, norms0 = _gather(at_scale, _SHIFTED_MASK_IDX)
+    per_scale = _ncc(T_scale, O0, norms0).reshape(len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
+    b_scale = int(np.argmax(per_scale))  # the first of equals, in READ_SCALES' order
+    if b_scale == 0:
+        rest = [k for k in range(n_views) if k not in _STAGE1_VIEWS]
+    else:
+        rest = [k for k in range(n_views) if k != _CENTRE_VIEW]
+        views[_CENTRE_VIEW] = at_scale[b_scale]
+    rectify_views(grey, center, shape_matrix * READ_SCALES[b_scale], rest, ellipse_center, out=views)
     O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
-    n_shifts = len(_SHIFTED_MASK_IDX)
-    other = np.stack([rectify_views(grey, center, shape_matrix * scale, (_CENTRE_VIEW,), ellipse_center)[0]
-                      for scale in READ_SCALES if scale != 1.0])
-    O_other, norms_other = _gather(other, _SHIFTED_MASK_IDX)
-    centre = slice(_CENTRE_VIEW * n_shifts, (_CENTRE_VIEW + 1) * n_shifts)
-    O0 = {1.0: (O2[centre], norms2[centre])}
-    O0.update(zip([sc for sc in READ_SCALES if sc != 1.0],
-                  zip(np.split(O_other, len(other)), np.split(norms_other, len(other)))))
-    per_scale = _ncc(T_scale, np.vstack([O0[sc][0] for sc in READ_SCALES]),
-                     np.concatenate([O0[sc][1] for sc in READ_SCALES])).reshape(
-        len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
-    best_scale = READ_SCALES[int(np.argmax(per_scale))]  # the first of equals, in READ_SCALES' order
-    if best_scale != 1.0:
-        views = rectify_views(grey, center, shape_matrix * best_scale, ellipse_center=ellipse_center)
-        O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
     trial = top_numbers[:SIGMA_TRIAL_TOP]
