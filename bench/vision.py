@@ -4,6 +4,7 @@ by pair; wall-clock and the thread's own CPU time, OpenCV held to one thread for
 
     .venv/bin/python bench/vision.py [--pairs 20] [--seed 3]
     .venv/bin/python bench/vision.py --calibrate-reader [--samples 400] [--seed 1234 --seeds 1] [--zmin 0.5 --zmax 6]
+        [--harsh-share 0.5] [--tables 1-59]   (read against a restaurant's tables, not all 999)
     .venv/bin/python bench/vision.py --stereo-noise [--samples 60] [--seed 3000 --seeds 2]
     .venv/bin/python bench/vision.py --logs var/bench-engine/fr2-t1/seed*   (misreads on simulator logs)
 
@@ -107,17 +108,24 @@ def bench(n_pairs: int, seed: int) -> None:
         print(f"{name:30s} {w:8.2f} {sgbm_wall / w:9.2f}x {c:8.2f} {sgbm_cpu / max(c, 1e-6):9.2f}x")
 
 
-def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_share: float = 0.5):
+def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_share: float = 0.5,
+                    tables: list[int] | None = None):
     """Single signs with a random number 1–999 under random (half of them harsh) conditions, read by
-    both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails)."""
+    both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails).
+
+    With `tables` (a restaurant's table numbers), every sign is one of them and is read against them,
+    as the pipeline reads against its map."""
     rng = np.random.default_rng(seed)
     rows = []
+    table_map = None if tables is None else sorted(set(tables))
     for _ in range(samples):
         z = rng.uniform(zmin, zmax)
         u, v = rng.uniform(60, 452), rng.uniform(60, 324)
         p = np.array([(u - 255.5) * z / 420, (v - 191.5) * z / 420, z])
         yaw = rng.uniform(-1.05, 1.05) + (np.pi if rng.random() < 0.3 else 0.0)
         n = int(rng.integers(1, 1000))
+        if table_map is not None:
+            n = table_map[n % len(table_map)]
         if rng.random() >= harsh_share:
             cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
                         noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
@@ -132,15 +140,16 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
         g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
         for d in detect(left):
             if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5 and ocr.wholly_visible(d):
-                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, None, d.ellipse_center_px)))
+                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, table_map,
+                                                    d.ellipse_center_px)))
     return rows
 
 
 def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None,
-                     harsh_share: float = 0.5) -> None:
+                     harsh_share: float = 0.5, tables: list[int] | None = None) -> None:
     rows = []
     for seed in seeds:
-        rows += _reader_samples(samples, seed, zmin, zmax, harsh_share)
+        rows += _reader_samples(samples, seed, zmin, zmax, harsh_share, tables)
     if dump:
         import pickle
         with open(dump, "wb") as f:
@@ -156,7 +165,8 @@ def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, 
                       for d in D])
     dm = np.array([d.digit_margin for d in D])
     ds = np.array([d.digit_score for d in D])
-    print(f"# {len(D)} wholly visible detected signs (seeds {list(seeds)}, {samples} renders each, Z {zmin}-{zmax} m)")
+    print(f"# {len(D)} wholly visible detected signs (seeds {list(seeds)}, {samples} renders each, Z {zmin}-{zmax} m, "
+          f"{'all 999 numbers' if tables is None else f'a map of {len(set(tables))} tables'})")
     print(f"top-1 correct: whole sign {whole_ok.mean():.3f}, digit reader {digit_ok.mean():.3f}; "
           f"segmentation count right {seg_ok.mean():.3f}; both readers agree and wrong: {int((agree & ~whole_ok).sum())}")
     wrong = ~digit_ok & (radius >= ocr.READ_MIN_RADIUS_PX)
@@ -168,6 +178,11 @@ def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, 
              ("shipped (ocr.decide)", np.array([ocr.decide(d) is not None for d in D]))]
     for mu in (0.0, 0.05, 0.1, 0.15, 0.2, 0.3):
         rules.append((f"agree, digit t >= {mu:.2f}", agree & (dm >= mu) & (radius >= ocr.READ_MIN_RADIUS_PX)))
+    shipped = np.array([ocr.decide(d) == t for d, t in zip(D, truth)])
+    k_digits = np.array([len(str(t)) for t in truth])
+    by_count = [f"{k}-digit {shipped[mid & (k_digits == k)].mean():.3f} of {int((mid & (k_digits == k)).sum())}"
+                for k in (1, 2, 3) if (mid & (k_digits == k)).any()]
+    print("shipped rule, read 2-4 m by digit count (3-digit numbers print smaller):", ", ".join(by_count) or "none")
     for name, acc in rules:
         print(f"{name:28s} misreads {int((acc & ~whole_ok).sum()):3d}  read<2m {(acc & whole_ok)[z < 2].mean():.3f}  "
               f"read2-4m {(acc & whole_ok)[mid].mean():.3f}  read>4m {(acc & whole_ok)[z >= 4].mean():.3f}")
@@ -234,6 +249,19 @@ def sim_logs(logdirs) -> None:
     print(f"# {len(logdirs)} logs: {total_reads} reads, {total_bad} misreads")
 
 
+def _table_spec(spec: str) -> list[int]:
+    out = []
+    try:
+        for part in spec.split(","):
+            lo, _, hi = part.partition("-")
+            out += range(int(lo), int(hi or lo) + 1)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected table numbers like 1-59 or 101-120,201-220: {spec!r}") from None
+    if not out or min(out) < 1 or max(out) > 999:
+        raise argparse.ArgumentTypeError(f"table numbers must be 1-999: {spec!r}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=20)
@@ -244,6 +272,8 @@ def main() -> None:
     ap.add_argument("--zmin", type=float, default=0.5)
     ap.add_argument("--zmax", type=float, default=6.0)
     ap.add_argument("--harsh-share", type=float, default=0.5, help="share of renders under harsh conditions")
+    ap.add_argument("--tables", type=_table_spec, metavar="SPEC",
+                    help="read against a restaurant's tables, e.g. 1-59 or 101-120,201-220 (default: all 999)")
     ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
     ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
     ap.add_argument("--logs", nargs="+", metavar="LOGDIR", help="count misreads on sensor logs with truth")
@@ -256,7 +286,7 @@ def main() -> None:
     elif args.calibrate_reader:
         seed = args.seed if args.seed != 3 else 1234
         calibrate_reader(args.samples, range(seed, seed + args.seeds), args.zmin, args.zmax, args.dump,
-                         args.harsh_share)
+                         args.harsh_share, args.tables)
     else:
         bench(args.pairs, args.seed)
 
