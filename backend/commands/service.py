@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import logging
 import sqlite3
-from pathlib import Path
 
 from backend.commands import CliError, emit
 
@@ -116,47 +115,26 @@ def _user_remove(args) -> int:
 
 
 def _backup(args) -> int:
-    if not Path(args.db).exists():
-        raise CliError(f"{args.db} does not exist")
-    db = _open(args.db)
+    from backend.store.backup import BackupError, backup_database
+
     try:
-        db.backup(args.out)
-    finally:
-        db.close()
-    emit({"db": args.db, "backup": args.out}, args.json, f"backed up {args.db} to {args.out}")
+        version = backup_database(args.db, args.out)
+    except (BackupError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    emit({"db": args.db, "backup": args.out, "version": version}, args.json,
+         f"backed up {args.db} to {args.out} (schema version {version})")
     return 0
 
 
 def _restore(args) -> int:
-    from backend.store.migrate import MigrationError, migrate
+    from backend.store.backup import BackupError, restore_database
 
-    src = Path(args.backup)
-    if not src.exists():
-        raise CliError(f"{src} does not exist")
-    try:  # check the backup before it replaces anything
-        conn = sqlite3.connect(f"file:{src}?mode=ro", uri=True)
-        try:
-            ok = conn.execute("PRAGMA integrity_check").fetchone()[0]
-            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        finally:
-            conn.close()
-    except sqlite3.DatabaseError as exc:
-        raise CliError(f"{src} is not a Tableside database: {exc}") from None
-    if ok != "ok" or "schema_migrations" not in tables:
-        raise CliError(f"{src} is not a sound Tableside database (integrity: {ok})")
-    target = sqlite3.connect(args.db)
     try:
-        source = sqlite3.connect(src)
-        try:
-            source.backup(target)
-        finally:
-            source.close()
-        migrate(target)
-    except MigrationError as exc:
+        applied = restore_database(args.backup, args.db)
+    except (BackupError, OSError) as exc:
         raise CliError(str(exc)) from None
-    finally:
-        target.close()
-    emit({"db": args.db, "restored_from": str(src)}, args.json, f"restored {args.db} from {src}")
+    emit({"db": args.db, "restored_from": str(args.backup), "applied": applied}, args.json,
+         f"restored {args.db} from {args.backup}" + (f" (then applied migrations {applied})" if applied else ""))
     return 0
 
 
