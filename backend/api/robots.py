@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from typing import Annotated, Any
 
 import numpy as np
@@ -73,6 +74,9 @@ def get_robot(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader)
             "devices": devices, "running": pipeline is not None}
 
 
+ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
 def _check_devices(devices: dict) -> None:
     try:
         from drivers.devices import DeviceSet
@@ -98,14 +102,16 @@ def _check_calibration(text: str) -> None:
         try:
             StereoCalibration.load(path)
         except Exception as exc:
-            raise ApiError(422, f"calibration: not an OpenCV stereo calibration file: {exc}") from None
+            # the server's scratch path is no business of the client's
+            raise ApiError(422, "calibration: not an OpenCV stereo calibration file: "
+                           + str(exc).replace(str(path), "the calibration")) from None
 
 
 @router.put("/{robot_id}", response_model=RobotDetail,
             summary="Store a robot's geometry, devices and calibration (admin; used at the next start)")
 def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: FleetDep, who: Admin) -> dict:
-    if not robot_id.replace("-", "").replace("_", "").isalnum() or len(robot_id) > 64:
-        raise ApiError(422, f"robot name {robot_id!r} must be 1-64 letters, digits, '-' or '_'")
+    if not ROBOT_NAME.fullmatch(robot_id):
+        raise ApiError(422, f"robot name {robot_id!r} must be 1-64 ASCII letters, digits, '-' or '_'")
     _check_devices(body.devices)
     if body.calibration is not None:
         _check_calibration(body.calibration)

@@ -5,9 +5,10 @@ Metres and radians in the `map` frame. Non-finite numbers are refused everywhere
 """
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, model_validator
 
 from backend.localization.frames import wrap_angle
 
@@ -231,7 +232,29 @@ class RobotGeometry(BaseModel):
     head: Head
 
 
+def _non_finite_at(value, path: str = "") -> str | None:
+    """The path of the first NaN or ±Infinity in a JSON-like value, or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path or "value"
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for key, item in items:
+        found = _non_finite_at(item, f"{path}.{key}" if path else str(key))
+        if found:
+            return found
+    return None
+
+
 class RobotConfig(Strict):
     geometry: RobotGeometry
     devices: dict = {}
     calibration: Annotated[str, StringConstraints(max_length=200_000)] | None = None   # OpenCV FileStorage YAML
+
+    @model_validator(mode="after")
+    def _finite(self):
+        # allow_inf_nan covers the declared fields only: the geometry's extra keys and the device
+        # configuration are free-form JSON, and SQLite's json_valid() refuses NaN (a 500, before).
+        for where, value in (("geometry", self.geometry.model_extra or {}), ("devices", self.devices)):
+            found = _non_finite_at(value)
+            if found:
+                raise ValueError(f"{where}.{found} must be a finite number")
+        return self

@@ -12,7 +12,7 @@ def upsert_robot(conn: sqlite3.Connection, name: str, geometry: dict, calibratio
         "INSERT INTO robots(name, geometry, calibration, devices) VALUES (?,?,?,?) "
         "ON CONFLICT(name) DO UPDATE SET geometry = excluded.geometry, calibration = excluded.calibration,"
         " devices = excluded.devices, updated_at = strftime('%Y-%m-%dT%H:%M:%fZ','now')",
-        (name, json.dumps(geometry), calibration, json.dumps(devices or {})))
+        (name, json.dumps(geometry, allow_nan=False), calibration, json.dumps(devices or {}, allow_nan=False)))
 
 
 def _robot(row) -> dict:

@@ -212,3 +212,34 @@ def test_bad_robot_configuration_is_refused_and_stores_nothing(svc, change, frag
     r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
     assert r.status_code == 422 and fragment in r.json()["detail"], r.text
     assert _robots_rows(svc) == before
+
+
+# Regression: NaN/Infinity in the free-form parts (the geometry's extra keys, the devices) got past
+# allow_inf_nan and failed SQLite's json_valid() CHECK: a plain-text 500.
+@pytest.mark.parametrize("body_text,fragment", [
+    ('{"geometry": %s}', "geometry.note"),
+    ('{"geometry": %s, "devices": {"wheels": {"url": "loop://", "baudrate": Infinity}}}', "devices.wheels.baudrate"),
+    ('{"geometry": %s, "devices": {"list": [1, -Infinity]}}', "devices.list.1"),
+])
+def test_non_finite_numbers_in_free_form_robot_fields_are_a_422(svc, body_text, fragment):
+    import json
+    geometry = json.dumps({**GEOMETRY, "note": 1}).replace('"note": 1', '"note": NaN' if "geometry.note" in fragment else '"note": 1')
+    before = _robots_rows(svc)
+    r = svc.client.put("/api/robots/w9", content=body_text % geometry,
+                       headers={**svc.auth("admin"), "content-type": "application/json"})
+    assert r.status_code == 422 and fragment in r.text and "finite" in r.text, r.text
+    assert _robots_rows(svc) == before
+
+
+@pytest.mark.parametrize("robot_id", ["é", "robot 1", "a" * 65, "r2d2\u00b2"])
+def test_robot_names_are_ascii(svc, robot_id):
+    r = svc.client.put(f"/api/robots/{robot_id}", json={"geometry": GEOMETRY}, headers=svc.auth("admin"))
+    assert r.status_code == 422, r.text
+    assert robot_id not in {x["id"] for x in svc.client.get("/api/robots").json()}
+
+
+def test_a_bad_calibration_message_does_not_show_the_servers_scratch_path(svc):
+    body = {"geometry": GEOMETRY, "calibration": "%YAML:1.0\nimage_width: 5\n"}
+    r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
+    assert r.status_code == 422 and "calibration" in r.json()["detail"]
+    assert "/tmp" not in r.text and "calib.yaml" not in r.text, r.text
