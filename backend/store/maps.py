@@ -30,39 +30,53 @@ class VersionConflict(Exception):
         self.current = current
 
 
+MAX_WALL_COORD_M = 1000.0   # as far as the API lets a table or tag be from the origin
+
+
+def _is_number(c) -> bool:
+    return isinstance(c, (int, float)) and not isinstance(c, bool)
+
+
 def normalize_walls(walls: Any) -> list[list[float]]:
     """Accept the wall shapes people write and return segments [x0, y0, x1, y1].
 
     Accepted: [[x0,y0,x1,y1], ...]; [[[x0,y0],[x1,y1]], ...]; [{"x0","y0","x1","y1"}, ...];
     or one closed outline [[x,y], [x,y], ...] (three or more points, closed automatically).
+    Coordinates are JSON numbers (a string such as "12" is refused, not converted), finite and
+    within ±MAX_WALL_COORD_M of the origin.
     """
     if not walls:
         return []
     if not isinstance(walls, list):
         raise ValueError("walls must be a list of segments [x0, y0, x1, y1]")
-    if all(isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(c, (int, float)) for c in p)
+    if all(isinstance(p, (list, tuple)) and len(p) == 2 and all(_is_number(c) for c in p)
            for p in walls) and len(walls) >= 3:
-        pts = [tuple(map(float, p)) for p in walls]
-        return [[*pts[i], *pts[(i + 1) % len(pts)]] for i in range(len(pts))]
+        pts = [tuple(p) for p in walls]
+        segs = [(i, walls[i], [*pts[i], *pts[(i + 1) % len(pts)]]) for i in range(len(pts))]
+    else:
+        segs = []
+        for i, w in enumerate(walls):
+            if isinstance(w, dict):
+                try:
+                    seg = [w["x0"], w["y0"], w["x1"], w["y1"]]
+                except KeyError as exc:
+                    raise ValueError(f"wall {i} lacks {exc.args[0]!r}; give x0, y0, x1, y1") from None
+            elif isinstance(w, (list, tuple)) and len(w) == 2 and all(isinstance(p, (list, tuple)) and len(p) == 2 for p in w):
+                seg = [*w[0], *w[1]]
+            elif isinstance(w, (list, tuple)) and len(w) == 4:
+                seg = list(w)
+            else:
+                raise ValueError(f"wall {i} is not a segment [x0, y0, x1, y1]: {w!r}")
+            segs.append((i, w, seg))
     out = []
-    for i, w in enumerate(walls):
-        if isinstance(w, dict):
-            try:
-                seg = [w["x0"], w["y0"], w["x1"], w["y1"]]
-            except KeyError as exc:
-                raise ValueError(f"wall {i} lacks {exc.args[0]!r}; give x0, y0, x1, y1") from None
-        elif isinstance(w, (list, tuple)) and len(w) == 2 and all(isinstance(p, (list, tuple)) and len(p) == 2 for p in w):
-            seg = [*w[0], *w[1]]
-        elif isinstance(w, (list, tuple)) and len(w) == 4:
-            seg = list(w)
-        else:
-            raise ValueError(f"wall {i} is not a segment [x0, y0, x1, y1]: {w!r}")
-        try:
-            seg = [float(c) for c in seg]
-        except (TypeError, ValueError):
-            raise ValueError(f"wall {i} has a coordinate that is not a number: {w!r}") from None
+    for i, w, seg in segs:
+        if not all(_is_number(c) for c in seg):
+            raise ValueError(f"wall {i} has a coordinate that is not a number: {w!r}")
+        seg = [float(c) for c in seg]
         if not all(math.isfinite(c) for c in seg):
             raise ValueError(f"wall {i} has a coordinate that is not finite: {w!r}")
+        if any(abs(c) > MAX_WALL_COORD_M for c in seg):
+            raise ValueError(f"wall {i} reaches beyond {MAX_WALL_COORD_M:.0f} m of the origin: {w!r}")
         out.append(seg)
     return out
 

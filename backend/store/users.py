@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import re
 import secrets
 import sqlite3
 import time
@@ -24,9 +25,13 @@ def new_secret() -> str:
     return secrets.token_urlsafe(32)
 
 
+_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
 def _check_name(name: str) -> None:
-    if not isinstance(name, str) or not (1 <= len(name) <= 64) or not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
-        raise UserError(f"user name {name!r} must be 1-64 letters, digits, '-', '_' or '.'")
+    # ASCII only, as the API's schema (str.isalnum() also takes "é名", which no login form sends)
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise UserError(f"user name {name!r} must be 1-64 ASCII letters, digits, '-', '_' or '.'")
 
 
 def add_user(conn: sqlite3.Connection, name: str, role: str) -> str:

@@ -223,6 +223,17 @@ def test_walls_in_other_shapes_are_normalised():
         map_repo.normalize_walls([[0, 0, "a", 1]])
     with pytest.raises(ValueError, match="not finite"):
         map_repo.normalize_walls([[0, 0, float("nan"), 1]])
+    # Regressions: an outline skipped the finiteness check, walls had no bound, strings were converted.
+    with pytest.raises(ValueError, match="not finite"):
+        map_repo.normalize_walls([[0, 0], [4, float("inf")], [4, 3]])
+    with pytest.raises(ValueError, match="beyond 1000 m"):
+        map_repo.normalize_walls([[0, 0, 1e308, 1]])
+    with pytest.raises(ValueError, match="beyond 1000 m"):
+        map_repo.normalize_walls([[0, 0], [4000, 0], [4, 3]])
+    with pytest.raises(ValueError, match="not a number"):
+        map_repo.normalize_walls([[0, 0, "12", 1]])
+    with pytest.raises(ValueError, match="not a number"):
+        map_repo.normalize_walls([{"x0": 0, "y0": True, "x1": 1, "y1": 1}])
 
 
 def test_tokens_are_stored_only_as_hashes(tmp_path):
@@ -234,6 +245,9 @@ def test_tokens_are_stored_only_as_hashes(tmp_path):
             user_repo.add_user(conn, "ana", "viewer")
         with pytest.raises(user_repo.UserError, match="role"):
             user_repo.add_user(conn, "bob", "owner")
+        for name in ("é名", "ana maria", "", "x" * 65):   # the API's rule: ASCII letters, digits, . _ -
+            with pytest.raises(user_repo.UserError, match="ASCII"):
+                user_repo.add_user(conn, name, "viewer")
     raw = (tmp_path / "u.db").read_bytes() + (tmp_path / "u.db-wal").read_bytes()
     assert token.encode() not in raw
     with db.read() as conn:
