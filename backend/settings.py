@@ -59,6 +59,11 @@ class Settings:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name in ("port", "viz_port"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
+                # uvicorn would take 99999 as 99999 − 65536 and say it listens on 99999
+                raise SettingsError(f"{name} must be a TCP port, 1-65535; got {value!r}")
         if not (0 < self.ws_max_rate_hz <= 1000 and 0 < self.ws_rate_hz <= self.ws_max_rate_hz):
             raise SettingsError(f"ws_rate_hz ({self.ws_rate_hz}) must be above 0 and at most ws_max_rate_hz "
                                 f"({self.ws_max_rate_hz}, itself at most 1000)")
@@ -102,6 +107,9 @@ def _read_config(path: Path) -> dict:
         raise SettingsError(f"{path} is not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}") from None
     if not isinstance(doc, dict):
         raise SettingsError(f"{path}: the configuration must be a mapping with 'service', 'robots' and 'map'")
+    unknown = sorted(str(k) for k in doc if k not in ("service", "robots", "map"))
+    if unknown:   # a misspelt section ("servce:") would otherwise be ignored without a word
+        raise SettingsError(f"{path}: unknown section(s) {', '.join(unknown)}; known: map, robots, service")
     out = dict(doc.get("service") or {})
     if "db" in out:
         out["db_path"] = out.pop("db")

@@ -29,6 +29,9 @@ def test_env_overrides_file_and_flags_override_env(tmp_path):
 @pytest.mark.parametrize("env,match", [
     ({"TABLESIDE_PORT": "eighty"}, "port"),
     ({"TABLESIDE_VIZ_ENABLED": "maybe"}, "viz_enabled"),
+    ({"TABLESIDE_PORT": "99999"}, "port must be a TCP port"),    # uvicorn served 34463 and logged 99999
+    ({"TABLESIDE_PORT": "-1"}, "port must be a TCP port"),
+    ({"TABLESIDE_VIZ_PORT": "0"}, "viz_port must be a TCP port"),
 ])
 def test_bad_settings_name_the_setting(env, match):
     with pytest.raises(SettingsError, match=match):
@@ -47,6 +50,9 @@ def test_bad_config_files_are_clear(tmp_path):
         Settings.load(tmp_path / "c.yaml", env={})
     with pytest.raises(SettingsError, match="cannot read"):
         Settings.load(tmp_path / "missing.yaml", env={})
+    (tmp_path / "d.yaml").write_text("servce:\n  port: 9100\n")   # a misspelt section was ignored
+    with pytest.raises(SettingsError, match="unknown section.*servce"):
+        Settings.load(tmp_path / "d.yaml", env={})
 
 
 def test_the_hardware_example_is_a_valid_configuration():
