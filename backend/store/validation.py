@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
+
 from backend.store.maps import normalize_walls
 
 MAX_TABLES, MAX_TAGS, MAX_WALLS = 999, 20000, 2000   # bounds that keep a validation cheap
@@ -78,6 +80,26 @@ class _Room:
             if margin > 0 and any(_wall_distance(pt, w) < margin - 1e-9 for w in self.walls):
                 return False
         return True
+
+    def contains_all(self, points, margins=None) -> list[bool]:
+        """`contains` for many points at once (a map may hold 999 tables, 20,000 tags and 2,000
+        walls: point by point that was minutes of Python)."""
+        P = np.asarray(points, float).reshape(-1, 2)
+        m = np.zeros(len(P)) if margins is None else np.asarray(margins, float).reshape(-1)
+        if self.bounds is None or not len(P):
+            return [True] * len(P)
+        b = self.bounds
+        ok = ((b[0] + m - 1e-9 <= P[:, 0]) & (P[:, 0] <= b[2] - m + 1e-9)
+              & (b[1] + m - 1e-9 <= P[:, 1]) & (P[:, 1] <= b[3] - m + 1e-9))
+        if self.closed:
+            W = np.array(self.walls, float).reshape(-1, 4)
+            for i in range(0, len(P), 256):   # (256 points × walls) at a time
+                Pc, mc = P[i:i + 256], m[i:i + 256]
+                dist = _wall_distances(Pc, W)
+                inside = (dist <= 1e-9).any(axis=1) | _even_odd_all(Pc, W)
+                inside &= ~((mc[:, None] > 0) & (dist < mc[:, None] - 1e-9)).any(axis=1)
+                ok[i:i + 256] &= inside
+        return [bool(x) for x in ok]
 
     def describe(self) -> str:
         b = self.bounds
@@ -189,8 +211,9 @@ def validate_map(map_file: Any) -> list[dict]:
                     problems.append(_problem("pantry_outside", "the pantry reaches outside the walls"))
 
     # -- tables against walls and each other
-    for t in tables:
-        if bounds and not room.contains((t["x"], t["y"]), margin=t["radius"]):
+    inside = room.contains_all([(t["x"], t["y"]) for t in tables], [t["radius"] for t in tables])
+    for t, t_inside in zip(tables, inside):
+        if bounds and not t_inside:
             problems.append(_problem("table_outside",
                                      f"table {t['number']} at ({t['x']:.2f}, {t['y']:.2f}) m is not inside the walls: "
                                      f"its {t['radius']:.2f} m radius must fit within {room.describe()}",
@@ -206,32 +229,9 @@ def validate_map(map_file: Any) -> list[dict]:
                                          table=b["number"], other=a["number"]))
 
     # -- signs an aisle can see
-    def free(pt) -> bool:
-        if bounds:
-            if not room.contains(pt, margin=ROBOT_RADIUS):
-                return False
-            if any(_wall_distance(pt, w) < ROBOT_RADIUS for w in walls):
-                return False
-        if any(math.hypot(pt[0] - o["x"], pt[1] - o["y"]) < o["radius"] + ROBOT_RADIUS for o in tables):
-            return False
-        return not _in_pantry(pt, pantry, margin=ROBOT_RADIUS)
-
+    visible = _SignViews(room, walls, tables, pantry)
     for t in tables:
-        sign = (t["x"], t["y"])
-        visible = False
-        for face in (0.0, math.pi):  # the sign is double-sided
-            for a in VIEW_ANGLES:
-                direction = t["sign_yaw"] + face + a
-                for d in VIEW_DISTANCES:
-                    pt = (sign[0] + d * math.cos(direction), sign[1] + d * math.sin(direction))
-                    if free(pt) and not any(_segments_cross(pt, sign, w[:2], w[2:]) for w in walls):
-                        visible = True
-                        break
-                if visible:
-                    break
-            if visible:
-                break
-        if not visible:
+        if not visible.from_some_aisle(t):
             problems.append(_problem("sign_hidden",
                                      f"no aisle can see the sign of table {t['number']}: no free floor within 3 m "
                                      f"in front of either face; turn it (sign_yaw) or move the table",
@@ -243,6 +243,9 @@ def validate_map(map_file: Any) -> list[dict]:
     if not isinstance(raw_tags, list):
         problems.append(_problem("invalid", "tags must be a list"))
         raw_tags = []
+    placed = [i for i, g in enumerate(raw_tags)
+              if isinstance(g, dict) and _num(g.get("x")) is not None and _num(g.get("y")) is not None]
+    tag_inside = dict(zip(placed, room.contains_all([(_num(raw_tags[i]["x"]), _num(raw_tags[i]["y"])) for i in placed])))
     for i, g in enumerate(raw_tags):
         if not isinstance(g, dict) or not isinstance(g.get("uid"), str) or not g["uid"]:
             problems.append(_problem("invalid", f"tag entry {i} needs a uid (hex string)"))
@@ -256,7 +259,95 @@ def validate_map(map_file: Any) -> list[dict]:
             problems.append(_problem("duplicate_tag", f"tag uid {uid} is used twice; uids must be unique", tag=uid))
             continue
         seen_tags.add(uid.lower())
-        if bounds and not room.contains((x, y)):
+        if bounds and not tag_inside[i]:
             problems.append(_problem("tag_outside", f"tag {uid} at ({x:.2f}, {y:.2f}) m is outside the map: "
                                      f"it must lie within {room.describe()}", tag=uid))
     return problems
+
+
+class _SignViews:
+    """Whether some free floor within 3 m in front of a sign's faces sees it: the VIEW_ANGLES ×
+    VIEW_DISTANCES points of both faces, each free (inside the room, a robot's radius from every wall,
+    table and the pantry) with no wall across its line of sight. All points of one sign at once,
+    against the walls and tables near it: the per-point loop cost O(tables + walls) Python steps per
+    point, and a map of 999 packed tables took 52 s (`tests/service/test_validation_props.py` holds
+    the two to the same verdicts)."""
+
+    def __init__(self, room: "_Room", walls: list[list[float]], tables: list[dict], pantry: dict | None):
+        self.room, self.pantry = room, pantry
+        self.walls = np.array(walls, float).reshape(-1, 4)
+        self.tables = np.array([[t["x"], t["y"], t["radius"]] for t in tables], float).reshape(-1, 3)
+        dirs = [(face, a, d) for face in (0.0, math.pi) for a in VIEW_ANGLES for d in VIEW_DISTANCES]
+        self._face_angle = np.array([f + a for f, a, _ in dirs])
+        self._dist = np.array([d for _, _, d in dirs])
+
+    def from_some_aisle(self, t: dict) -> bool:
+        sign = np.array([t["x"], t["y"]])
+        direction = t["sign_yaw"] + self._face_angle
+        P = np.column_stack([sign[0] + self._dist * np.cos(direction), sign[1] + self._dist * np.sin(direction)])
+        # Only what is near the sign can touch its view points (all within VIEW_DISTANCES[-1] of it)
+        # or cross their lines of sight; the inside test alone needs every wall.
+        reach = VIEW_DISTANCES[-1] + ROBOT_RADIUS + 1e-6
+        T = self.tables[np.hypot(self.tables[:, 0] - sign[0], self.tables[:, 1] - sign[1]) < reach + self.tables[:, 2]]
+        W = self.walls[_wall_distances(sign[None, :], self.walls)[0] <= reach]
+        free = self._free(P, T, W)
+        return bool(free.any() and (~_sight_blocked(P[free], sign, W)).any())
+
+    def _free(self, P: np.ndarray, T: np.ndarray, W: np.ndarray) -> np.ndarray:
+        free = np.ones(len(P), bool)
+        if self.room.bounds:
+            dist = _wall_distances(P, W)
+            free &= self._inside(P, dist)
+            free &= ~(dist < ROBOT_RADIUS).any(axis=1)
+        if len(T):
+            free &= ~(np.hypot(P[:, 0:1] - T[None, :, 0], P[:, 1:2] - T[None, :, 1]) < T[None, :, 2] + ROBOT_RADIUS).any(axis=1)
+        if self.pantry:
+            free &= ~np.array([_in_pantry((float(x), float(y)), self.pantry, margin=ROBOT_RADIUS) for x, y in P])
+        return free
+
+    def _inside(self, P: np.ndarray, near_dist: np.ndarray) -> np.ndarray:
+        """`_Room.contains(pt, margin=ROBOT_RADIUS)` per point (`near_dist`: to the walls near them)."""
+        b, margin = self.room.bounds, ROBOT_RADIUS
+        ok = ((b[0] + margin - 1e-9 <= P[:, 0]) & (P[:, 0] <= b[2] - margin + 1e-9)
+              & (b[1] + margin - 1e-9 <= P[:, 1]) & (P[:, 1] <= b[3] - margin + 1e-9))
+        if self.room.closed:
+            even_odd = _even_odd_all(P, self.walls)
+            ok &= (near_dist <= 1e-9).any(axis=1) | even_odd
+            ok &= ~(near_dist < margin - 1e-9).any(axis=1)
+        return ok
+
+
+def _wall_distances(P: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """(points, walls) distances, as `_wall_distance`."""
+    ax, ay, bx, by = (W[None, :, k] for k in range(4))
+    vx, vy = bx - ax, by - ay
+    L2 = vx * vx + vy * vy
+    px, py = P[:, 0:1], P[:, 1:2]
+    t = np.where(L2 == 0, 0.0, np.clip(((px - ax) * vx + (py - ay) * vy) / np.where(L2 == 0, 1.0, L2), 0.0, 1.0))
+    return np.hypot(px - ax - t * vx, py - ay - t * vy)
+
+
+def _even_odd_all(P: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """`_even_odd` per point: an odd number of walls crossed by the ray to +x. Walls that straddle no
+    point's y, or lie wholly left of every point, cannot count and are dropped first."""
+    ylo, yhi = np.minimum(W[:, 1], W[:, 3]), np.maximum(W[:, 1], W[:, 3])
+    W = W[(ylo <= P[:, 1].max()) & (yhi > P[:, 1].min()) & (np.maximum(W[:, 0], W[:, 2]) >= P[:, 0].min() - 1e-6)]
+    x0, y0, x1, y1 = (W[None, :, k] for k in range(4))
+    px, py = P[:, 0:1], P[:, 1:2]
+    straddles = (y0 > py) != (y1 > py)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        crosses = straddles & (px < x0 + (py - y0) * (x1 - x0) / np.where(straddles, y1 - y0, 1.0))
+    return np.count_nonzero(crosses, axis=1) % 2 == 1
+
+
+def _sight_blocked(P: np.ndarray, sign: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Per point: `_segments_cross(pt, sign, w[:2], w[2:])` for some wall w."""
+    ax, ay, bx, by = (W[None, :, k] for k in range(4))
+    px, py = P[:, 0:1], P[:, 1:2]
+    qx, qy = float(sign[0]), float(sign[1])
+
+    def orient(ox, oy, sx, sy, tx, ty):
+        return (sx - ox) * (ty - oy) - (sy - oy) * (tx - ox)
+    d1, d2 = orient(ax, ay, bx, by, px, py), orient(ax, ay, bx, by, qx, qy)
+    d3, d4 = orient(px, py, qx, qy, ax, ay), orient(px, py, qx, qy, bx, by)
+    return ((d1 * d2 < 0) & (d3 * d4 < 0)).any(axis=1)

@@ -101,3 +101,81 @@ def test_absurdly_large_maps_are_refused_before_the_quadratic_checks():
     problems = validate_map({"tables": [{"number": i, "x": 0, "y": 0, "radius": 1, "sign_height": 1, "sign_yaw": 0}
                                         for i in range(1, 5001)]})
     assert len(problems) == 1 and problems[0]["kind"] == "invalid" and "at most 999" in problems[0]["message"]
+
+
+# -- sign visibility: the vectorised check against the per-point loop it replaced ------------------
+def _visible_by_the_loop(t, room, walls, tables, pantry) -> bool:
+    """The loop validate_map ran until 2026-12-15 (52 s on 999 packed tables), kept as the reference."""
+    from backend.store.validation import (ROBOT_RADIUS, VIEW_ANGLES, VIEW_DISTANCES, _in_pantry,
+                                          _segments_cross, _wall_distance)
+
+    def free(pt) -> bool:
+        if room.bounds:
+            if not room.contains(pt, margin=ROBOT_RADIUS):
+                return False
+            if any(_wall_distance(pt, w) < ROBOT_RADIUS for w in walls):
+                return False
+        if any(math.hypot(pt[0] - o["x"], pt[1] - o["y"]) < o["radius"] + ROBOT_RADIUS for o in tables):
+            return False
+        return not _in_pantry(pt, pantry, margin=ROBOT_RADIUS)
+
+    sign = (t["x"], t["y"])
+    for face in (0.0, math.pi):
+        for a in VIEW_ANGLES:
+            direction = t["sign_yaw"] + face + a
+            for d in VIEW_DISTANCES:
+                pt = (sign[0] + d * math.cos(direction), sign[1] + d * math.sin(direction))
+                if free(pt) and not any(_segments_cross(pt, sign, w[:2], w[2:]) for w in walls):
+                    return True
+    return False
+
+
+ROOMS = [
+    [],                                                                     # no walls
+    [[0, 0, 10, 0], [10, 0, 10, 8], [10, 8, 0, 8], [0, 8, 0, 0]],           # a closed box
+    [[0, 0, 10, 0], [10, 0, 10, 4], [10, 4, 5, 4], [5, 4, 5, 8], [5, 8, 0, 8], [0, 8, 0, 0]],  # an L
+    [[0, 0, 10, 0], [0, 8, 10, 8], [4, 2, 4, 6], [6, 1, 8, 3]],             # open walls and partitions
+]
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(range(len(ROOMS))),
+       st.lists(st.tuples(st.floats(-1, 11), st.floats(-1, 9), st.floats(0.2, 1.2), st.floats(-4, 4)),
+                min_size=1, max_size=12),
+       st.booleans())
+def test_sign_visibility_is_the_per_point_loops_verdict(room_i, raw_tables, with_pantry):
+    from backend.store.validation import _Room, _SignViews
+    walls = [list(map(float, w)) for w in ROOMS[room_i]]
+    tables = [{"number": i + 1, "x": x, "y": y, "radius": r, "sign_yaw": yaw} for i, (x, y, r, yaw) in enumerate(raw_tables)]
+    pantry = {"x": 5.0, "y": 7.2, "yaw": -math.pi / 2, "width": 0.9, "depth": 0.9} if with_pantry else None
+    room = _Room(walls)
+    views = _SignViews(room, walls, tables, pantry)
+    for t in tables:
+        assert views.from_some_aisle(t) == _visible_by_the_loop(t, room, walls, tables, pantry), t
+
+
+def test_a_map_of_999_packed_tables_gets_the_loops_verdicts():
+    # A tester's map (unauthenticated POST /api/map/validate) took 52 s of CPU in the loop: 999
+    # tables at 0.5 m spacing in a walled room. Speed is bench/'s business; this checks the verdicts.
+    from backend.store.validation import _Room, _SignViews
+    tables = [{"number": i + 1, "x": 1 + (i % 37) * 0.5, "y": 1 + (i // 37) * 0.5, "radius": 0.2,
+               "sign_height": 1.3, "sign_yaw": 0.0} for i in range(999)]
+    walls = [[0.0, 0.0, 20.0, 0.0], [20.0, 0.0, 20.0, 15.0], [20.0, 15.0, 0.0, 15.0], [0.0, 15.0, 0.0, 0.0]]
+    problems = validate_map({"tables": tables, "walls": walls})
+    hidden = {p["table"] for p in problems if p["kind"] == "sign_hidden"}
+    room, views = _Room(walls), _SignViews(_Room(walls), walls, tables, None)
+    for t in tables[::25] + tables[37 * 13:37 * 13 + 37:6]:      # the edges and the packed middle
+        assert (t["number"] not in hidden) == _visible_by_the_loop(t, room, walls, tables, None)
+    assert 0 < len(hidden) < len(tables)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.sampled_from(range(len(ROOMS))),
+       st.lists(st.tuples(st.floats(-2, 12), st.floats(-2, 10), st.sampled_from([0.0, 0.0, 0.3, 1.0])), max_size=40),
+       st.lists(st.sampled_from([(0.0, 3.0), (10.0, 2.0), (5.0, 6.0), (5.0, 4.0), (2.5, 0.0)]), max_size=5))
+def test_contains_all_is_contains_point_by_point(room_i, pts, on_walls):
+    from backend.store.validation import _Room
+    room = _Room([list(map(float, w)) for w in ROOMS[room_i]])
+    points = [(x, y) for x, y, _ in pts] + list(on_walls)        # points exactly on a wall too
+    margins = [m for _, _, m in pts] + [0.0] * len(on_walls)
+    assert room.contains_all(points, margins) == [room.contains(p, margin=m) for p, m in zip(points, margins)]
