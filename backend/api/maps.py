@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Header, Query, Response
+from pydantic import ValidationError
 
 from backend.api.deps import SQLITE_INT_MAX, ApiError, MapVersionPath, BusDep, DbDep, Editor, FleetDep, Reader
 from backend.api.mapedit import apply_edit, parse_if_match, set_etag
@@ -91,7 +92,21 @@ def diff(db: DbDep, _: Reader, from_: Annotated[int, Query(alias="from", ge=1, l
     return map_repo.diff(_load(db, from_), _load(db, to))
 
 
-@router.post("/validate", response_model=ValidationResult, summary="Check a map without storing anything")
+@router.post("/validate", response_model=ValidationResult, summary="Check a map without storing anything",
+             description="The checks `PUT /api/map` makes, field types and ranges included: `ok` here means the "
+                         "same body would be stored.")
 def validate(_: Reader, body: Annotated[Any, Body()]) -> dict:
-    problems = validate_map(body)
+    try:
+        new = MapImport.model_validate(body).model_dump(exclude={"version", "message"})
+    except ValidationError as exc:
+        # What PUT would answer 422 for, one problem per field, then the geometry of what there is.
+        problems = [{"kind": "invalid", "message": _schema_message(e)} for e in exc.errors()[:50]]
+        geometry = validate_map(body)
+        return {"ok": False, "problems": problems + [p for p in geometry if p["kind"] != "invalid"]}
+    problems = validate_map(new)
     return {"ok": not problems, "problems": problems}
+
+
+def _schema_message(error: dict) -> str:
+    where = ".".join(str(part) for part in error.get("loc", ())) or "map"
+    return f"{where}: {error.get('msg', 'invalid')}"

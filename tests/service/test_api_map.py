@@ -414,3 +414,25 @@ def test_an_unknown_table_or_tag_is_a_404_naming_it(svc):
     for path, name in [("/api/tables/77", "table 77"), ("/api/tags/ABCDEF", "tag ABCDEF")]:
         r = svc.client.patch(path, json={"x": 1.0}, headers=svc.auth("editor"))
         assert r.status_code == 404 and name in r.json()["detail"] and "None" not in r.json()["detail"], r.text
+
+
+# Regression: validate ran only the geometry checks, so it said ok for maps PUT refuses (a tester's
+# table 1000, tag uid "zz-not-hex", 300-character name, 3 m signs, a misspelt "tabels").
+@pytest.mark.parametrize("change,fragment", [
+    (lambda m: m["tables"][0].update(number=1000), "tables.0.number"),
+    (lambda m: m["tags"][0].update(uid="zz-not-hex"), "tags.0.uid"),
+    (lambda m: m.update(name="n" * 300), "name"),
+    (lambda m: m.update(sign_diameter=3.0), "sign_diameter"),
+    (lambda m: m.update(tabels=[]), "tabels"),
+])
+def test_validate_says_ok_exactly_when_put_would_store_the_map(svc, change, fragment):
+    import copy
+    good = room_map()
+    assert svc.client.post("/api/map/validate", json=good).json() == {"ok": True, "problems": []}
+    bad = copy.deepcopy(good)
+    change(bad)
+    before = svc.snapshot()
+    v = svc.client.post("/api/map/validate", json=bad).json()
+    assert v["ok"] is False and any(fragment in p["message"] for p in v["problems"]), v
+    assert svc.client.put("/api/map", json=bad, headers=svc.auth("editor")).status_code == 422
+    assert svc.snapshot() == before
