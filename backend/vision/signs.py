@@ -14,7 +14,12 @@ Design (what is printed is what is read: the reader's templates come from `rende
   vector font: every machine with the pinned OpenCV draws exactly the same glyphs), except the
   zero, drawn as a plain oval because Hershey's slashed zero reads as an 8 from a few metres. The layout
   depends only on the number of digits (Hershey digits are monospaced), so a digit count fixes the
-  text box: it is scaled to fit inside 0.95 of the inner disk.
+  text box: it is scaled to fit inside 0.95 of the inner disk, no taller than the disk's radius.
+  Three-digit numbers are condensed to `THREE_DIGIT_WIDTH` (0.8) of the font's width: the box's
+  diagonal, not its height, limits them, so condensed they print as tall as one- and two-digit
+  numbers (24.3 instead of 20.6 px on a 64-px sign). Read at 2–4 m they were the reader's hardest
+  case: 0.83 → 0.87 of them read, none misread (`bench/reports/vision.md`). Signs printed for
+  three-digit tables before 2026-12-15 must be reprinted.
 * Double-sided: the back face is printed as a second, unmirrored copy glued back to back with the
   same "up", so a camera behind the sign reads the number directly (never mirrored). `synth`
   renders the back face that way.
@@ -33,6 +38,8 @@ RING_HUE_OPENCV = 140
 RING_INNER_RATIO = 0.76
 #: The text box is kept inside this fraction of the inner disk radius.
 TEXT_RADIUS_RATIO = 0.95
+#: Three-digit numbers are drawn condensed to this fraction of the font's width (see the module doc).
+THREE_DIGIT_WIDTH = 0.8
 DEFAULT_DIAMETER_M = 0.30
 MIN_NUMBER, MAX_NUMBER = 1, 999
 
@@ -101,7 +108,7 @@ def _text_canvas(text: str) -> np.ndarray:
 def text_box(n_digits: int, radius_px: float) -> tuple[float, float]:
     """(width, height) in pixels of the text box of an `n_digits` number on a sign of outer radius `radius_px`."""
     canvas = _text_canvas("8" * n_digits)
-    aspect = canvas.shape[1] / canvas.shape[0]
+    aspect = canvas.shape[1] / canvas.shape[0] * (THREE_DIGIT_WIDTH if n_digits == 3 else 1.0)
     r_in = RING_INNER_RATIO * radius_px
     height = min(r_in, 2.0 * TEXT_RADIUS_RATIO * r_in / np.hypot(aspect, 1.0))
     return aspect * height, height

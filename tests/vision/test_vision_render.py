@@ -37,6 +37,23 @@ def test_sign_rejects_bad_numbers(bad):
         render_sign(bad, 64)
 
 
+def test_every_digit_count_prints_as_tall_as_the_disk_allows_inside_the_read_disk():
+    # Three-digit numbers are condensed (signs.THREE_DIGIT_WIDTH) so their diagonal fits: before,
+    # they printed 15 % shorter than two-digit numbers and were the hardest to read at 2-4 m.
+    from backend.vision.signs import TEXT_RADIUS_RATIO, text_box
+    r = 32.0
+    r_in = RING_INNER_RATIO * r
+    for k in (1, 2, 3):
+        w, h = text_box(k, r)
+        assert h == pytest.approx(r_in)                                        # as tall as allowed
+        assert np.hypot(w / 2, h / 2) <= TEXT_RADIUS_RATIO * r_in + 1e-9          # and inside the disk
+    def ink_rows(n):
+        ink = render_sign(n, 640)[..., :3].min(axis=2) < 128
+        rows = np.flatnonzero((ink & (np.hypot(*np.mgrid[-319.5:320, -319.5:320]) < r_in * 10)).any(axis=1))
+        return np.ptp(rows) + 1
+    assert ink_rows(888) == pytest.approx(ink_rows(88), rel=0.02) == pytest.approx(ink_rows(8), rel=0.02)
+
+
 def test_sheet_is_physical_size_at_300_dpi():
     sheet = render_sheet([1, 2, 3], diameter_m=0.1, dpi=300, columns=2)
     d_px = round(0.1 * 300 / 0.0254)
