@@ -105,6 +105,34 @@ def _sheet(numbers: list[int], diameters: dict[int, float], dpi: int = SHEET_DPI
     return buf.tobytes()
 
 
+def plan_sheets(numbers: list[int], diameters: dict[int, float], dpi: int) -> list[list[int]]:
+    """The tables, in order, in as few sheets as `sheet.png` will render (each ≤ MAX_SHEET_SIGNS and
+    ≤ MAX_SHEET_PIXELS): a 0.30 m sign at 300 dpi is 3543 px, so two to an A2 page."""
+    sheets: list[list[int]] = []
+    for n in numbers:
+        if sheets:
+            trial = sheets[-1] + [n]
+            _, cell, cols, rows = _layout(trial, diameters, dpi)
+            if len(trial) <= MAX_SHEET_SIGNS and cell * cell * cols * rows <= MAX_SHEET_PIXELS:
+                sheets[-1] = trial
+                continue
+        sheets.append([n])
+    return sheets
+
+
+@router.get("/sheets", summary="The print sheets that hold every table's sign (links to sheet.png)")
+def sheets(db: DbDep, _: Reader, dpi: int = Query(SHEET_DPI, ge=50, le=600, description="print resolution")) -> dict:
+    with db.read() as conn:
+        try:
+            m = map_repo.load(conn)
+        except map_repo.MapNotFound as exc:
+            raise ApiError(404, str(exc)) from None
+    known = {t["number"]: t.get("sign_diameter") or m["sign_diameter"] for t in m["tables"]}
+    planned = plan_sheets(sorted(known), known, dpi)
+    return {"dpi": dpi, "sheets": [{"tables": group, "url": f"/api/signs/sheet.png?tables={','.join(map(str, group))}"
+                                                           f"&dpi={dpi}"} for group in planned]}
+
+
 @router.get("/sheet.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
 async def sheet_png(db: DbDep, _: Reader, tables: str | None = Query(None, description="e.g. 1,2,3; default all"),
                     dpi: int = Query(SHEET_DPI, ge=50, le=600, description="print resolution")) -> Response:

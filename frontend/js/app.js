@@ -225,6 +225,29 @@ function startEditing() {
   setTool('select');
   fillPantryForms();
   renderDraft();
+  loadSignSheets();
+}
+
+// A 0.30 m sign at 300 dpi is 3543 px: two fit an A2 sheet, so the server plans the sheets.
+async function loadSignSheets() {
+  const box = $('#sign-sheets .links');
+  try {
+    const { data } = await api.get('/api/signs/sheets');
+    box.replaceChildren();
+    box.classList.remove('muted');
+    (data.sheets || []).forEach((sheet, i) => {
+      if (i) box.append(' · ');
+      const a = document.createElement('a');
+      a.href = sheet.url;
+      a.target = '_blank';
+      a.rel = 'noopener';
+      a.textContent = `sheet ${i + 1} (table${sheet.tables.length > 1 ? 's' : ''} ${sheet.tables.join(', ')})`;
+      box.append(a);
+    });
+    if (!(data.sheets || []).length) box.textContent = 'the map has no tables yet';
+  } catch (err) {
+    box.textContent = `not available: ${err.message || err}`;
+  }
 }
 
 function stopEditing(force = false) {

@@ -267,6 +267,20 @@ def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page
     page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=30000)
 
 
+def test_the_editor_links_print_sheets_that_hold_every_table(page, service):
+    # Regression: the one "print all" link asked for all 14 demo signs on one sheet, which the
+    # server refuses (two 0.30 m signs fit an A2 page at 300 dpi).
+    import urllib.parse
+    m = active_map(service)
+    start_editing(page, service)
+    page.wait_for_selector("#sign-sheets a", timeout=30000)
+    hrefs = page.eval_on_selector_all("#sign-sheets a", "els => els.map(a => a.getAttribute('href'))")
+    tables = [int(n) for h in hrefs
+              for n in urllib.parse.parse_qs(urllib.parse.urlparse(h).query)["tables"][0].split(",")]
+    assert sorted(tables) == sorted(t["number"] for t in m["tables"])
+    assert len(hrefs) > 1 and all(h.startswith("/api/signs/sheet.png?") for h in hrefs)
+
+
 def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, artifacts_dir):
     m = active_map(service)
     t, other = m["tables"][2], m["tables"][3]

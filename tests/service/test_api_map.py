@@ -436,3 +436,19 @@ def test_validate_says_ok_exactly_when_put_would_store_the_map(svc, change, frag
     assert v["ok"] is False and any(fragment in p["message"] for p in v["problems"]), v
     assert svc.client.put("/api/map", json=bad, headers=svc.auth("editor")).status_code == 422
     assert svc.snapshot() == before
+
+
+def test_sign_sheets_plan_every_table_onto_sheets_the_server_renders(svc):
+    # Regression: the dashboard linked one sheet of every table, refused past two 0.30 m signs at 300 dpi.
+    import urllib.parse
+    tables = sorted(t["number"] for t in svc.client.get("/api/map").json()["tables"])
+    assert svc.client.get("/api/signs/sheet.png").status_code == 422       # all on one sheet: too big
+    plan = svc.client.get("/api/signs/sheets").json()
+    groups = [s["tables"] for s in plan["sheets"]]
+    assert [n for g in groups for n in g] == tables and all(len(g) == 2 for g in groups[:-1])
+    low = svc.client.get("/api/signs/sheets?dpi=60").json()["sheets"]       # at 60 dpi all fit on one
+    assert [s["tables"] for s in low] == [tables]
+    r = svc.client.get(low[0]["url"])
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    q = urllib.parse.parse_qs(urllib.parse.urlparse(plan["sheets"][-1]["url"]).query)
+    assert q["dpi"] == ["300"] and [int(n) for n in q["tables"][0].split(",")] == groups[-1]
