@@ -19,6 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from backend.api import api_router
+from backend.api.bodylimit import BodySizeLimit
 from backend.api.deps import ApiError, api_error_response, jsonable
 from backend.api.throttle import LoginThrottle
 from backend.api.ws import StreamRegistry
@@ -301,6 +302,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.login_throttle = LoginThrottle(burst=settings.login_burst, refill_s=settings.login_refill_s)
     app.state.ws_streams = StreamRegistry()
 
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:  # closed unless origins are configured
         app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_credentials=True,
                            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],

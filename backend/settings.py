@@ -56,9 +56,12 @@ class Settings:
     ws_rate_hz: float = 20.0
     ws_max_rate_hz: float = 62.5
     ws_flow_control: bool = True
+    max_body_bytes: int = 8 * 2 ** 20                   # larger request bodies are answered 413
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if isinstance(self.max_body_bytes, bool) or not isinstance(self.max_body_bytes, int) or self.max_body_bytes < 2 ** 16:
+            raise SettingsError(f"max_body_bytes must be at least 65536 (a map is about 200 kB); got {self.max_body_bytes!r}")
         for name in ("port", "viz_port"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:

@@ -452,3 +452,21 @@ def test_sign_sheets_plan_every_table_onto_sheets_the_server_renders(svc):
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     q = urllib.parse.parse_qs(urllib.parse.urlparse(plan["sheets"][-1]["url"]).query)
     assert q["dpi"] == ["300"] and [int(n) for n in q["tables"][0].split(",")] == groups[-1]
+
+
+def test_a_body_larger_than_the_limit_is_a_413_and_stores_nothing(svc):
+    # uvicorn sets no limit and reads are open by default: a huge body was parsed whole.
+    from backend.api.bodylimit import MAX_BODY_BYTES
+    before = svc.snapshot()
+    big = b'{"name": "' + b"x" * (MAX_BODY_BYTES + 1) + b'"}'
+    r = svc.client.post("/api/map/validate", content=big, headers={"content-type": "application/json"})
+    assert r.status_code == 413 and "larger than" in r.json()["detail"]
+    def chunks():                       # no Content-Length: counted as it arrives
+        yield b'{"name": "'
+        for _ in range(9):
+            yield b"x" * 2 ** 20
+        yield b'"}'
+    r = svc.client.put("/api/map", content=chunks(), headers={**svc.auth("editor"), "content-type": "application/json"})
+    assert r.status_code == 413
+    assert svc.snapshot() == before
+    assert svc.client.post("/api/map/validate", json={"tables": []}).status_code == 200   # small ones still pass
