@@ -187,6 +187,7 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
         source = iter(events)
     else:
         source = read_log(logdir, load_images=vision)
+    camera_faults: list[str] = []
     for ev in source:
         first_t = ev.t if first_t is None else first_t
         last_t = ev.t
@@ -194,6 +195,9 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
         if name == "Truth":
             truth.append((ev.t, ev.x, ev.y, ev.yaw))
             continue
+        if name == "DeviceFault" and ev.device == "camera":
+            # a frame the log names but that is missing or unreadable: said once in the summary
+            camera_faults.append(ev.message)
         if name == "StereoFrame" and located is not None:
             signs = next(located)
             if signs is None or isinstance(signs, Exception):
@@ -216,16 +220,19 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
     return ReplayResult(logdir, poses, np.array(truth, dtype=float).reshape(-1, 4),
                         list(loc.estimator.fixes), loc.diagnostics(), map_file,
                         0.0 if first_t is None else last_t - first_t, wall,
-                        frames=loc.counters["frames"], start_t=first_t or 0.0)
+                        frames=loc.counters["frames"], start_t=first_t or 0.0,
+                        extra={"camera_faults": len(camera_faults), "first_camera_fault": next(iter(camera_faults), None)})
 
 
 def write_poses(poses: list[dict], path) -> None:
+    """Poses as JSON lines, written whole or not at all (a half file would fail `evaluate` later)."""
+    from backend.files import written_whole
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", encoding="utf-8") as fh:
+    with written_whole(path) as scratch, scratch.open("w", encoding="utf-8") as fh:
         for p in poses:
             fh.write(json.dumps({k: p[k] for k in ("t", "x", "y", "yaw", "cov", "mode", "sources")},
-                                separators=(",", ":")) + "\n")
+                                separators=(",", ":"), allow_nan=False) + "\n")
 
 
 def read_poses(path) -> list[dict]:
@@ -236,10 +243,14 @@ def read_poses(path) -> list[dict]:
                 continue
             try:
                 p = json.loads(line)
-                for k in ("t", "x", "y", "yaw"):
-                    float(p[k])
-                if len(p["cov"]) != 9:
+                if not isinstance(p, dict):
+                    raise ValueError("a pose line is a JSON object")
+                cov = p["cov"]
+                if not isinstance(cov, list) or len(cov) != 9:
                     raise ValueError("cov must have 9 numbers")
+                for k, v in [(k, p[k]) for k in ("t", "x", "y", "yaw")] + [("cov", c) for c in cov]:
+                    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                        raise ValueError(f"{k} must be a finite number, got {v!r}")
             except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
                 raise EvaluationError(f"{path}:{n}: not a pose line ({exc})") from None
             out.append(p)
@@ -484,7 +495,21 @@ def plot(path, map_file: dict | None, truth: np.ndarray, poses: list[dict], fixe
         cv2.line(img, (10, y - 4), (30, y - 4), colour, 3)
         cv2.putText(img, label, (36, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA)
     path = Path(path)
+    check_plot_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
-        raise EvaluationError(f"cannot write the plot to {path}")
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise EvaluationError(f"cannot encode the plot for {path}")
+    from backend.files import written_whole
+    with written_whole(path) as scratch:
+        scratch.write_bytes(buf.tobytes())
     return path
+
+
+def check_plot_path(path) -> None:
+    """The plot is a PNG: refuse another name, or a directory, before minutes of replay."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise EvaluationError(f"the plot is a PNG: give a file name ending in .png, not {path.name!r}")
+    if path.is_dir():
+        raise EvaluationError(f"{path} is a directory; give a file name ending in .png")

@@ -110,7 +110,8 @@ def parse_line(obj: Any, logdir: Path, load_images: bool = True):
         if not load_images:
             return StereoFrame(t, np.empty((0, 0, 3), np.uint8), np.empty((0, 0, 3), np.uint8),
                                source=(rel_left, rel_right))
-        images = [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in paths]
+        # (no imread of a missing file: OpenCV would print its own warning for each one)
+        images = [cv2.imread(str(p), cv2.IMREAD_COLOR) if p.is_file() else None for p in paths]
         for rel, img in zip((rel_left, rel_right), images):
             if img is None:
                 return DeviceFault(t, "camera", f"stereo frame {rel!r} is missing or unreadable")

@@ -204,9 +204,11 @@ def _record_sim(args, out: Path) -> int:
                 writer.write(Truth(event.t, x, y, yaw))
 
         files = {"map.json": json.dumps(map_file, indent=2)}
-        code = _run_recording(args, out, devices, robot, files=files, tap=truth)
+        # Up front, as the --config path does: a recording stopped by a signal (docker stop) or a
+        # crash is still a log replay can read.
+        out.mkdir(parents=True, exist_ok=True)
         write_calibration(out / robot.get("calibration", "calib.yaml"))
-        return code
+        return _run_recording(args, out, devices, robot, files=files, tap=truth)
     finally:
         sim.close()
 
@@ -217,7 +219,10 @@ def _run_recording(args, out: Path, devices, robot, files=None, tap=None) -> int
 
     stop = threading.Event()
     in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if in_main else None
+    # Ctrl-C and SIGTERM (what docker stop and systemd send) end the recording the same way:
+    # devices closed, the log flushed, the summary printed.
+    previous = ({sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+                if in_main else None)
     writer = LogWriter(out, robot_file=robot, files=files)
     started = time.monotonic()
     try:
@@ -228,8 +233,8 @@ def _run_recording(args, out: Path, devices, robot, files=None, tap=None) -> int
     finally:
         devices.close()
         writer.close()
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
+        for sig, handler in (previous or {}).items():
+            signal.signal(sig, handler)
     result = {"out": str(out), "seconds": round(time.monotonic() - started, 3), "lines": counts,
               "devices": {name: {"connected": h["connected"], "frames": h["frames"], "errors": h["errors"],
                                  "last_error": h.get("last_error")}

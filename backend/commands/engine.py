@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from backend.commands import CliError, emit
@@ -60,17 +61,27 @@ def cmd_replay(args) -> int:
                "speed_x_realtime": res.log_duration / res.wall_time if res.wall_time > 0 else None,
                "frames": res.frames, "mode": res.diagnostics["mode"],
                "accepted": res.diagnostics["accepted"], "rejected": res.diagnostics["rejected"]}
+    faults = res.extra.get("camera_faults", 0)
+    summary["camera_faults"] = faults
+    if faults:
+        print(f"tableside replay: warning: {faults} stereo frame(s) of the log were missing or unreadable and were "
+              f"skipped (first: {res.extra.get('first_camera_fault')})", file=sys.stderr)
     emit(summary, args.json, f"{len(res.poses)} poses → {args.out} "
                              f"({res.log_duration:.1f} s of log in {res.wall_time:.1f} s)")
     return 0
 
 
 def cmd_evaluate(args) -> int:
-    from backend.evaluation import (EvaluationError, aggregate, load_log_files, plot, public, read_poses,
-                                    read_truth, score)
+    from backend.evaluation import (EvaluationError, aggregate, check_plot_path, load_log_files, plot, public,
+                                    read_poses, read_truth, score)
 
     if args.poses and len(args.poses) != len(args.logdirs):
         raise CliError(f"--poses needs one file per LOGDIR ({len(args.logdirs)}), got {len(args.poses)}")
+    if args.plot:
+        try:
+            check_plot_path(args.plot)
+        except EvaluationError as exc:
+            raise CliError(str(exc)) from None
     runs = []
     first = None
     for i, logdir in enumerate(args.logdirs):

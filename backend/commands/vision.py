@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from backend.commands import CliError, emit
+from backend.files import written_whole
 
 
 def _read_image(path: str, what: str = "image"):
@@ -21,9 +22,22 @@ def _read_image(path: str, what: str = "image"):
     img = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if img is None:
         raise CliError(f"{what} {path} is not an image OpenCV can read (corrupt or truncated?)")
-    if data[:8].tobytes() == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-16:].tobytes():
+    if data[:8].tobytes() == b"\x89PNG\r\n\x1a\n" and not _png_has_end(data.tobytes()):
         raise CliError(f"{what} {path} is a truncated PNG")
     return img
+
+
+def _png_has_end(data: bytes) -> bool:
+    """Whether the PNG's chunks run to an IEND chunk (OpenCV decodes a truncated PNG's first rows
+    without complaint). Walked chunk by chunk: bytes after IEND (some tools append them) are fine."""
+    import struct
+    pos = 8
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        if kind == b"IEND":
+            return True
+        pos += 12 + length
+    return False
 
 
 def png_with_physical_size(png: bytes, px_per_metre: float) -> bytes:
@@ -52,7 +66,15 @@ def _write_png(path: str, img, px_per_metre: float | None = None) -> None:
     data = buf.tobytes()
     if px_per_metre is not None:
         data = png_with_physical_size(data, px_per_metre)
-    p.write_bytes(data)
+    with written_whole(p) as scratch:
+        scratch.write_bytes(data)
+
+
+def _check_output(path: Path) -> None:
+    if path.is_dir():
+        raise CliError(f"{path} is a directory; give a file name")
+    if not path.parent.is_dir():
+        raise CliError(f"directory {path.parent} does not exist")
 
 
 def _numbers(arg):
@@ -106,23 +128,43 @@ def cmd_sheet(args) -> int:
 def cmd_detect(args) -> int:
     from backend.vision.locate import detect
     img = _read_image(args.image)
-    dets = detect(img, numbers=_numbers(args.numbers))
+    try:
+        dets = detect(img, numbers=_numbers(args.numbers))
+    except ValueError as exc:   # e.g. an image too small to hold a sign
+        raise CliError(f"{args.image}: {exc}") from None
     out = [d.to_json() for d in dets]
     emit(out, args.json, "\n".join(f"{o['number']} at {o['center_px']} r={o['radius_px']}" for o in out) or "no signs")
     return 0
 
 
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp"}
+
+
 def _pairs_in(directory: str):
+    """(name, left, right) for every NAME_left.<image> with its NAME_right.<image> in `directory`.
+    Files that are not images (NAME_right.bak, NAME_left.json) are not candidates; a name with two
+    left or two right images is an error, not a silent pick."""
     d = Path(directory)
     if not d.is_dir():
         raise CliError(f"--pairs {directory} is not a directory")
+    eyes: dict[str, dict[str, list[Path]]] = {}
+    for f in d.iterdir():
+        if not f.is_file() or f.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        for eye in ("left", "right"):
+            if f.stem.endswith("_" + eye):
+                eyes.setdefault(f.stem[: -len(eye) - 1], {"left": [], "right": []})[eye].append(f)
     pairs = []
-    for left in sorted(d.glob("*_left.*")):
-        name = left.name[: left.name.rindex("_left.")]
-        rights = sorted(d.glob(f"{name}_right.*"))
+    for name in sorted(eyes):
+        lefts, rights = sorted(eyes[name]["left"]), sorted(eyes[name]["right"])
+        if not lefts:
+            continue   # a right image alone is not a pair (and not worth failing the run)
+        for eye, files in (("left", lefts), ("right", rights)):
+            if len(files) > 1:
+                raise CliError(f"{name} has {len(files)} {eye} images ({', '.join(f.name for f in files)}); keep one")
         if not rights:
-            raise CliError(f"{left.name} has no matching {name}_right image")
-        pairs.append((name, str(left), str(rights[0])))
+            raise CliError(f"{lefts[0].name} has no matching {name}_right image")
+        pairs.append((name, str(lefts[0]), str(rights[0])))
     if not pairs:
         raise CliError(f"no NAME_left.png / NAME_right.png pairs in {directory}")
     return pairs
@@ -183,7 +225,7 @@ def cmd_disparity(args) -> int:
         raise CliError(f"directory {out.parent} does not exist")
     # Written to exactly the path given: np.save(path) would append ".npy" to any other name
     # and the reported file would not exist.
-    with open(out, "wb") as fh:
+    with written_whole(out) as scratch, open(scratch, "wb") as fh:
         np.save(fh, d)
     valid = float(np.isfinite(d).mean())
     emit({"out": str(out), "shape": list(d.shape), "valid_fraction": round(valid, 4)}, args.json,
@@ -198,6 +240,12 @@ def cmd_calibrate(args) -> int:
     if not m:
         raise CliError("--board must be COLSxROWS of inner corners, e.g. 9x6")
     board = (int(m.group(1)), int(m.group(2)))
+    outputs = [Path(args.out)]
+    if args.camera_info:
+        base = Path(args.camera_info)
+        outputs += [base.with_name(base.name + "_left.yaml"), base.with_name(base.name + "_right.yaml")]
+    for out in outputs:   # before minutes of corner finding, and before any of them is written
+        _check_output(out)
     pairs = [(_read_image(lp, "left image"), _read_image(rp, "right image")) for _n, lp, rp in _pairs_in(args.pairs)]
     try:
         calib, report = calibrate_stereo(pairs, board=board, square_m=args.square)
@@ -205,8 +253,7 @@ def cmd_calibrate(args) -> int:
         raise CliError(str(exc)) from None
     calib.save(args.out)
     if args.camera_info:
-        base = Path(args.camera_info)
-        calib.save_camera_info(base.with_name(base.name + "_left.yaml"), base.with_name(base.name + "_right.yaml"))
+        calib.save_camera_info(outputs[1], outputs[2])
     report["out"] = args.out
     emit(report, args.json, f"reprojection error {report['rms_px']:.3f} px over {report['pairs_used']} pairs; "
                             f"baseline {report['baseline_m'] * 1000:.1f} mm; wrote {args.out}")

@@ -29,6 +29,9 @@ def _as_matrix(value, shape, name) -> np.ndarray:
     return arr.reshape(shape)
 
 
+MAX_BASELINE_M = 2.0
+
+
 @dataclass
 class StereoCalibration:
     image_width: int
@@ -57,10 +60,15 @@ class StereoCalibration:
                 raise CalibrationError(f"{name} holds non-finite values")
         if self.D1.size not in (0, 4, 5, 8, 12, 14) or self.D2.size not in (0, 4, 5, 8, 12, 14):
             raise CalibrationError("D1/D2 must hold 4, 5, 8, 12 or 14 distortion coefficients")
-        if abs(np.linalg.det(self.R) - 1.0) > 1e-3:
-            raise CalibrationError("R is not a rotation matrix")
+        if abs(np.linalg.det(self.R) - 1.0) > 1e-3 or not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-3):
+            raise CalibrationError("R is not a rotation matrix (RᵀR must be the identity, det R = 1)")
         if np.linalg.norm(self.T) <= 1e-6:
             raise CalibrationError("T (the baseline) is zero")
+        if np.linalg.norm(self.T) > MAX_BASELINE_M:
+            # The calibration file is in metres (DESIGN.md); a baseline of 120 is millimetres, and
+            # every position would come out 1000 times too far.
+            raise CalibrationError(f"T (the baseline) is {np.linalg.norm(self.T):g} m: the calibration is in "
+                                   f"metres (a robot's stereo baseline is centimetres; at most {MAX_BASELINE_M} m)")
         if self.K1[0, 0] <= 0 or self.K1[1, 1] <= 0 or self.K2[0, 0] <= 0 or self.K2[1, 1] <= 0:
             raise CalibrationError("focal lengths must be positive")
 
@@ -80,6 +88,8 @@ class StereoCalibration:
             raise CalibrationError(f"calibration file {path} does not exist")
         # OpenCV's parser raises (cv2.error, or SystemError from the binding) while opening a file
         # that is not valid YAML/XML: that is the user's mistake, so it must become a CalibrationError.
+        if path.stat().st_size == 0:
+            raise CalibrationError(f"calibration file {path} is empty")
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
         except (cv2.error, SystemError) as exc:
@@ -106,21 +116,29 @@ class StereoCalibration:
             raise CalibrationError(f"{path}: unreadable calibration ({exc})") from exc
         finally:
             fs.release()
-        return cls(**values)
+        try:
+            return cls(**values)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{path}: {exc}") from None   # which file, when there are several
 
     def save(self, path) -> None:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-        try:
-            fs.write("image_width", self.image_width)
-            fs.write("image_height", self.image_height)
-            fs.write("K1", self.K1)
-            fs.write("D1", self.D1.reshape(1, -1))
-            fs.write("K2", self.K2)
-            fs.write("D2", self.D2.reshape(1, -1))
-            fs.write("R", self.R)
-            fs.write("T", self.T.reshape(3, 1))
-        finally:
-            fs.release()
+        """The calibration file of DESIGN.md (OpenCV FileStorage YAML), written whole or not at all."""
+        from backend.files import written_whole
+        with written_whole(path) as scratch:
+            fs = cv2.FileStorage(str(scratch), cv2.FILE_STORAGE_WRITE)
+            if not fs.isOpened():
+                raise OSError(f"cannot write {path}")
+            try:
+                fs.write("image_width", self.image_width)
+                fs.write("image_height", self.image_height)
+                fs.write("K1", self.K1)
+                fs.write("D1", self.D1.reshape(1, -1))
+                fs.write("K2", self.K2)
+                fs.write("D2", self.D2.reshape(1, -1))
+                fs.write("R", self.R)
+                fs.write("T", self.T.reshape(3, 1))
+            finally:
+                fs.release()
 
     # ---------------------------------------------------------------- rectification
     @property
@@ -241,8 +259,10 @@ class StereoCalibration:
         }
 
     def save_camera_info(self, left_path, right_path) -> None:
+        from backend.files import written_whole
         for eye, path in (("left", left_path), ("right", right_path)):
-            Path(path).write_text(yaml.safe_dump(self.to_camera_info(eye), sort_keys=False))
+            with written_whole(path) as scratch:
+                scratch.write_text(yaml.safe_dump(self.to_camera_info(eye), sort_keys=False))
 
     @classmethod
     def from_camera_info(cls, left: dict, right: dict) -> "StereoCalibration":

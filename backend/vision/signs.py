@@ -41,6 +41,7 @@ TEXT_RADIUS_RATIO = 0.95
 #: Three-digit numbers are drawn condensed to this fraction of the font's width (see the module doc).
 THREE_DIGIT_WIDTH = 0.8
 DEFAULT_DIAMETER_M = 0.30
+MAX_SIGN_PX = 20_000
 MIN_NUMBER, MAX_NUMBER = 1, 999
 
 _FONT = cv2.FONT_HERSHEY_DUPLEX
@@ -136,6 +137,8 @@ def _render_text_sign(text: str, size_px: int) -> np.ndarray:
     size = int(size_px)
     if size < 16:
         raise ValueError("a sign needs at least 16 pixels")
+    if size > MAX_SIGN_PX:   # 20,000 px is 1.7 m at 300 dpi; larger is a typo, and gigabytes of memory
+        raise ValueError(f"a sign of {size} px is more than anyone prints (at most {MAX_SIGN_PX} px)")
     ss = int(max(1, min(4, 2048 // size)))  # supersample small signs for clean anti-aliased edges
     big = size * ss
     c = (big - 1) / 2.0
@@ -189,7 +192,9 @@ def render_sheet(numbers, diameter_m: float = DEFAULT_DIAMETER_M, dpi: int = 300
     d_px = int(round(diameter_m * px_per_m))
     margin = int(round(0.015 * px_per_m))
     label_h = int(round(0.012 * px_per_m))
-    columns = max(1, min(int(columns), len(nums)))
+    if int(columns) < 1:
+        raise ValueError(f"columns must be at least 1, got {columns}")
+    columns = min(int(columns), len(nums))
     rows = (len(nums) + columns - 1) // columns
     bar_h = int(round(0.02 * px_per_m))
     width = columns * (d_px + margin) + margin
