@@ -125,14 +125,37 @@ def cmd_sheet(args) -> int:
     return 0
 
 
+def _transparent_margin(path: str, img):
+    """For a cut-out (an RGBA image with transparent pixels on its border, such as `tableside sign`'s
+    own PNG, whose disk touches the edges only at four points): the picture on white with a white
+    margin, and the margin's width; else (img, 0).
+    A sign touching the image's edge counts as cut off and is never read, but around a cut-out
+    there is nothing, not an unseen rest of the sign."""
+    import cv2
+    rgba = cv2.imdecode(np.fromfile(path, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if rgba is None or rgba.ndim != 3 or rgba.shape[2] != 4 or rgba.shape[:2] != img.shape[:2]:
+        return img, 0
+    alpha = rgba[..., 3]
+    border = np.concatenate([alpha[0], alpha[-1], alpha[:, 0], alpha[:, -1]])
+    if alpha.max() == 0 or border.min() > 0:
+        return img, 0
+    a = (alpha.astype(np.float32) / float(np.iinfo(alpha.dtype).max))[..., None]
+    on_white = (img.astype(np.float32) * a + 255.0 * (1.0 - a) + 0.5).astype(np.uint8)
+    pad = max(8, int(0.1 * max(img.shape[:2])))
+    return cv2.copyMakeBorder(on_white, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(255, 255, 255)), pad
+
+
 def cmd_detect(args) -> int:
     from backend.vision.locate import detect
     img = _read_image(args.image)
+    img, pad = _transparent_margin(args.image, img)
     try:
         dets = detect(img, numbers=_numbers(args.numbers))
     except ValueError as exc:   # e.g. an image too small to hold a sign
         raise CliError(f"{args.image}: {exc}") from None
     out = [d.to_json() for d in dets]
+    for o in out:   # in the given image's pixels
+        o["center_px"] = [round(o["center_px"][0] - pad, 3), round(o["center_px"][1] - pad, 3)]
     emit(out, args.json, "\n".join(f"{o['number']} at {o['center_px']} r={o['radius_px']}" for o in out) or "no signs")
     return 0
 

@@ -209,3 +209,21 @@ def test_a_recording_stopped_by_sigterm_is_a_log_replay_can_read(tmp_path):
     assert proc.returncode == 0, stderr[-800:]
     assert json.loads(stdout.strip().splitlines()[-1])["lines"]   # the summary was printed
     assert main(["replay", str(out), "--out", str(tmp_path / "p.jsonl"), "--workers", "1"]) == 0
+
+
+@pytest.mark.parametrize("number,size", [(17, 1024), (738, 256), (5, 64)])
+def test_detect_reads_the_sign_file_that_sign_wrote(tmp_path, capsys, number, size):
+    # The first thing a user tries: the printable sign touches its image's edges, and a sign
+    # touching the edge counts as cut off. A cut-out (transparent border) is read on a margin.
+    png = tmp_path / "s.png"
+    assert main(["sign", str(number), "--out", str(png), "--size", str(size)]) == 0
+    capsys.readouterr()
+    assert main(["detect", str(png), "--json"]) == 0
+    (det,) = json.loads(capsys.readouterr().out)
+    assert det["number"] == number
+    assert det["center_px"] == pytest.approx([(size - 1) / 2] * 2, abs=0.05 * size / 64)
+    # The same pixels without the alpha channel: a sign cut by the frame for all detect knows.
+    opaque = tmp_path / "o.png"
+    cv2.imwrite(str(opaque), cv2.imread(str(png), cv2.IMREAD_COLOR))
+    assert main(["detect", str(opaque), "--json"]) == 0
+    assert all(d["number"] is None for d in json.loads(capsys.readouterr().out))
