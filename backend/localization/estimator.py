@@ -770,7 +770,8 @@ class Estimator:
             Si = np.linalg.inv(S)
         except np.linalg.LinAlgError:
             return False, float("inf"), len(z_res)
-        d2 = float(z_res @ Si @ z_res)
+        with np.errstate(over="ignore", invalid="ignore"):   # an absurd measurement: d2 = inf, refused below
+            d2 = float(z_res @ Si @ z_res)
         dof = len(z_res)
         if not math.isfinite(d2) or d2 > chi2_99(dof):
             return False, d2, dof
