@@ -199,6 +199,13 @@ def test_rfid_tags_make_it_precise():
     far = TagFix(run.t, "left", "deadbeef", run.pose[:2] + np.array([1.0, 0.0]), np.array([0.1, 0.05]))
     assert est.process(far) is False
     assert est.rejected[("rfid", "gate")] == 1
+    # A tag 1e300 m away (a corrupt map entry): refused the same way, without numpy overflow warnings.
+    import warnings
+    absurd = TagFix(run.t, "left", "deadbeef", np.array([1e300, -1e300]), np.array([0.1, 0.05]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert est.process(absurd) is False
+    assert est.rejected[("rfid", "gate")] == 2
 
 
 def test_bearing_heading_corrects_yaw():
