@@ -60,6 +60,8 @@ def check_database(path: str | Path, allow_newer: bool = False) -> int:
             recorded = conn.execute("SELECT version, name FROM schema_migrations ORDER BY version").fetchall()
         finally:
             conn.close()
+    except sqlite3.OperationalError as exc:   # locked, or a place SQLite may not write its -shm
+        raise BackupError(f"cannot read {path}: {exc}") from None
     except sqlite3.DatabaseError as exc:
         raise BackupError(f"{path} is not a Tableside database: {exc}") from None
     ours = {number: name for number, name, _ in available()}
@@ -84,12 +86,20 @@ def _scratch(beside: Path, tag: str) -> Path:
     return beside.parent / f".{beside.name}.{tag}-{os.getpid()}.tmp"
 
 
-def _remove(path: Path) -> None:
-    for p in (path, Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
+def _remove_sidecars(path: Path) -> None:
+    for p in (Path(f"{path}-wal"), Path(f"{path}-shm"), Path(f"{path}-journal")):
         try:
             p.unlink()
         except FileNotFoundError:
             pass
+
+
+def _remove(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+    _remove_sidecars(path)
 
 
 def backup_database(src: str | Path, dest: str | Path) -> int:
@@ -111,10 +121,14 @@ def backup_database(src: str | Path, dest: str | Path) -> int:
             target = sqlite3.connect(scratch)
             try:
                 source.backup(target)
+                # A copy of a WAL database is a WAL database, which cannot even be read from a
+                # read-only place (SQLite must create its -shm beside it): a backup is one file.
+                target.execute("PRAGMA journal_mode=DELETE")
             finally:
                 target.close()
         finally:
             source.close()
+        _remove_sidecars(dest)   # a stale dest-wal would be replayed onto the new backup
         os.replace(scratch, dest)
     except sqlite3.Error as exc:
         raise BackupError(f"backing up {src} to {dest} failed: {exc}") from None
@@ -139,6 +153,27 @@ def _sound(path: Path) -> sqlite3.Connection | None:
         return None
 
 
+def _check_target_is_ours(target: Path) -> None:
+    """A sound SQLite database at the target must be Tableside's (any version): another
+    application's database is not replaced. A damaged or empty one is (that is what restores are for)."""
+    live = _sound(target)
+    if live is None:
+        return
+    try:
+        tables = live.execute("SELECT count(*) FROM sqlite_master WHERE type='table'").fetchone()[0]
+    finally:
+        live.close()
+    if tables == 0:
+        return          # an empty database holds nothing to lose
+    try:
+        check_database(target, allow_newer=True)
+    except BackupError as exc:
+        if "not a Tableside database" in str(exc):
+            raise BackupError(f"{target} is another application's SQLite database: not overwriting it "
+                              f"(move it away, or restore to another path)") from None
+        raise
+
+
 def restore_database(backup: str | Path, target: str | Path) -> list[int]:
     """Replace the database at `target` by the backup, migrated to this code's schema. Returns the
     migrations applied to the backup's copy. BackupError, with `target` untouched, if anything fails
@@ -150,6 +185,7 @@ def restore_database(backup: str | Path, target: str | Path) -> list[int]:
         raise BackupError(f"{backup} is the database itself")
     if target.exists() and not _is_sqlite_file(target):
         raise BackupError(f"{target} exists and is not a database: not overwriting it (move it away first)")
+    _check_target_is_ours(target)
     scratch = _scratch(target, "restore")
     _remove(scratch)
     try:

@@ -207,3 +207,47 @@ def test_the_cli_reports_a_refused_restore_on_stderr_and_exits_non_zero(live, ot
     assert proc.returncode != 0
     assert "newer Tableside" in proc.stderr and "Traceback" not in proc.stderr
     assert dump(live) == before
+
+
+def test_a_backup_is_one_file_even_of_a_live_wal_database(live, tmp_path):
+    # A copy of a WAL database was itself WAL: reading it needed a writable directory for -shm.
+    db = Database(live)                      # the service keeps it open in WAL mode
+    try:
+        out = tmp_path / "bk.db"
+        backup_database(live, out)
+    finally:
+        db.close()
+    assert out.read_bytes()[18:20] == b"\x01\x01"    # the header's read/write versions: rollback journal, not WAL
+    assert check_database(out) == LATEST
+    assert not Path(f"{out}-wal").exists() and not Path(f"{out}-shm").exists()
+
+
+def test_a_stale_wal_beside_the_backup_path_is_not_replayed_onto_a_new_backup(live, other, tmp_path):
+    out = tmp_path / "bk.db"
+    backup_database(other, out)
+    conn = sqlite3.connect(out)              # a process that had the old backup open in WAL mode...
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("CREATE TABLE leftover(x)")
+    conn.commit()
+    stale = Path(f"{out}-wal").read_bytes()
+    conn.close()
+    Path(f"{out}-wal").write_bytes(stale)    # ...and crashed, leaving its WAL behind
+    backup_database(live, out)
+    assert user_names(out) == ["admin1", "editor1", "viewer1"]
+    c = sqlite3.connect(out)
+    assert "leftover" not in {r[0] for r in c.execute("SELECT name FROM sqlite_master")}
+    c.close()
+
+
+def test_restore_refuses_to_overwrite_another_applications_database(other, tmp_path):
+    theirs = tmp_path / "pos.db"
+    sqlite3.connect(theirs).executescript("CREATE TABLE sales(id INTEGER PRIMARY KEY, total REAL);"
+                                          "INSERT INTO sales VALUES (1, 99.5);")
+    before = dump(theirs)
+    with pytest.raises(BackupError, match="another application"):
+        restore_database(other, theirs)
+    assert dump(theirs) == before
+    empty = tmp_path / "empty.db"
+    sqlite3.connect(empty).execute("PRAGMA user_version=0")   # an SQLite file with no tables is fine
+    restore_database(other, empty)
+    assert user_names(empty) == ["bob"]
