@@ -105,18 +105,25 @@ def _sheet(numbers: list[int], diameters: dict[int, float], dpi: int = SHEET_DPI
     return buf.tobytes()
 
 
-def plan_sheets(numbers: list[int], diameters: dict[int, float], dpi: int) -> list[list[int]]:
-    """The tables, in order, in as few sheets as `sheet.png` will render (each ≤ MAX_SHEET_SIGNS and
-    ≤ MAX_SHEET_PIXELS): a 0.30 m sign at 300 dpi is 3543 px, so two to an A2 page."""
-    sheets: list[list[int]] = []
+def _fits(numbers: list[int], diameters: dict[int, float], dpi: int) -> bool:
+    _, cell, cols, rows = _layout(numbers, diameters, dpi)
+    return len(numbers) <= MAX_SHEET_SIGNS and cell * cell * cols * rows <= MAX_SHEET_PIXELS
+
+
+def plan_sheets(numbers: list[int], diameters: dict[int, float], dpi: int) -> list[tuple[list[int], int]]:
+    """(tables, dpi) of as few sheets as `sheet.png` will render, the tables in order (each sheet
+    ≤ MAX_SHEET_SIGNS and ≤ MAX_SHEET_PIXELS): a 0.30 m sign at 300 dpi is 3543 px, so two to an
+    A2 page. A sign too large for one page at `dpi` gets a sheet of its own at the highest dpi
+    that fits (a 2 m sign: 65 dpi)."""
+    sheets: list[tuple[list[int], int]] = []
     for n in numbers:
-        if sheets:
-            trial = sheets[-1] + [n]
-            _, cell, cols, rows = _layout(trial, diameters, dpi)
-            if len(trial) <= MAX_SHEET_SIGNS and cell * cell * cols * rows <= MAX_SHEET_PIXELS:
-                sheets[-1] = trial
-                continue
-        sheets.append([n])
+        if sheets and sheets[-1][1] == dpi and _fits(sheets[-1][0] + [n], diameters, dpi):
+            sheets[-1][0].append(n)
+            continue
+        d = dpi
+        while d > 50 and not _fits([n], diameters, d):
+            d -= 1
+        sheets.append(([n], d))
     return sheets
 
 
@@ -129,8 +136,9 @@ def sheets(db: DbDep, _: Reader, dpi: int = Query(SHEET_DPI, ge=50, le=600, desc
             raise ApiError(404, str(exc)) from None
     known = {t["number"]: t.get("sign_diameter") or m["sign_diameter"] for t in m["tables"]}
     planned = plan_sheets(sorted(known), known, dpi)
-    return {"dpi": dpi, "sheets": [{"tables": group, "url": f"/api/signs/sheet.png?tables={','.join(map(str, group))}"
-                                                           f"&dpi={dpi}"} for group in planned]}
+    return {"dpi": dpi, "sheets": [{"tables": group, "dpi": d,
+                                    "url": f"/api/signs/sheet.png?tables={','.join(map(str, group))}&dpi={d}"}
+                                   for group, d in planned]}
 
 
 @router.get("/sheet.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})

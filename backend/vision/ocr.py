@@ -272,6 +272,8 @@ SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
 _STAGE1_VIEWS = [int(np.argmin(np.abs(STAGE2_ROTATIONS - r))) for r in STAGE1_ROTATIONS]
 _CENTRE_VIEW = int(np.argmin(np.abs(STAGE2_ROTATIONS)))
 _ROTATION_CS = [(float(np.cos(r)), float(np.sin(r))) for r in STAGE2_ROTATIONS]
+# `_whole_sign` reuses stage 1's unrotated view as the fitted scale's: both must hold.
+assert READ_SCALES[0] == 1.0 and _CENTRE_VIEW in _STAGE1_VIEWS
 
 
 def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:

@@ -195,6 +195,7 @@ async function loadMap() {
     state.map = data;
     document.body.dataset.mapVersion = String(data.version);
     if (!state.editing) mapView.setMap(data);
+    else loadSignSheets();   // a saved edit may have added or removed tables
     svg.dataset.tables = String((data.tables || []).length);
   } catch (err) {
     if (err.status === 401) { showBanner('info', 'Log in to see the map.', 'This restaurant requires a login even to look.'); $('#login-dialog').showModal(); }
@@ -241,7 +242,8 @@ async function loadSignSheets() {
       a.href = sheet.url;
       a.target = '_blank';
       a.rel = 'noopener';
-      a.textContent = `sheet ${i + 1} (table${sheet.tables.length > 1 ? 's' : ''} ${sheet.tables.join(', ')})`;
+      a.textContent = `sheet ${i + 1} (table${sheet.tables.length > 1 ? 's' : ''} ${sheet.tables.join(', ')}`
+        + (sheet.dpi !== data.dpi ? `, ${sheet.dpi} dpi` : '') + ')';
       box.append(a);
     });
     if (!(data.sheets || []).length) box.textContent = 'the map has no tables yet';

@@ -454,6 +454,18 @@ def test_sign_sheets_plan_every_table_onto_sheets_the_server_renders(svc):
     assert q["dpi"] == ["300"] and [int(n) for n in q["tables"][0].split(",")] == groups[-1]
 
 
+def test_a_sign_too_large_for_a_page_gets_its_own_sheet_at_a_dpi_that_fits():
+    # A reviewer's case: a 0.45 m sign alone was linked at 300 dpi, which sheet.png refuses.
+    from backend.api.signs import MAX_SHEET_PIXELS, _layout, plan_sheets
+    diameters = {1: 0.30, 2: 0.30, 3: 2.0, 4: 0.30, 5: 0.45}
+    plan = plan_sheets([1, 2, 3, 4, 5], diameters, 300)
+    assert [g for g, _ in plan] == [[1, 2], [3], [4], [5]]
+    for group, dpi in plan:
+        _, cell, cols, rows = _layout(group, diameters, dpi)
+        assert cell * cell * cols * rows <= MAX_SHEET_PIXELS and 50 <= dpi <= 300
+    assert dict((g[0], d) for g, d in plan)[3] < 100 and plan[0][1] == 300
+
+
 def test_a_body_larger_than_the_limit_is_a_413_and_stores_nothing(svc):
     # uvicorn sets no limit and reads are open by default: a huge body was parsed whole.
     from backend.api.bodylimit import MAX_BODY_BYTES
