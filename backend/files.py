@@ -27,9 +27,22 @@ def written_whole(path: str | os.PathLike) -> Iterator[Path]:
         yield scratch
         if not scratch.exists():
             raise OSError(f"nothing was written to {path}")
+        fsync_path(scratch)          # the data on disk before the name points at it (power loss)
         os.replace(scratch, path)
+        fsync_path(path.parent)      # and the rename itself
     finally:
         try:
             scratch.unlink()
         except FileNotFoundError:
             pass
+
+
+def fsync_path(path: Path) -> None:
+    """Flush a file (or a directory entry) to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass   # some filesystems cannot fsync a directory; the rename is still atomic
+    finally:
+        os.close(fd)

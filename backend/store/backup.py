@@ -18,6 +18,7 @@ import os
 import sqlite3
 from pathlib import Path
 
+from backend.files import fsync_path
 from backend.store.migrate import MigrationError, available, migrate
 
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -129,7 +130,9 @@ def backup_database(src: str | Path, dest: str | Path) -> int:
         finally:
             source.close()
         _remove_sidecars(dest)   # a stale dest-wal would be replayed onto the new backup
+        fsync_path(scratch)
         os.replace(scratch, dest)
+        fsync_path(dest.parent)
     except sqlite3.Error as exc:
         raise BackupError(f"backing up {src} to {dest} failed: {exc}") from None
     finally:
@@ -215,7 +218,9 @@ def restore_database(backup: str | Path, target: str | Path) -> list[int]:
         # No sound database at the target (none yet, or a damaged one and its stale WAL): the
         # migrated copy replaces it as a file.
         _remove(target)
+        fsync_path(scratch)
         os.replace(scratch, target)
+        fsync_path(target.parent)
         return applied
     except MigrationError as exc:
         raise BackupError(f"{backup} cannot be brought to this code's schema: {exc}") from None
