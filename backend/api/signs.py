@@ -127,14 +127,19 @@ def plan_sheets(numbers: list[int], diameters: dict[int, float], dpi: int) -> li
     return sheets
 
 
-@router.get("/sheets", summary="The print sheets that hold every table's sign (links to sheet.png)")
-def sheets(db: DbDep, _: Reader, dpi: int = Query(SHEET_DPI, ge=50, le=600, description="print resolution")) -> dict:
+def _sign_diameters(db) -> dict[int, float]:
+    """Each table of the active map and its sign's diameter (the table's own, else the map's)."""
     with db.read() as conn:
         try:
             m = map_repo.load(conn)
         except map_repo.MapNotFound as exc:
             raise ApiError(404, str(exc)) from None
-    known = {t["number"]: t.get("sign_diameter") or m["sign_diameter"] for t in m["tables"]}
+    return {t["number"]: t.get("sign_diameter") or m["sign_diameter"] for t in m["tables"]}
+
+
+@router.get("/sheets", summary="The print sheets that hold every table's sign (links to sheet.png)")
+def sheets(db: DbDep, _: Reader, dpi: int = Query(SHEET_DPI, ge=50, le=600, description="print resolution")) -> dict:
+    known = _sign_diameters(db)
     planned = plan_sheets(sorted(known), known, dpi)
     return {"dpi": dpi, "sheets": [{"tables": group, "dpi": d,
                                     "url": f"/api/signs/sheet.png?tables={','.join(map(str, group))}&dpi={d}"}
@@ -144,12 +149,7 @@ def sheets(db: DbDep, _: Reader, dpi: int = Query(SHEET_DPI, ge=50, le=600, desc
 @router.get("/sheet.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
 async def sheet_png(db: DbDep, _: Reader, tables: str | None = Query(None, description="e.g. 1,2,3; default all"),
                     dpi: int = Query(SHEET_DPI, ge=50, le=600, description="print resolution")) -> Response:
-    with db.read() as conn:
-        try:
-            m = map_repo.load(conn)
-        except map_repo.MapNotFound as exc:
-            raise ApiError(404, str(exc)) from None
-    known = {t["number"]: t.get("sign_diameter") or m["sign_diameter"] for t in m["tables"]}
+    known = _sign_diameters(db)
     if tables:
         try:
             numbers = [int(s) for s in tables.split(",") if s.strip()]
