@@ -333,6 +333,7 @@ function field(name, labelText, value, attrs = {}) {
   const i = document.createElement('input');
   i.name = name;
   i.value = value ?? '';
+  i.defaultValue = i.value;   // what was shown: an untouched field is told apart by it
   for (const [k, v] of Object.entries({ type: 'number', step: '0.01', ...attrs })) i.setAttribute(k, v);
   l.appendChild(i);
   return l;
@@ -390,6 +391,9 @@ function renderSelectionForm() {
   box.appendChild(form);
 }
 
+// A blank field is not 0: Number('') is, and a cleared x moved a table to the origin.
+const typedNumber = (v) => (String(v ?? '').trim() === '' ? NaN : Number(v));
+
 function applySelectionForm(form) {
   const s = state.selected;
   const f = Object.fromEntries(new FormData(form));
@@ -398,22 +402,28 @@ function applySelectionForm(form) {
     if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return; }
     if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.'); return; }
     if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return; }
+    const before = state.draft.table(s.id);
+    // The sign's direction is shown in whole degrees: an untouched field keeps the stored radians.
+    const yawUntouched = form.elements.sign_yaw && f.sign_yaw === form.elements.sign_yaw.defaultValue;
     const fields = {
-      number, x: Number(f.x), y: Number(f.y), radius: Number(f.radius), sign_height: Number(f.sign_height),
-      sign_yaw: Math.round((Number(f.sign_yaw) / DEG) * 1e4) / 1e4,
-      sign_diameter: f.sign_diameter === '' ? null : Number(f.sign_diameter),
+      number, x: typedNumber(f.x), y: typedNumber(f.y), radius: typedNumber(f.radius), sign_height: typedNumber(f.sign_height),
+      sign_yaw: yawUntouched && before ? before.sign_yaw : Math.round((typedNumber(f.sign_yaw) / DEG) * 1e4) / 1e4,
+      sign_diameter: f.sign_diameter.trim() === '' ? null : typedNumber(f.sign_diameter),
       sign_colour: f.sign_colour.trim() === '' ? null : f.sign_colour.trim(),
     };
     for (const k of ['x', 'y', 'radius', 'sign_height', 'sign_yaw']) {
       if (!Number.isFinite(fields[k])) { showBanner('error', `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).'); return; }
     }
+    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) { showBanner('error', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.'); return; }
     state.draft.updateTable(s.id, fields);
     state.selected = { kind: 'table', id: number };
   } else {
     const uid = String(f.uid).trim().toUpperCase();
     if (!/^[0-9A-F]{2,32}$/.test(uid)) { showBanner('error', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.'); return; }
     if (uid !== s.id && state.draft.tag(uid)) { showBanner('error', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.'); return; }
-    state.draft.updateTag(s.id, { uid, x: Number(f.x), y: Number(f.y) });
+    const x = typedNumber(f.x), y = typedNumber(f.y);
+    if (!Number.isFinite(x) || !Number.isFinite(y)) { showBanner('error', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.'); return; }
+    state.draft.updateTag(s.id, { uid, x, y });
     state.selected = { kind: 'tag', id: uid };
   }
   renderDraft();

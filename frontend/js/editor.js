@@ -146,7 +146,10 @@ export class MapDraft {
       for (const k of new Set([...base.keys(), ...mine.keys()])) {
         const b = base.get(k), m = mine.get(k);
         if (JSON.stringify(b) === JSON.stringify(m)) continue;
-        if (next.has(k) && JSON.stringify(next.get(k)) !== JSON.stringify(b)) both.push(`${label} ${k}`);
+        // Changed by both: they edited, added or deleted what I changed too (a deletion counts:
+        // carrying my edit over silently brought back a table someone else had removed).
+        const theyChanged = b === undefined ? next.has(k) : JSON.stringify(next.get(k)) !== JSON.stringify(b);
+        if (theyChanged) both.push(`${label} ${k}`);
         if (m) next.set(k, m); else next.delete(k);
       }
       theirs[key] = [...next.values()];

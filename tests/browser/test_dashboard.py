@@ -281,6 +281,45 @@ def test_the_editor_links_print_sheets_that_hold_every_table(page, service):
     assert len(hrefs) > 1 and all(h.startswith("/api/signs/sheet.png?") for h in hrefs)
 
 
+def test_a_blank_field_is_refused_not_taken_as_zero_and_an_untouched_angle_keeps_its_radians(page, service):
+    # A tester cleared a tag's x and y, pressed Apply and Save: the tag was stored at (0, 0).
+    m = active_map(service)
+    t = m["tables"][0]
+    start_editing(page, service)
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    form = page.locator("#selection-form form")
+    form.wait_for()
+    form.locator("input[name=x]").fill("")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
+    draft = page.evaluate(f"() => window.tableside.state.draft.table({t['number']})")
+    assert draft["x"] == pytest.approx(t["x"])
+    # Only the radius changed: the sign keeps its direction to the radian, not to the whole degree.
+    form.locator("input[name=x]").fill(str(t["x"]))
+    form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.01, 2)))
+    form.locator("button[type=submit]").click()
+    page.wait_for_function(f"() => window.tableside.state.draft.table({t['number']}).radius !== {t['radius']}")
+    assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).sign_yaw") == t["sign_yaw"]
+
+
+def test_carrying_changes_over_names_a_table_the_other_editor_deleted(page, service):
+    # A tester edited table 9 while someone else deleted it: "Put my changes on their map" brought it
+    # back without a word. It is now named among the things both changed.
+    open_dashboard(page, service)
+    both = page.evaluate("""async () => {
+        const { MapDraft } = await import('/js/editor.js');
+        const base = { version: 1, tables: [{ number: 9, x: 1, y: 1, radius: 0.4, sign_height: 1.3, sign_yaw: 0 },
+                                            { number: 10, x: 3, y: 1, radius: 0.4, sign_height: 1.3, sign_yaw: 0 }],
+                       tags: [], pantry: null };
+        const d = new MapDraft(base);
+        d.updateTable(9, { radius: 0.5 });
+        d.updateTable(10, { radius: 0.5 });
+        const theirs = { ...base, version: 2, tables: [base.tables[1]] };   // they deleted table 9
+        return d.rebase(theirs);
+    }""")
+    assert both == ["table 9"]
+
+
 def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, artifacts_dir):
     m = active_map(service)
     t, other = m["tables"][2], m["tables"][3]
