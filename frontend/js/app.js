@@ -87,6 +87,20 @@ async function refreshMe() {
   renderRobotCards();
 }
 
+// The session ended under an open draft (logged out in another tab, expired): say so and offer
+// the login, keeping the draft, which a login as an editor lets one save. refreshMe would stop
+// the editing and throw the draft away.
+function sessionEnded() {
+  state.user = null;
+  $('#who').textContent = 'Not logged in (your session ended)';
+  $('#login-button').hidden = false;
+  $('#logout-button').hidden = true;
+  showBanner('error', 'Not saved: you are no longer logged in.',
+    'Your changes are kept in this page. Log in again (top right), then save.');
+  $('#login-error').textContent = '';
+  if (!$('#login-dialog').open) $('#login-dialog').showModal();
+}
+
 $('#login-button').addEventListener('click', () => { $('#login-error').textContent = ''; $('#login-dialog').showModal(); });
 $('#login-form').addEventListener('submit', async (e) => {
   const submitter = e.submitter?.value;
@@ -445,6 +459,7 @@ async function runValidate() {
     return res;
   } catch (err) {
     if (err.status === 422) { state.problems = err.problems; renderDraft(); return { ok: false, problems: err.problems }; }
+    if (err.status === 401) { sessionEnded(); return null; }   // reads need a login on this site
     showError(err, 'Could not check the map');
     return null;
   }
@@ -488,6 +503,8 @@ $('#save').addEventListener('click', async () => {
       state.problems = err.problems;
       renderDraft();
       showError(err, 'Not saved');
+    } else if (err.status === 401) {
+      sessionEnded();
     } else showError(err, 'Not saved');
   } finally {
     state.saving = false;

@@ -302,6 +302,31 @@ def test_a_blank_field_is_refused_not_taken_as_zero_and_an_untouched_angle_keeps
     assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).sign_yaw") == t["sign_yaw"]
 
 
+def test_a_session_ended_mid_edit_offers_the_login_and_keeps_the_draft(page, service):
+    # A tester logged out in a second tab: the first still showed the editor, its save said
+    # "Log in (top right)" with no login button, and logging out threw the draft away.
+    m = active_map(service)
+    t = m["tables"][0]
+    start_editing(page, service)
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    form = page.locator("#selection-form form")
+    form.wait_for()
+    form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.03, 2)))
+    form.locator("button[type=submit]").click()
+    page.evaluate("() => fetch('/api/auth/logout', { method: 'POST' })")       # the other tab
+    page.click("#save")
+    page.wait_for_selector("#login-dialog[open]", timeout=30000)
+    assert "no longer logged in" in page.text_content("#banner-title")
+    assert page.evaluate("() => window.tableside.state.draft.dirty") is True
+    page.fill("#login-dialog input[name=name]", "ed")
+    page.fill("#login-dialog input[name=token]", service.tokens["ed"])
+    page.click("#login-dialog button[value=login]")
+    page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    saved = next(x for x in active_map(service)["tables"] if x["number"] == t["number"])
+    assert saved["radius"] == pytest.approx(t["radius"] + 0.03)
+
+
 def test_carrying_changes_over_names_a_table_the_other_editor_deleted(page, service):
     # A tester edited table 9 while someone else deleted it: "Put my changes on their map" brought it
     # back without a word. It is now named among the things both changed.
