@@ -53,11 +53,15 @@ class _SignCache:
 _cache = _SignCache(CACHE_BYTES)
 
 
-def _render(number: int, size_px: int) -> np.ndarray:
+def _signs_module():
     try:
-        signs = importlib.import_module("backend.vision.signs")
+        return importlib.import_module("backend.vision.signs")
     except ImportError:
         raise ApiError(503, "the sign renderer (backend.vision.signs) is not installed in this build") from None
+
+
+def _render(number: int, size_px: int) -> np.ndarray:
+    signs = _signs_module()
     return _cache.get((number, size_px), lambda: signs.render_sign(number, size_px))
 
 
@@ -102,7 +106,9 @@ def _sheet(numbers: list[int], diameters: dict[int, float], dpi: int = SHEET_DPI
     ok, buf = cv2.imencode(".png", sheet)
     if not ok:
         raise ApiError(500, "could not encode the sheet")
-    return buf.tobytes()
+    # The print resolution in the file (pHYs): printed at 100 % ("actual size"), each sign comes
+    # out at its diameter whatever the paper.
+    return _signs_module().png_with_physical_size(buf.tobytes(), dpi / 0.0254)
 
 
 def _fits(numbers: list[int], diameters: dict[int, float], dpi: int) -> bool:
@@ -112,8 +118,8 @@ def _fits(numbers: list[int], diameters: dict[int, float], dpi: int) -> bool:
 
 def plan_sheets(numbers: list[int], diameters: dict[int, float], dpi: int) -> list[tuple[list[int], int]]:
     """(tables, dpi) of as few sheets as `sheet.png` will render, the tables in order (each sheet
-    ≤ MAX_SHEET_SIGNS and ≤ MAX_SHEET_PIXELS): a 0.30 m sign at 300 dpi is 3543 px, so two to an
-    A2 page. A sign too large for one page at `dpi` gets a sheet of its own at the highest dpi
+    ≤ MAX_SHEET_SIGNS and ≤ MAX_SHEET_PIXELS): a 0.30 m sign at 300 dpi is 3543 px, so two to a
+    sheet. A sign too large for one page at `dpi` gets a sheet of its own at the highest dpi
     that fits (a 2 m sign: 65 dpi)."""
     sheets: list[tuple[list[int], int]] = []
     for n in numbers:
@@ -176,8 +182,15 @@ async def sheet_png(db: DbDep, _: Reader, tables: str | None = Query(None, descr
 
 
 @router.get("/{number}.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
-async def sign_png(number: int, _: Reader, size: int = Query(512, ge=32, le=4096)) -> Response:
+async def sign_png(number: int, db: DbDep, _: Reader, size: int = Query(512, ge=32, le=4096)) -> Response:
     if not 1 <= number <= 999:
         raise ApiError(422, f"table numbers run from 1 to 999, not {number}")
     rgba = await run_in_threadpool(_render, number, size)
-    return Response(_png(rgba), media_type="image/png")
+    try:
+        diameter = _sign_diameters(db).get(number)
+    except ApiError:
+        diameter = None           # no map yet: the default sign
+    diameter = diameter or _signs_module().DEFAULT_DIAMETER_M
+    # Its physical size in the file (pHYs), as `tableside sign` writes it: printed at 100 %, the
+    # table's sign comes out at the map's diameter.
+    return Response(_signs_module().png_with_physical_size(_png(rgba), size / diameter), media_type="image/png")

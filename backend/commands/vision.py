@@ -9,6 +9,7 @@ import numpy as np
 
 from backend.commands import CliError, emit
 from backend.files import written_whole
+from backend.vision.signs import png_with_physical_size
 
 
 def _read_image(path: str, what: str = "image"):
@@ -38,21 +39,6 @@ def _png_has_end(data: bytes) -> bool:
             return True
         pos += 12 + length
     return False
-
-
-def png_with_physical_size(png: bytes, px_per_metre: float) -> bytes:
-    """`png` with a pHYs chunk (pixels per metre), so a print dialog or an image viewer sizes
-    the sign at its real diameter. OpenCV's encoder writes none; the chunk goes right after
-    IHDR, as the PNG specification asks (before IDAT)."""
-    import struct
-    import zlib
-    if png[:8] != b"\x89PNG\r\n\x1a\n" or png[12:16] != b"IHDR":
-        raise ValueError("not a PNG starting with IHDR")
-    ppm = int(round(px_per_metre))
-    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)          # unit 1 = metre
-    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body))
-    end_of_ihdr = 8 + 4 + 4 + 13 + 4
-    return png[:end_of_ihdr] + chunk + png[end_of_ihdr:]
 
 
 def _write_png(path: str, img, px_per_metre: float | None = None) -> None:

@@ -220,3 +220,18 @@ def render_sheet(numbers, diameter_m: float = DEFAULT_DIAMETER_M, dpi: int = 300
     cv2.putText(sheet, "100 mm", (margin + bar_len + margin // 2, by + label_h // 3), cv2.FONT_HERSHEY_SIMPLEX,
                 font_scale, (0, 0, 0), thick, cv2.LINE_AA)
     return sheet
+
+
+def png_with_physical_size(png: bytes, px_per_metre: float) -> bytes:
+    """`png` with a pHYs chunk (pixels per metre), so a print dialog or an image viewer sizes
+    the sign at its real diameter. OpenCV's encoder writes none; the chunk goes right after
+    IHDR, as the PNG specification asks (before IDAT)."""
+    import struct
+    import zlib
+    if png[:8] != b"\x89PNG\r\n\x1a\n" or png[12:16] != b"IHDR":
+        raise ValueError("not a PNG starting with IHDR")
+    ppm = int(round(px_per_metre))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)          # unit 1 = metre
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body))
+    end_of_ihdr = 8 + 4 + 4 + 13 + 4
+    return png[:end_of_ihdr] + chunk + png[end_of_ihdr:]

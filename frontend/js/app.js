@@ -243,7 +243,7 @@ function startEditing() {
   loadSignSheets();
 }
 
-// A 0.30 m sign at 300 dpi is 3543 px: two fit an A2 sheet, so the server plans the sheets.
+// A 0.30 m sign at 300 dpi is 3543 px: two fill a sheet's pixel budget, so the server plans the sheets.
 async function loadSignSheets() {
   const box = $('#sign-sheets .links');
   try {
@@ -286,6 +286,7 @@ $('#rebase').addEventListener('click', async () => {
   try {
     await loadMap();
     const both = state.draft.rebase(state.map);
+    fillPantryForms();
     $('#rebase').hidden = true;
     state.problems = [];
     renderDraft();
@@ -310,6 +311,7 @@ function undoRedo(which) {
   const what = state.draft?.[which]();
   if (!what) return;
   if (state.selected && !(state.selected.kind === 'table' ? state.draft.table(state.selected.id) : state.draft.tag(state.selected.id))) state.selected = null;
+  fillPantryForms();   // else the form keeps the undone values and the next Apply puts them back
   renderDraft();
   scheduleValidate();
   showBanner('ok', `${which === 'undo' ? 'Undone' : 'Redone'}: ${what}.`);
@@ -520,6 +522,7 @@ function fillPantryForms() {
   const pf = $('#pantry-form');
   if (p) {
     pf.x.value = p.x; pf.y.value = p.y; pf.yaw.value = Math.round((p.yaw || 0) * DEG); pf.width.value = p.width; pf.depth.value = p.depth;
+    pf.yaw.defaultValue = pf.yaw.value;   // an untouched angle keeps its radians (see the submit handler)
     // The grid goes on the floor in front of the pantry's service face by default.
     const a = pantryApproach(p);
     const gf = $('#grid-form');
@@ -531,7 +534,10 @@ function fillPantryForms() {
 $('#pantry-form').addEventListener('submit', (e) => {
   e.preventDefault();
   const f = Object.fromEntries(new FormData(e.target));
-  const fields = { x: Number(f.x), y: Number(f.y), yaw: Math.round((Number(f.yaw) / DEG) * 1e4) / 1e4, width: Number(f.width), depth: Number(f.depth) };
+  const p = state.draft.map.pantry;
+  const yawUntouched = p && f.yaw === e.target.yaw.defaultValue;
+  const fields = { x: typedNumber(f.x), y: typedNumber(f.y), yaw: yawUntouched ? p.yaw : Math.round((typedNumber(f.yaw) / DEG) * 1e4) / 1e4,
+                   width: typedNumber(f.width), depth: typedNumber(f.depth) };
   if (!Object.values(fields).every(Number.isFinite) || fields.width <= 0 || fields.depth <= 0) {
     showBanner('error', 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.'); return;
   }

@@ -327,6 +327,27 @@ def test_a_session_ended_mid_edit_offers_the_login_and_keeps_the_draft(page, ser
     assert saved["radius"] == pytest.approx(t["radius"] + 0.03)
 
 
+def test_the_pantry_form_follows_undo_and_takes_millimetres(page, service):
+    # A tester: after Undo the form still showed the undone x, and the next Apply put it back; and a
+    # pantry stored at 5.005 m could not be applied at all (the browser's step="0.01" refused it).
+    m = active_map(service)
+    p = m["pantry"]
+    start_editing(page, service)
+    page.click("#pantry-details summary")
+    pf = page.locator("#pantry-form")
+    pf.locator("input[name=x]").fill(f"{p['x'] + 0.005:.3f}")
+    pf.locator("button").click()
+    page.wait_for_function(f"() => Math.abs(window.tableside.state.draft.map.pantry.x - {p['x'] + 0.005}) < 1e-9")
+    page.click("#undo")
+    page.wait_for_function(f"() => window.tableside.state.draft.map.pantry.x === {p['x']}")
+    assert float(pf.locator("input[name=x]").input_value()) == pytest.approx(p["x"])
+    pf.locator("input[name=width]").fill(f"{p['width'] + 0.1:.2f}")
+    pf.locator("button").click()
+    page.wait_for_function(f"() => Math.abs(window.tableside.state.draft.map.pantry.width - {p['width'] + 0.1}) < 1e-9")
+    pantry = page.evaluate("() => window.tableside.state.draft.map.pantry")
+    assert pantry["x"] == pytest.approx(p["x"]) and pantry["yaw"] == p["yaw"]
+
+
 def test_carrying_changes_over_names_a_table_the_other_editor_deleted(page, service):
     # A tester edited table 9 while someone else deleted it: "Put my changes on their map" brought it
     # back without a word. It is now named among the things both changed.

@@ -482,3 +482,28 @@ def test_a_body_larger_than_the_limit_is_a_413_and_stores_nothing(svc):
     assert r.status_code == 413
     assert svc.snapshot() == before
     assert svc.client.post("/api/map/validate", json={"tables": []}).status_code == 200   # small ones still pass
+
+
+def _phys_px_per_metre(png: bytes) -> int | None:
+    import struct
+    pos = 8
+    while pos + 8 <= len(png):
+        length, kind = struct.unpack(">I4s", png[pos:pos + 8])
+        if kind == b"pHYs":
+            x, y, unit = struct.unpack(">IIB", png[pos + 8:pos + 17])
+            return x if unit == 1 and x == y else None
+        pos += 12 + length
+    return None
+
+
+def test_printable_signs_and_sheets_carry_their_physical_size(svc):
+    # A tester: the PNGs had no resolution, so "at their physical size" depended on the print dialog.
+    r = svc.client.get("/api/signs/sheet.png?tables=1,2&dpi=60")
+    assert r.status_code == 200 and _phys_px_per_metre(r.content) == round(60 / 0.0254)
+    t = svc.client.get("/api/map").json()
+    diameter = t["tables"][0].get("sign_diameter") or t["sign_diameter"]
+    r = svc.client.get(f"/api/signs/{t['tables'][0]['number']}.png?size=300")
+    assert r.status_code == 200 and _phys_px_per_metre(r.content) == round(300 / diameter)
+    import cv2
+    import numpy as np
+    assert cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (300, 300, 4)
