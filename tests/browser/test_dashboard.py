@@ -281,14 +281,19 @@ def test_the_editor_links_print_sheets_that_hold_every_table(page, service):
     assert len(hrefs) > 1 and all(h.startswith("/api/signs/sheet.png?") for h in hrefs)
 
 
-def test_a_blank_field_is_refused_not_taken_as_zero_and_an_untouched_angle_keeps_its_radians(page, service):
-    # A tester cleared a tag's x and y, pressed Apply and Save: the tag was stored at (0, 0).
-    m = active_map(service)
-    t = m["tables"][0]
+def edit_first_table(page, service):
+    """Log in as an editor, start editing and open the first table's form: (table, form)."""
+    t = active_map(service)["tables"][0]
     start_editing(page, service)
     page.click(f"#map .table[data-number='{t['number']}'] .table-top")
     form = page.locator("#selection-form form")
     form.wait_for()
+    return t, form
+
+
+def test_a_blank_field_is_refused_not_taken_as_zero_and_an_untouched_angle_keeps_its_radians(page, service):
+    # A tester cleared a tag's x and y, pressed Apply and Save: the tag was stored at (0, 0).
+    t, form = edit_first_table(page, service)
     form.locator("input[name=x]").fill("")
     form.locator("button[type=submit]").click()
     page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
@@ -305,12 +310,7 @@ def test_a_blank_field_is_refused_not_taken_as_zero_and_an_untouched_angle_keeps
 def test_a_session_ended_mid_edit_offers_the_login_and_keeps_the_draft(page, service):
     # A tester logged out in a second tab: the first still showed the editor, its save said
     # "Log in (top right)" with no login button, and logging out threw the draft away.
-    m = active_map(service)
-    t = m["tables"][0]
-    start_editing(page, service)
-    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
-    form = page.locator("#selection-form form")
-    form.wait_for()
+    t, form = edit_first_table(page, service)
     form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.03, 2)))
     form.locator("button[type=submit]").click()
     page.evaluate("() => fetch('/api/auth/logout', { method: 'POST' })")       # the other tab
