@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 
 def world_to_client(page, x: float, y: float) -> tuple[float, float]:
@@ -11,10 +12,21 @@ def world_to_client(page, x: float, y: float) -> tuple[float, float]:
              return [r.left + v.tx + v.scale * x, r.top + v.ty - v.scale * y]; }""", [x, y]))
 
 
-def element_centre(page, selector: str) -> tuple[float, float]:
-    box = page.locator(selector).first.bounding_box()
-    assert box is not None, f"{selector} is not on the page"
-    return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+def element_centre(page, selector: str, timeout_s: float = 10.0) -> tuple[float, float]:
+    """The page centre of the first element matching `selector`, once it is drawn.
+
+    The map redraws its layers (replaceChildren) when the server announces a new map version,
+    which can land just after a save's banner; an element measured in that instant is detached
+    and has no box (CI once failed so). So measure again until the element has a box."""
+    locator = page.locator(selector).first
+    deadline = time.monotonic() + timeout_s
+    while True:
+        locator.wait_for(state="visible", timeout=timeout_s * 1000)
+        box = locator.bounding_box()
+        if box is not None:
+            return box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        assert time.monotonic() < deadline, f"{selector} is not on the page"
+        page.wait_for_timeout(50)
 
 
 def wait_for_settled_view(page, frames: int = 3) -> None:
