@@ -453,14 +453,22 @@ function scheduleValidate() {
 }
 
 async function runValidate() {
-  if (!state.draft) return null;
+  const d = state.draft;
+  if (!d) return null;
+  // The answer is about the draft as it was sent. If it has changed since (an undo, another drag,
+  // a save that reset it), the answer is stale: showing it would circle problems that are gone
+  // (or hide new ones); the change has scheduled its own check.
+  const sent = JSON.stringify(d.map);
+  const current = () => state.draft === d && JSON.stringify(d.map) === sent;
   try {
-    const res = await state.draft.validate();
-    state.problems = res.problems;
-    renderDraft();
+    const res = await d.validate();
+    if (current()) { state.problems = res.problems; renderDraft(); }
     return res;
   } catch (err) {
-    if (err.status === 422) { state.problems = err.problems; renderDraft(); return { ok: false, problems: err.problems }; }
+    if (err.status === 422) {
+      if (current()) { state.problems = err.problems; renderDraft(); }
+      return { ok: false, problems: err.problems };
+    }
     if (err.status === 401) { sessionEnded(); return null; }   // reads need a login on this site
     showError(err, 'Could not check the map');
     return null;

@@ -267,6 +267,49 @@ def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page
     page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=30000)
 
 
+def test_a_late_check_of_an_undone_edit_does_not_circle_problems_that_are_gone(page, service):
+    # The editor checks the draft on the server after each change. Answers can arrive out of
+    # order: here the check of an overlap arrives after the undo's check said the map is fine.
+    # Before, that stale answer was shown, circling a problem that no longer existed.
+    # Count the checks whose answers the page has received (the page reads them right after).
+    page.add_init_script("""
+        window.__validated = 0;
+        const orig = window.fetch;
+        window.fetch = async (...args) => {
+          const r = await orig(...args);
+          if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
+          return r;
+        };""")
+    held = []
+
+    def hold_the_first(route):
+        if held:
+            route.continue_()
+        else:
+            held.append((route, route.fetch()))
+
+    page.route("**/api/map/validate", hold_the_first)
+    m = active_map(service)
+    a, b = m["tables"][0], m["tables"][1]
+    start_editing(page, service)
+    drag(page, element_centre(page, f"#map .table[data-number='{a['number']}'] .table-top"),
+         world_to_client(page, b["x"] + 0.05, b["y"]), steps=15)
+    page.wait_for_function("() => document.querySelector('#undo') && !document.querySelector('#undo').disabled")
+    deadline = time.monotonic() + 30
+    while not held:  # the overlap's check has been sent (and is held back)
+        assert time.monotonic() < deadline, "the editor never checked the dragged map"
+        page.wait_for_timeout(50)
+    page.click("#undo")
+    page.wait_for_function("() => window.__validated >= 1", timeout=30000)  # the undo's check: fine
+    route, response = held[0]
+    assert response.json()["problems"], "the held check should have found the overlap"
+    route.fulfill(response=response)
+    page.wait_for_function("() => window.__validated >= 2", timeout=30000)
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+    assert page.locator("#draft-problems li").count() == 0, page.text_content("#draft-problems")
+    assert page.locator("#map .problem-ring").count() == 0
+
+
 def test_the_editor_links_print_sheets_that_hold_every_table(page, service):
     # Regression: the one "print all" link asked for all 14 demo signs on one sheet, which the
     # server refuses (two 0.30 m signs fit an A2 page at 300 dpi).
