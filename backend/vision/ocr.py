@@ -117,6 +117,14 @@ signs, straws across the digits, the simulator's frames) and fresh calibration s
 * Mirrored 6 and 86 at mirror gaps 0.028 and 0.0215: MIRRORED_DIGIT_GAP 0.03 → 0.02.
 Left: a dark straw along or across the digits can add or hide a stroke (4 misreads in 3,100
 placements aimed at it: 969→989, 606→686, 909→989, 16→26).
+
+Round 6 (2026-12-15): ink where the number read has none. A straw, fork or cable crossing the
+white disk reaches beyond the digits' strokes; a view with ink-dark pixels there is not read
+(`stray_ink_fraction`, STRAY_INK_MAX_FRACTION). Rendered straws through the digits (tests'
+kind): 3 misreads in 150 scenes without the check (60→68, 13→15, 909→989), none with it. The
+hunt's straw grid on fresh seeds 204000–204599: 0 misreads. Held-out seeds 9501–9502 unchanged
+(< 2 m 1.000, 2–4 m 0.777, 0 misreads). Left: a straw lying along the text line of a three-digit
+number (171→121, 969→989) stays within the strokes' reach and is not seen.
 """
 from __future__ import annotations
 
@@ -131,7 +139,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from backend.vision import digits as _digits
 from backend.vision import signs as _signs
-from backend.vision.signs import MAX_NUMBER, MIN_NUMBER, check_number, render_sign, text_box
+from backend.vision.signs import MAX_NUMBER, MIN_NUMBER, RING_INNER_RATIO, check_number, render_sign, text_box
 
 CANON_RADIUS = 32.0
 _HALF = 24  # canonical read window is 48×48, centred on the sign centre
@@ -199,6 +207,16 @@ MAX_READ_BLUR_CANON_PX = 2.4
 GLARE_EXCESS = 0.10
 GLARE_SIGMAS = 6.0
 GLARE_MAX_FRACTION = 0.004
+# Something dark lying on the sign (a straw, a fork, a cable, another sign's ring) can add a stroke
+# or cover one: a straw across a 33 read 53, across a 909 read 989. Such a view has ink where the
+# number read has none. A sign is not read when, in the white disk beyond the read number's strokes
+# (grown by STRAY_INK_GROW_PX plus twice the view's blur), more than STRAY_INK_MAX_FRACTION of the
+# pixels are darker than halfway from the paper to the ink. On 1,259 renders without anything on
+# the sign (seeds 31001–31006, half harsh, 0.5–6 m) no correct read had a single such pixel; of the
+# straws aimed at the digits that were read (seed 201000: 225), this refuses 100 % of the vertical,
+# 98 % of the diagonal, 79 % of those beside the digits and half of those along the text line.
+STRAY_INK_GROW_PX = 1.0
+STRAY_INK_MAX_FRACTION = 0.01
 # Per-digit relative margin μ_d at radius ≥ DIGIT_MARGIN_RADIUS_PX for blurred views. 0.25 from
 # round 3 (wrong digit readings there reached 0.22); raised in round 5 (2026-12-15): a fresh seed of
 # the calibration's own generator (6363, 0.6–5 m, half harsh) read a blurred 750 as 780 by the digit
@@ -249,6 +267,45 @@ def glare_fraction(view: np.ndarray) -> float:
     sigma = (hi - lo) / 1.349
     tau = paper + max(GLARE_EXCESS * paper, GLARE_SIGMAS * sigma)
     return float(np.count_nonzero(v > tau)) / v.size
+
+
+def stray_ink_fraction(views: np.ndarray, number: int, sigma: float, row: int) -> float:
+    """The share of the white disk beyond `number`'s strokes that is ink-dark, in the view and
+    shift where its template fits best (`row` of `_whole_sign`'s gathered rows: view, shift).
+
+    Paper and ink levels are the view's own (the median of that zone, the 10th percentile where
+    the template has ink), so light, gain and blur do not move the threshold."""
+    k = len(SHIFTS) ** 2
+    v, s = divmod(int(row), k)
+    dy, dx = SHIFTS[s // len(SHIFTS)], SHIFTS[s % len(SHIFTS)]
+    zone, ink = _stray_zones(int(number), int(round(sigma * 20.0)))
+    if zone.size < 30 or ink.size == 0:
+        return 0.0
+    w = views[v, dy:dy + 2 * _HALF, dx:dx + 2 * _HALF].reshape(-1)
+    z = w[zone]
+    paper = float(np.median(z))
+    ink_level = _digits._percentiles(w[ink], (10.0,))[0]
+    if paper - ink_level <= 0.0:
+        return 0.0
+    return float(np.count_nonzero(z < paper - 0.5 * (paper - ink_level))) / z.size
+
+
+@lru_cache(maxsize=4096)
+def _stray_zones(number: int, sigma_q: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices into a 48×48 window: (the white disk away from the ring and from the number's
+    grown strokes, the number's strokes) at template blur sigma_q/20 canonical px."""
+    sigma = sigma_q / 20.0
+    t = cv2.GaussianBlur(_crop(number), (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] if sigma > 0 else _crop(number)[_PAD:-_PAD, _PAD:-_PAD]
+    r = np.hypot(_xx - (_HALF - 0.5), _yy - (_HALF - 0.5))
+    disk = r <= RING_INNER_RATIO * CANON_RADIUS - 1.0 - 2.0 * sigma  # the ring's blurred edge stays out
+    paper, darkest = float(np.percentile(t[disk], 90.0)), float(t[disk].min())
+    strokes = t < 0.5 * (paper + darkest)
+    grow = int(np.ceil(STRAY_INK_GROW_PX + 2.0 * sigma))
+    near = cv2.dilate(strokes.astype(np.uint8), np.ones((2 * grow + 1, 2 * grow + 1), np.uint8)) > 0
+    out = np.flatnonzero((disk & ~near).ravel()), np.flatnonzero((disk & strokes).ravel())
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 STAGE1_SIGMA = 1.4
@@ -557,6 +614,8 @@ def decide(d: "ReadDetails") -> int | None:
         return None
     if d.glare > GLARE_MAX_FRACTION:
         return None  # glare may have whitened ink: the digits seen are not all the digits printed
+    if d.stray_ink > STRAY_INK_MAX_FRACTION:
+        return None  # something lies on the sign: it may add a stroke or hide one
     if d.whole_margin < 0.0:
         # Some rival (a one-digit variant, maybe outside the map's numbers) fits the whole sign
         # better than the number read: the digit rule must not outvote that. A sign rolled 24°
@@ -571,7 +630,7 @@ def decide(d: "ReadDetails") -> int | None:
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
                    numbers=None, ellipse_center=None) -> tuple[int | None, float, float]:
     """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
-    number, best, margin, _views, _sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, _views, _sigma, _row = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     return number, best, margin
 
 
@@ -588,6 +647,7 @@ class ReadDetails:
     sigma: float = 0.0          # the whole-sign template blur that fitted best, canonical px
     minor_px: float = 0.0       # the sign ellipse's minor semi-axis (0: unknown, taken as radius_px)
     glare: float = 0.0          # `glare_fraction` of the centred view
+    stray_ink: float = 0.0      # `stray_ink_fraction` of the best-fitting view of the number read
 
     @property
     def effective_radius_px(self) -> float:
@@ -639,7 +699,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    number, best, margin, views, sigma = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, views, sigma, row = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     (s00, s01), (_s10, s11) = np.asarray(shape_matrix, float)  # S = R·diag(a, b)·Rᵀ: its smaller eigenvalue
     minor = max(0.5 * (s00 + s11) - float(np.hypot(0.5 * (s00 - s11), s01)), 0.0)
     if views is None:
@@ -650,7 +710,8 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
     sigmas = [_canon_sigma(s, to_canon) for s in IMAGE_SIGMAS]
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
-    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred))
+    stray = stray_ink_fraction(views, number, sigma, row) if number is not None else 0.0
+    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred), stray)
 
 
 def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -685,7 +746,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     n_tf = len(_STAGE1_TRANSFORM_IDX)
     O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
     if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
-        return None, 0.0, 0.0, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
+        return None, 0.0, 0.0, None, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
@@ -693,10 +754,10 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
-        return None, 0.0, 0.0, None, None
+        return None, 0.0, 0.0, None, None, None
     # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
-        return None, 0.0, 0.0, None, None
+        return None, 0.0, 0.0, None, None, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
@@ -728,7 +789,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
         # ink fits the blurred "8" best. Nothing sure can be read from it.
-        return None, 0.0, 0.0, None, None
+        return None, 0.0, 0.0, None, None, None
     sc = sc[:-1]
     b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
     sigma, s2 = sigmas[b], sc[b]
@@ -742,20 +803,21 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     for _ in range(4):
         rivals = sorted((set(top_numbers) | set(one_digit_variants(number))) - {number})
         T = _templates([number] + rivals, sigma)
-        S = _ncc(T, O2, norms2).max(axis=1)
+        R = _ncc(T, O2, norms2)
+        S = R.max(axis=1)
         k = int(np.argmax(S))
         if k == 0:
             break
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
             return (number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), MARGIN_SIMILARITY_FLOOR)),
-                    views, sigma)
+                    views, sigma, int(np.argmax(R[0])))
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
     t = (S[0] - S[1:]) / np.maximum(1.0 - sim, MARGIN_SIMILARITY_FLOOR)
     margin = float(np.min(t)) if t.size else 1.0
-    return number, best, margin, views, sigma
+    return number, best, margin, views, sigma, int(np.argmax(R[0]))
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
