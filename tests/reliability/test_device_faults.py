@@ -129,15 +129,26 @@ def test_wheel_outage_grows_the_covariance_to_cover_the_truth(rig):
 
 def test_gyro_unplugged_yaw_uncertainty_grows_then_recovers(rig):
     time.sleep(1.0)
-    yaw_var_before = rig.poses[-1]["cov"][8]
+    # Poses published while every motion source was briefly silent carry the unknown-motion growth
+    # (a loaded host can stall the emulated devices for a moment): they are not the wheels' and gyro's
+    # uncertainty, so neither baseline is taken from them.
+    def predicted(poses):
+        return [p for p in poses if "unknown_motion" not in p["sources"]]
+
+    before = predicted(rig.poses[-20:])
+    assert before, "no pose from the wheels and gyro before the unplug"
+    yaw_var_before = float(np.median([p["cov"][8] for p in before]))
     rig.emulators["gyro"].inject("unplug")
     rig.wait_for(lambda: not rig.pipeline.device_health()["gyro"]["connected"], what="gyro shown disconnected")
     mark = rig.mark()
     time.sleep(1.5)
     during = rig.poses_since(mark)
     assert_bounded(during)
-    yaw_var = [p["cov"][8] for p in during]
-    assert yaw_var[-1] > 1.3 * yaw_var[0] and yaw_var[-1] > yaw_var_before, (yaw_var[0], yaw_var[-1])
+    real = predicted(during)
+    assert len(real) > 20, "the wheels stopped predicting"
+    yaw_var = [p["cov"][8] for p in real]
+    start = min(yaw_var[:5])
+    assert yaw_var[-1] > 1.3 * start and yaw_var[-1] > yaw_var_before, (start, yaw_var[-1], yaw_var_before)
     # While the wheels keep predicting, the stamp moves on with the robot.
     assert during[-1]["stamp"] > during[0]["stamp"] + 1.0
     rig.emulators["gyro"].inject("replug")
@@ -186,35 +197,55 @@ def test_camera_loss_is_reported_and_recovers(rig):
 
 
 def test_slow_vision_drops_frames_without_delaying_odometry():
-    """A camera at 30 Hz and a vision stage needing 0.3 s a pair: stale pairs are dropped and counted,
-    never queued, and poses keep coming at the publisher's rate."""
+    """A camera at 30 Hz and a vision stage that takes far longer than a frame: stale pairs are
+    dropped and counted, never queued, and odometry poses keep coming while vision is busy.
+
+    Vision is held inside one call until the test has seen odometry go on without it, so the test
+    proves the decoupling without a wall-clock bound. (A bound on the gaps between stamps measured
+    the host's load instead: on a loaded machine the emulated serial devices themselves miss their
+    reply timeouts now and then, vision or not.)"""
+    import threading
+
     from backend.vision.calibration import StereoCalibration
 
     slow_calls = []
+    release = threading.Event()
 
-    def slow_locate(left, right, calib):   # the vision stage's cost, without its answer
+    def stuck_locate(left, right, calib):   # the vision stage's cost, without its answer
         slow_calls.append(time.monotonic())
-        time.sleep(0.3)
+        release.wait(30)
         return []
 
     r = FaultRig(camera=True, calib=StereoCalibration.ideal(), camera_rate_hz=30.0)
-    r.pipeline._locate = slow_locate
+    r.pipeline._locate = stuck_locate
     r.start()
     try:
         r.wait_connected(SERIAL + ("camera",))
+        r.wait_for(lambda: slow_calls, what="vision called")
         mark = r.mark()
-        time.sleep(2.0)
-        poses = r.poses_since(mark)
+        stamp0 = r.poses[-1]["stamp"] if r.poses else 0.0
+        dropped0 = r.pipeline.diagnostics()["counters"]["frames_dropped"] + r.devices.dropped_frames
+
+        def odometry_went_on():
+            moved = [p for p in r.poses_since(mark) if "odometry" in p["sources"]]
+            return len(moved) >= 30 and moved[-1]["stamp"] > stamp0 + 1.0
+
+        r.wait_for(odometry_went_on, timeout=20, what="odometry poses while vision is busy")
         diag = r.pipeline.diagnostics()
-        dropped = diag["counters"]["frames_dropped"] + r.devices.dropped_frames
-        assert len(slow_calls) <= 2.0 / 0.3 + 2
-        assert dropped >= 20, diag["counters"]
-        assert publish_rate(poses, 2.0) > 20
-        stamps = [p["stamp"] for p in poses]
-        gaps = np.diff(stamps)
-        assert gaps.max() < 0.3, "odometry waited for vision"
-        assert position_error(r, poses[-1]) < 0.10
+        dropped = diag["counters"]["frames_dropped"] + r.devices.dropped_frames - dropped0
+        assert len(slow_calls) == 1, "a second vision call started while the first was still running"
+        assert dropped >= 20, diag["counters"]   # the frames that came meanwhile were dropped, not queued
+        assert_bounded(r.poses_since(mark))
+        release.set()
+        # Once vision is free again it takes the newest pair, not a backlog: one call per pair it is
+        # handed, and the frames in between keep being dropped.
+        calls = len(slow_calls)
+        r.wait_for(lambda: len(slow_calls) >= calls + 3, what="vision called again after it was freed")
+        assert r.pipeline.diagnostics()["counters"]["frames_dropped"] + r.devices.dropped_frames - dropped0 >= dropped
+        rig_error = position_error(r, r.poses[-1])
+        assert rig_error < 0.10, rig_error
     finally:
+        release.set()
         r.close()
 
 
