@@ -90,7 +90,12 @@ async function refreshMe() {
 // The session ended under an open draft (logged out in another tab, expired): say so and offer
 // the login, keeping the draft, which a login as an editor lets one save. refreshMe would stop
 // the editing and throw the draft away.
-function sessionEnded() {
+// Bumped at each login: a 401 answering a request sent before the latest login is about the old
+// session, not this one, and must not log the page out again.
+state.sessionEpoch = 0;
+
+function sessionEnded(sentInEpoch = state.sessionEpoch) {
+  if (sentInEpoch !== state.sessionEpoch) return;
   state.user = null;
   $('#who').textContent = 'Not logged in (your session ended)';
   $('#login-button').hidden = false;
@@ -109,6 +114,7 @@ $('#login-form').addEventListener('submit', async (e) => {
   const f = new FormData(e.target);
   try {
     await api.post('/api/auth/login', { name: String(f.get('name')).trim(), token: String(f.get('token')).trim() });
+    state.sessionEpoch += 1;
     $('#login-dialog').close();
     e.target.reset();
     await refreshMe();
@@ -459,6 +465,7 @@ async function runValidate() {
   // a save that reset it), the answer is stale: showing it would circle problems that are gone
   // (or hide new ones); the change has scheduled its own check.
   const sent = JSON.stringify(d.map);
+  const epoch = state.sessionEpoch;
   const current = () => state.draft === d && JSON.stringify(d.map) === sent;
   try {
     const res = await d.validate();
@@ -469,7 +476,7 @@ async function runValidate() {
       if (current()) { state.problems = err.problems; renderDraft(); }
       return { ok: false, problems: err.problems };
     }
-    if (err.status === 401) { sessionEnded(); return null; }   // reads need a login on this site
+    if (err.status === 401) { sessionEnded(epoch); return null; }   // reads need a login on this site
     showError(err, 'Could not check the map');
     return null;
   }
@@ -494,6 +501,7 @@ $('#save').addEventListener('click', async () => {
   // The service announces the new version on the stream while this save is still loading it;
   // that announcement is this save, not someone else's (see onMapChanged).
   state.saving = true;
+  const epoch = state.sessionEpoch;
   try {
     const message = d.summary().join('; ');
     const { version } = await d.save(message);
@@ -514,7 +522,7 @@ $('#save').addEventListener('click', async () => {
       renderDraft();
       showError(err, 'Not saved');
     } else if (err.status === 401) {
-      sessionEnded();
+      sessionEnded(epoch);
     } else showError(err, 'Not saved');
   } finally {
     state.saving = false;

@@ -38,3 +38,67 @@ def test_the_dashboard_asks_for_a_login_before_showing_anything(browser, closed_
         assert not page.is_visible("#edit-toggle")
     finally:
         ctx.close()
+
+
+def test_a_late_refusal_from_before_a_new_login_does_not_log_the_page_out_again(browser, closed_service):
+    # On a site that needs a login to read, the editor's background check of the draft is refused
+    # once the session has ended. A check sent under the old session whose refusal arrives after
+    # the editor has logged in again is about that old session: before, it opened the login once
+    # more and hid "Log out", and the next Save was blocked behind the dialog.
+    import time
+
+    ctx = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = ctx.new_page()
+    # Count the checks whose answers the page has received (it reads them right after).
+    page.add_init_script("""
+        window.__validated = 0;
+        const orig = window.fetch;
+        window.fetch = async (...args) => {
+          const r = await orig(...args);
+          if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
+          return r;
+        };""")
+    held = []
+
+    def hold_the_first(route):
+        if held:
+            route.continue_()
+        else:
+            held.append(route)
+
+    try:
+        page.goto(closed_service.base + "/")
+        page.wait_for_selector("#login-dialog[open]", timeout=20000)
+        page.fill("#login-dialog input[name=name]", "ed")
+        page.fill("#login-dialog input[name=token]", closed_service.tokens["ed"])
+        page.click("#login-dialog button[value=login]")
+        page.wait_for_selector("#logout-button:not([hidden])", timeout=20000)
+        page.click("#edit-toggle")
+        page.wait_for_selector("#edit-tools:not([hidden])")
+        page.route("**/api/map/validate", hold_the_first)
+        # Edit 1: its check is held back (sent under the session that is about to end).
+        page.click("#map .table .table-top")
+        page.keyboard.press("Delete")
+        deadline = time.monotonic() + 20
+        while not held:
+            assert time.monotonic() < deadline, "the editor never checked the draft"
+            page.wait_for_timeout(50)
+        # The session ends (logged out elsewhere); edit 2's check is refused and the page asks for a login.
+        assert page.request.post(closed_service.base + "/api/auth/logout").ok
+        page.click("#undo")
+        page.wait_for_selector("#login-dialog[open]", timeout=20000)
+        stale = held[0].fetch()  # the held check reaches the service now: refused, old session
+        assert stale.status == 401
+        page.fill("#login-dialog input[name=name]", "ed")
+        page.fill("#login-dialog input[name=token]", closed_service.tokens["ed"])
+        page.click("#login-dialog button[value=login]")
+        page.wait_for_selector("#logout-button:not([hidden])", timeout=20000)
+        answered = page.evaluate("() => window.__validated")
+        held[0].fulfill(response=stale)  # … and its refusal arrives after the new login
+        page.wait_for_function("n => window.__validated > n", arg=answered, timeout=20000)
+        page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        assert not page.is_visible("#login-dialog"), "a stale refusal reopened the login"
+        assert page.is_visible("#logout-button")
+        assert "ed" in page.text_content("#who")
+    finally:
+        ctx.close()
