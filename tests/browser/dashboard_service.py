@@ -19,10 +19,17 @@ BIN = Path(sys.executable).parent
 TABLESIDE = str(BIN / "tableside")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_ports(n: int) -> list[int]:
+    """`n` distinct free ports: every socket stays bound until all the numbers are taken (two calls
+    in a row could be handed the same port once the first socket is closed)."""
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
 @dataclass
@@ -103,7 +110,7 @@ def running_service(tmp: Path, serve_args: list[str], env: dict | None = None):
     db = tmp / "tableside.db"
     subprocess.run([TABLESIDE, "migrate", "--db", str(db)], check=True, capture_output=True, timeout=60, cwd=ROOT)
     tokens = {"ed": _add_user(db, "ed", "editor"), "vera": _add_user(db, "vera", "viewer")}
-    port, viz_port = free_port(), free_port()
+    port, viz_port = free_ports(2)
     log = tmp / "serve.log"
     with open(log, "wb") as out:
         proc = subprocess.Popen([TABLESIDE, "serve", *serve_args, "--db", str(db), "--port", str(port),

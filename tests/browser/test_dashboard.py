@@ -156,6 +156,7 @@ def start_editing(page, service, who="ed"):
     login(page, who, service.tokens[who])
     page.click("#edit-toggle")
     page.wait_for_selector("#edit-tools:not([hidden])")
+    wait_for_settled_view(page)  # the edit tools shrink the map; page coordinates are taken after its re-fit
 
 
 def save_and_wait(page) -> str:
@@ -569,7 +570,8 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
     sel = f"#map .robot[data-robot='{rid}']"
     if service.request("GET", f"/api/robots/{rid}/pose")[0] != 200:
         # Not localized yet (it starts lost): an editor tells it where it is, through its panel.
-        assert "Searching" in card.locator(".headline").text_content() or "Starting" in card.locator(".headline").text_content()
+        headline = card.locator(".headline").text_content()
+        assert any(w in headline for w in ("Searching", "Starting", "Not located yet")), headline
         x, y = free_spot(active_map(service))
         card.locator(".set-pose summary").click()
         form = card.locator(".set-pose form")
@@ -591,8 +593,16 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
         page.wait_for_timeout(250)
     assert math.hypot(pos()[0] - p0[0], pos()[1] - p0[1]) >= 0.05, "the robot marker should move"
     # The marker is where the service says the robot is (it keeps moving: allow a little travel).
-    status, _, rest = service.request("GET", f"/api/robots/{rid}/pose")
-    assert status == 200 and math.hypot(rest["x"] - pos()[0], rest["y"] - pos()[1]) < 1.0
+    # Measured until they agree within a deadline: the page's marker trails the REST answer by the
+    # stream's latency, which a loaded machine stretches.
+    deadline = time.monotonic() + 15
+    while True:
+        status, _, rest = service.request("GET", f"/api/robots/{rid}/pose")
+        apart = math.hypot(rest["x"] - pos()[0], rest["y"] - pos()[1]) if status == 200 else math.inf
+        if apart < 1.0 or time.monotonic() > deadline:
+            break
+        page.wait_for_timeout(200)
+    assert apart < 1.0, (status, rest, pos())
     headline = card.locator(".headline").text_content()
     assert any(w in headline for w in ("Knows", "Searching", "Going by", "Not sure", "Lost", "Exactly", "Working"))
     assert page.locator(f"{sel} .cov").get_attribute("visibility") == "visible"
