@@ -32,9 +32,9 @@ class World:
         self.tag = ntag213_memory(UID, tag_format.encode_record(MAP_ID, 4.25, 3.5))
 
 
-def rig_pn532(world, emit):
+def rig_pn532(world, emit, **driver_options):
     emu = PN532Emulator(lambda: world.tag).start()
-    drv = PN532Reader(emu.port, emit, reader="left", map_id=MAP_ID, map_bounds=BOUNDS, rate_hz=40)
+    drv = PN532Reader(emu.port, emit, reader="left", map_id=MAP_ID, map_bounds=BOUNDS, rate_hz=40, **driver_options)
     good = lambda e: isinstance(e, TagRead) and (e.uid, e.x, e.y) == (UID.hex().upper(), 4.25, 3.5)
     return emu, drv, good
 
@@ -143,11 +143,18 @@ def test_pn532_reports_a_foreign_tag_without_using_it(collector):
         world.tag = ntag213_memory(UID, tag_format.encode_record(MAP_ID, 20.0, 3.5))
         collector.wait_for(lambda e: isinstance(e, TagRejected) and e.reason == "out_of_bounds")
         world.tag = None  # tag leaves the field: polls continue, nothing is read
-        time.sleep(0.2)
+        polls = lambda: drv.health()["counters"]["polls"]
+        p0 = polls()
+        deadline = time.monotonic() + 5
+        while polls() < p0 + 2:  # a poll in flight when the tag left may still report it
+            assert time.monotonic() < deadline, "the reader stopped polling"
+            time.sleep(0.01)
         collector.drain()
-        time.sleep(0.2)
+        p1 = polls()
+        while polls() < p1 + 8:  # eight whole polls with the field empty
+            assert time.monotonic() < deadline + 5, "the reader stopped polling"
+            time.sleep(0.01)
         assert not [e for e in collector.drain() if isinstance(e, (TagRead, TagRejected))]
-        assert drv.health()["counters"]["polls"] > 10
     assert not any(isinstance(e, TagRead) for e in collector.seen)
 
 
@@ -159,7 +166,9 @@ def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector, wait_until):
         return world.tag if emu.commands and emu.commands[-1] == 0x4A else None
 
     emu = PN532Emulator(flickering).start()
-    drv = PN532Reader(emu.port, collector, reader="middle", rate_hz=40)
+    # Timeouts far above the emulator's reply time: a loaded machine's scheduling delay must not
+    # count as the link fault this test says the flicker is not.
+    drv = PN532Reader(emu.port, collector, reader="middle", rate_hz=40, ack_timeout=1.0, reply_timeout=1.0)
     with emu, drv:
         assert wait_until(lambda: drv.health()["counters"].get("tag_errors", 0) >= 5)
         h = drv.health()
@@ -169,7 +178,7 @@ def test_pn532_tag_leaving_mid_read_is_not_a_link_fault(collector, wait_until):
 
 def test_pn532_recovers_one_corrupted_reply_with_a_nack(collector, wait_until):
     world = World()
-    emu, drv, good = rig_pn532(world, collector)
+    emu, drv, good = rig_pn532(world, collector, ack_timeout=1.0, reply_timeout=1.0)  # only the NACK may fail a read
     with emu, drv:
         collector.wait_for(good)
         emu.inject("bad_checksum", count=1)

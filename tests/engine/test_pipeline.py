@@ -70,10 +70,18 @@ def test_pipeline_publishes_at_50hz_after_set_pose(tmp_path):
     assert set(last) == {"robot", "stamp", "frame", "x", "y", "yaw", "cov", "mode", "sources"}
     assert last["robot"] == "r1" and last["frame"] == "map" and len(last["cov"]) == 9
     assert last["mode"] == "TRACKING" and "set_pose" in last["sources"]
-    # Odometry from the staff pose follows the truth (no slip in this log).
-    tp = truth[round(last["stamp"], 2)]
-    assert math.hypot(last["x"] - tp[0], last["y"] - tp[1]) < 0.05
-    assert any(k == "localization" and d["event"] == "set_pose" for k, d in events)
+    # Odometry from the staff pose follows the truth (no slip in this log). The staff pose is the
+    # truth at the time the test read, and the pipeline applies it at its own time when set_pose
+    # runs (a loaded machine puts 100 ms and more between them): the robot's motion since the pose
+    # was applied is carried on from the staff pose.
+    applied = [d for k, d in events if k == "localization" and d["event"] == "set_pose"]
+    assert applied
+    t_applied = applied[-1]["t"]
+    a, b = truth[round(t_applied, 2)], truth[round(last["stamp"], 2)]
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    c, s_ = math.cos(start[2] - a[2]), math.sin(start[2] - a[2])  # the truth's motion, in the staff pose's frame
+    expect = (start[0] + c * dx - s_ * dy, start[1] + s_ * dx + c * dy)
+    assert math.hypot(last["x"] - expect[0], last["y"] - expect[1]) < 0.05, (last, expect, t_applied)
     d = pipe.diagnostics()
     assert d["robot"] == "r1" and d["published"] >= n
 

@@ -179,7 +179,9 @@ def test_online_backup_while_the_service_writes(db_with_editor, tmp_path):
 
         writer = threading.Thread(target=editor)
         writer.start()
-        while len(acked_before_backup) < 5:
+        deadline = time.monotonic() + 30
+        while len(acked_before_backup) < 5:  # the writer is under way (or failed: say so, not hang)
+            assert writer.is_alive() and time.monotonic() < deadline, "the writer stopped before 5 edits"
             time.sleep(0.01)
         before = list(acked_before_backup)
         out = tmp_path / "backup.db"

@@ -47,15 +47,21 @@ def test_robot_nodes_follow_poses_at_a_paced_rate(scene):
     for i in range(400):
         bus.publish_pose(make_pose("r1", stamp=float(i), x=1.0 + 0.005 * i))
         time.sleep(0.001)
+    last_x = 1.0 + 0.005 * 399
+
+    def drawn_last():
+        node = v.nodes.get("/robots/r1")
+        return "/trails/r1" in v.nodes and node is not None and node.position[0] == pytest.approx(last_x)
+
+    deadline = time.monotonic() + 10   # until the last pose is drawn (a loaded machine paces slower)
+    while time.monotonic() < deadline and not drawn_last():
+        time.sleep(0.02)
     elapsed = time.monotonic() - t0
-    deadline = time.time() + 5
-    while time.time() < deadline and "/trails/r1" not in v.nodes:
-        time.sleep(0.05)
-    time.sleep(0.2)
     for n in ("/robots/r1", "/ellipses/r1", "/trails/r1", "/robots/r1/camera", "/robots/r1/camera/rays"):
         assert n in v.nodes, n
-    assert v.nodes["/robots/r1"].position[0] == pytest.approx(1.0 + 0.005 * 399)
-    assert v.frames_drawn <= 30 * (elapsed + 0.5) + 2      # never faster than 30 Hz
+    assert v.nodes["/robots/r1"].position[0] == pytest.approx(last_x)
+    # 400 poses, but never more than 30 frames a second of the whole time (unpaced: one per pose)
+    assert v.frames_drawn <= 30 * (elapsed + 0.5) + 2 and v.frames_drawn < 400
 
 
 def test_map_event_redraws_the_plan(scene):

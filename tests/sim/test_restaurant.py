@@ -62,10 +62,10 @@ def test_tags_are_read_over_the_pty_where_the_readers_are(pantry_run):
             rx = x + ox * math.cos(yaw) - oy * math.sin(yaw)
             ry = y + ox * math.sin(yaw) + oy * math.cos(yaw)
             return max(abs(rx - r.x), abs(ry - r.y))
-        # Shortly before its stamp (poll-to-stamp latency on a loaded machine) the antenna
-        # centre was over the tag: within half a tag plus half an antenna, never a neighbour
-        # (tags are 5 cm apart).
-        closest = min(gap(r.t - k * 0.01) for k in range(40))
+        # Shortly before its stamp (poll-to-stamp latency: a loaded machine stalls the emulated
+        # devices for up to 0.8 s) the antenna centre was over the tag: within half a tag plus
+        # half an antenna, never a neighbour (tags are 5 cm apart).
+        closest = min(gap(r.t - k * 0.01) for k in range(80))
         assert closest < 0.027, (r, closest)
 
 
