@@ -283,11 +283,12 @@ def stray_ink_fraction(views: np.ndarray, number: int, sigma: float, row: int) -
         return 0.0
     w = views[v, dy:dy + 2 * _HALF, dx:dx + 2 * _HALF].reshape(-1)
     z = w[zone]
-    paper = float(np.median(z))
-    ink_level = _digits._percentiles(w[ink], (10.0,))[0]
+    on = w[ink]
+    paper = float(np.partition(z, z.size // 2)[z.size // 2])  # the median (of a levels' threshold: no interpolation)
+    ink_level = float(np.partition(on, on.size // 10)[on.size // 10])  # the 10th percentile
     if paper - ink_level <= 0.0:
         return 0.0
-    return float(np.count_nonzero(z < paper - 0.5 * (paper - ink_level))) / z.size
+    return float(np.count_nonzero(z < 0.5 * (paper + ink_level))) / z.size
 
 
 @lru_cache(maxsize=4096)
