@@ -39,6 +39,13 @@ MIN_RADIUS_PX = 6.0
 MAX_RADIUS_PX = 220.0
 STRUCTURE_SAMPLES_ACROSS = 48  # pixels sampled across a sign's diameter for the ring-structure checks
 MIN_AXIS_RATIO = 0.33  # a sign turned 60° still shows b/a ≈ 0.5; perspective and blur lower it a bit
+# A blob of ring colour is a ring only if it has a hole (the white disk: 0.58 of the outer area,
+# at least 0.39 in 463 signs found in crowded, harsh renders) or is open, a C whose area is a small
+# part of its hull (at most 0.42 in the same signs). A solid blob with neither — background
+# specks, violet things — cannot pass the ring-structure check (its inside is ring-coloured);
+# rejecting it before the ellipse fits saves 0.2–0.4 ms a blob (most of a textured frame's).
+SOLID_BLOB_SOLIDITY = 0.6
+SOLID_BLOB_MAX_HOLE = 0.2
 
 
 @dataclass
@@ -395,24 +402,39 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
     for i, cnt in enumerate(contours):
         if hierarchy[i][3] != -1:
             continue  # a hole; handled with its parent
-        if cnt.shape[0] < 12 or cv2.contourArea(cnt) < min_area:
+        area = cv2.contourArea(cnt)
+        if cnt.shape[0] < 12 or area < min_area:
             continue
         holes = []
         j = hierarchy[i][2]
         while j != -1:
-            holes.append(contours[j].reshape(-1, 2))
+            holes.append(contours[j])
             j = hierarchy[j][0]
-        det = _candidate(hsv, mask, cnt.reshape(-1, 2), holes, min_radius_px, max_radius_px, why)
+        if _solid_blob(cnt, area, holes):
+            if why is not None:
+                why.append("solid blob: no white disk")
+            det = None
+        else:
+            det = _candidate(hsv, mask, cnt.reshape(-1, 2), [h.reshape(-1, 2) for h in holes],
+                             min_radius_px, max_radius_px, why)
         if det is None:
             # The ring may have merged with violet clutter around it; its inner edge (a hole of the
             # mask around the white disk) is still intact.
             for hole in holes:
-                det = _candidate_from_hole(hsv, mask, hole, min_radius_px, max_radius_px, why)
+                det = _candidate_from_hole(hsv, mask, hole.reshape(-1, 2), min_radius_px, max_radius_px, why)
                 if det is not None:
                     out.append(det)
         else:
             out.append(det)
     return _suppress_duplicates(out)
+
+
+def _solid_blob(cnt: np.ndarray, area: float, holes) -> bool:
+    """A blob that is neither a closed ring (no hole of white-disk size) nor an open one (its area
+    most of its convex hull): see SOLID_BLOB_SOLIDITY."""
+    if area < SOLID_BLOB_SOLIDITY * cv2.contourArea(cv2.convexHull(cnt)):
+        return False  # a C: perhaps a ring cut open by an occluder
+    return not any(cv2.contourArea(h) >= SOLID_BLOB_MAX_HOLE * area for h in holes)
 
 
 def _check_image(image) -> np.ndarray:

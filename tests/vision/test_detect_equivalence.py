@@ -213,7 +213,7 @@ def test_rejection_reasons_still_name_what_failed():
     assert why_ref and why_new
     known = ("no ellipse fit", "size/axis ratio", "fit quality", "inner ratio", "hole fit quality", "roi",
              "annulus too small", "inside too small", "inside is ring-coloured", "ring fraction", "inside not bright",
-             "white/dark fractions", "structure")
+             "white/dark fractions", "structure", "solid blob")
     assert all(isinstance(w, str) and w.startswith(known) for w in why_new), why_new
     # one reason per rejected blob (plus the "structure" tag after a structure check's own reason),
     # and as many blobs rejected as before: a check that now runs earlier names itself instead
