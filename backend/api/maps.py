@@ -100,13 +100,28 @@ def validate(_: Reader, body: Annotated[Any, Body()]) -> dict:
         new = MapImport.model_validate(body).model_dump(exclude={"version", "message"})
     except ValidationError as exc:
         # What PUT would answer 422 for, one problem per field, then the geometry of what there is.
-        problems = [{"kind": "invalid", "message": _schema_message(e)} for e in exc.errors()[:50]]
+        problems = [_schema_problem(e, body) for e in exc.errors()[:50]]
         geometry = validate_map(body)
         return {"ok": False, "problems": problems + [p for p in geometry if p["kind"] != "invalid"]}
     problems = validate_map(new)
     return {"ok": not problems, "problems": problems}
 
 
-def _schema_message(error: dict) -> str:
-    where = ".".join(str(part) for part in error.get("loc", ())) or "map"
-    return f"{where}: {error.get('msg', 'invalid')}"
+def _schema_problem(error: dict, body: Any) -> dict:
+    """One schema error as a problem. An error inside a table or a tag names it by its number or
+    uid (what the staff see on the map), not only by its place in the list ("tables.3.radius")."""
+    loc = tuple(error.get("loc", ()))
+    where = ".".join(str(part) for part in loc) or "map"
+    msg = error.get("msg", "invalid")
+    problem = {"kind": "invalid", "message": f"{where}: {msg}"}
+    if len(loc) >= 2 and loc[0] in ("tables", "tags") and isinstance(loc[1], int) and isinstance(body, dict):
+        items = body.get(loc[0])
+        item = items[loc[1]] if isinstance(items, list) and 0 <= loc[1] < len(items) else None
+        key, ident = ("table", "number") if loc[0] == "tables" else ("tag", "uid")
+        value = item.get(ident) if isinstance(item, dict) else None
+        # Only an identity a person could recognise: a whole table number, a short uid string.
+        if (key == "table" and isinstance(value, int) and not isinstance(value, bool)) or \
+                (key == "tag" and isinstance(value, str) and 0 < len(value) <= 32):
+            field = ".".join(str(part) for part in loc[2:]) or ident
+            problem = {"kind": "invalid", key: value, "message": f"{field}: {msg} (at {where})"}
+    return problem

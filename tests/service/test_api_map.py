@@ -438,6 +438,25 @@ def test_validate_says_ok_exactly_when_put_would_store_the_map(svc, change, frag
     assert svc.snapshot() == before
 
 
+def test_validate_names_the_table_and_tag_a_field_error_is_in(svc):
+    # The staff know table 12, not "tables.3": a field error inside a table or tag carries its
+    # number or uid (the dashboard prefixes "Table 12:" and circles it), and still says where.
+    import copy
+    bad = copy.deepcopy(room_map())
+    t = bad["tables"][2]
+    t["radius"] = -1.0
+    bad["tags"][1]["x"] = "left"
+    problems = svc.client.post("/api/map/validate", json=bad).json()["problems"]
+    table = [p for p in problems if p.get("table") == t["number"]]
+    assert table and "radius" in table[0]["message"] and "tables.2.radius" in table[0]["message"], problems
+    tag = [p for p in problems if p.get("tag") == bad["tags"][1]["uid"]]
+    assert tag and tag[0]["message"].startswith("x:") and "tags.1.x" in tag[0]["message"], problems
+    # an item without a recognisable identity is still named by its place
+    bad["tables"][2]["number"] = "twelve"
+    problems = svc.client.post("/api/map/validate", json=bad).json()["problems"]
+    assert any(p["message"].startswith("tables.2.") and "table" not in p for p in problems), problems
+
+
 def test_sign_sheets_plan_every_table_onto_sheets_the_server_renders(svc):
     # Regression: the dashboard linked one sheet of every table, refused past two 0.30 m signs at 300 dpi.
     import urllib.parse
