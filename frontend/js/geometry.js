@@ -97,9 +97,9 @@ export function mapBounds(map) {
 }
 
 // `topPx` keeps room above the map for buttons floating over it.
-export function fitView(bounds, width, height, marginPx = 24, topPx = marginPx) {
+export function fitView(bounds, width, height, marginPx = 24, topPx = marginPx, bottomPx = marginPx) {
   const w = Math.max(bounds.maxX - bounds.minX, 0.5), h = Math.max(bounds.maxY - bounds.minY, 0.5);
-  const usableH = height - topPx - marginPx;
+  const usableH = Math.max(1, height - topPx - bottomPx);
   const scale = Math.max(1e-3, Math.min((width - 2 * marginPx) / w, usableH / h));
   const cx = (bounds.minX + bounds.maxX) / 2, cy = (bounds.minY + bounds.maxY) / 2;
   return { scale, tx: width / 2 - scale * cx, ty: topPx + usableH / 2 + scale * cy };

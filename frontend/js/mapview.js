@@ -66,9 +66,14 @@ export class MapView {
   fit() {
     if (!this.map) return;
     const [w, h] = this.size();
+    const box = this.svg.getBoundingClientRect();
     const overlay = this.svg.parentElement?.querySelector('.map-tools');
-    const top = overlay ? overlay.getBoundingClientRect().bottom - this.svg.getBoundingClientRect().top + 8 : 30;
-    this.view = fitView(mapBounds(this.map), w, h, 30, Math.max(30, top));
+    const top = overlay ? overlay.getBoundingClientRect().bottom - box.top + 8 : 30;
+    // The legend sits over the map's bottom edge; on a narrow screen it wraps to several lines,
+    // so the map is fitted above it, not under it.
+    const legend = this.svg.parentElement?.querySelector('.legend');
+    const bottom = legend && !legend.hidden ? box.bottom - legend.getBoundingClientRect().top + 8 : 30;
+    this.view = fitView(mapBounds(this.map), w, h, 30, Math.max(30, top), Math.max(30, bottom));
     this.userMovedView = false;
     this.applyView();
   }

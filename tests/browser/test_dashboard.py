@@ -77,6 +77,27 @@ def test_wheel_zoom_keeps_the_point_under_the_cursor_and_drag_pans(page, service
     assert abs(float(page.get_attribute("#map", "data-scale")) - scale0) < 1e-3 * scale0
 
 
+def test_on_a_phone_the_legend_covers_no_table(browser, service):
+    # At phone width the legend wraps to several lines over the map's bottom edge; the map is
+    # fitted above it (before, the bottom row of tables lay under it).
+    ctx = browser.new_context(viewport={"width": 360, "height": 640}, has_touch=True, is_mobile=True)
+    page = ctx.new_page()
+    try:
+        open_dashboard(page, service)
+        page.wait_for_function("() => document.querySelectorAll('#map .table').length > 0", timeout=30000)
+        wait_for_settled_view(page)
+        legend = page.locator("#legend").bounding_box()
+        assert legend is not None and legend["height"] > 0
+        boxes = page.evaluate("""() => [...document.querySelectorAll('#map .table .table-top')].map(e => {
+            const r = e.getBoundingClientRect(); return [r.left, r.top, r.right, r.bottom]; })""")
+        assert boxes
+        covered = [b for b in boxes if b[0] < legend["x"] + legend["width"] and b[2] > legend["x"]
+                   and b[1] < legend["y"] + legend["height"] and b[3] > legend["y"]]
+        assert covered == [], (legend, covered)
+    finally:
+        ctx.close()
+
+
 def test_pinch_zooms_the_map(browser, service):
     """Two fingers moving apart zoom in about their midpoint (touch events through CDP)."""
     ctx = browser.new_context(viewport={"width": 1024, "height": 768}, has_touch=True, is_mobile=False)
