@@ -32,11 +32,14 @@ export class MapDraft {
     return true;
   }
 
-  // A drag makes many small moves; record one undo step at its start.
-  checkpoint(what) { this.undoStack.push({ state: JSON.stringify(this.map), what }); this.redoStack = []; }
+  // A drag makes many small moves; record one undo step at its start. A press that moves nothing
+  // (a click to select) is dropped again and gives the redo steps back: only a change clears them.
+  checkpoint(what) { this.undoStack.push({ state: JSON.stringify(this.map), what, redo: this.redoStack }); this.redoStack = []; }
   dropCheckpointIfUnchanged() {
     const top = this.undoStack[this.undoStack.length - 1];
-    if (top && top.state === JSON.stringify(this.map)) this.undoStack.pop();
+    if (!top || !('redo' in top)) return;
+    if (top.state === JSON.stringify(this.map)) { this.undoStack.pop(); this.redoStack = top.redo; }
+    else delete top.redo;
   }
 
   undo() {

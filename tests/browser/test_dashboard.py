@@ -270,6 +270,26 @@ def test_add_renumber_turn_then_delete_with_undo(page, service):
     assert service.request("GET", f"/api/tables/{number}")[0] == 404
 
 
+def test_a_click_that_moves_nothing_keeps_redo(page, service):
+    # Undo, then a click on a table to look at it, then Redo: the click changed nothing, so the
+    # undone step is still there (before, any press on a table cleared Redo).
+    m = active_map(service)
+    t = m["tables"][0]
+    target = free_spot(m)
+    start_editing(page, service)
+    table = f"#map .table[data-number='{t['number']}'] .table-top"
+    drag(page, element_centre(page, table), world_to_client(page, *target), steps=10)
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    page.click("#undo")
+    assert page.is_enabled("#redo")
+    page.click(table)   # select it: a press and release on the spot
+    assert page.is_enabled("#redo"), "a click that moved nothing cleared Redo"
+    page.click("#redo")
+    centre = element_centre(page, table)
+    back = world_to_client(page, *target)
+    assert math.hypot(centre[0] - back[0], centre[1] - back[1]) < 6, (centre, back)
+
+
 def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page, service, artifacts_dir):
     m = active_map(service)
     a, b = m["tables"][0], m["tables"][1]
