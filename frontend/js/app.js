@@ -566,8 +566,21 @@ function gridRequest() {
   const f = Object.fromEntries(new FormData($('#grid-form')));
   return { x0: Number(f.x0), y0: Number(f.y0), x1: Number(f.x1), y1: Number(f.y1), spacing: Number(f.spacing) / 100 };
 }
+// The limits of POST /api/tags/grid (GridSpec's spacing, tags.MAX_GRID_TAGS): the preview says what
+// the server would refuse instead of showing nothing.
+const GRID_SPACING_M = [0.02, 5.0];
+const GRID_MAX_TAGS = 2000;
+function gridProblem(g) {
+  if (![g.x0, g.y0, g.x1, g.y1].every(Number.isFinite) || !(g.spacing > 0)) return ['The grid needs its corners and a spacing.', 'Type numbers; spacing in centimetres.'];
+  if (g.spacing < GRID_SPACING_M[0] || g.spacing > GRID_SPACING_M[1]) return [`A spacing of ${(g.spacing * 100).toFixed(1)} cm is not allowed.`, 'Use 2 to 500 cm.'];
+  const n = (Math.floor(Math.abs(g.x1 - g.x0) / g.spacing + 1e-9) + 1) * (Math.floor(Math.abs(g.y1 - g.y0) / g.spacing + 1e-9) + 1);
+  if (n > GRID_MAX_TAGS) return [`That grid has ${n} tags, more than ${GRID_MAX_TAGS} at once.`, 'Use a larger spacing or a smaller area.'];
+  return null;
+}
 $('#grid-preview').addEventListener('click', () => {
   const g = gridRequest();
+  const problem = gridProblem(g);
+  if (problem) { mapView.showPreviewPoints([]); showBanner('error', ...problem); return; }
   const pts = gridPoints(g.x0, g.y0, g.x1, g.y1, g.spacing);
   mapView.showPreviewPoints(pts);
   showBanner('info', `${pts.length} tags would be added.`, 'They are shown as hollow dots. Press "Generate tags" to add them as a new version.');
@@ -576,7 +589,8 @@ $('#grid-form').addEventListener('submit', async (e) => {
   e.preventDefault();
   if (state.draft?.dirty) { showBanner('error', 'Save or discard your other changes first.', 'The tag grid is added as its own map version.'); return; }
   const g = gridRequest();
-  if (![g.x0, g.y0, g.x1, g.y1].every(Number.isFinite) || !(g.spacing > 0)) { showBanner('error', 'The grid needs its corners and a spacing.', 'Type numbers; spacing in centimetres.'); return; }
+  const problem = gridProblem(g);
+  if (problem) { showBanner('error', ...problem); return; }
   try {
     const { data } = await api.post('/api/tags/grid', g, { ifMatch: state.draft.version });
     mapView.showPreviewPoints([]);

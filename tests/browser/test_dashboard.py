@@ -517,6 +517,16 @@ def test_tags_one_by_one_and_the_pantry_grid(page, service):
     grid = page.locator("#grid-form")
     for name, value in (("x0", gx), ("y0", gy), ("x1", gx + 0.10), ("y1", gy + 0.05), ("spacing", 5)):
         grid.locator(f"input[name={name}]").fill(f"{value:.3f}")
+    # Too dense first: the preview says what the server would refuse, rather than "0 tags".
+    grid.locator("input[name=x1]").fill(f"{gx + 2.0:.3f}")
+    grid.locator("input[name=y1]").fill(f"{gy + 2.0:.3f}")
+    grid.locator("input[name=spacing]").fill("2")
+    page.click("#grid-preview")
+    assert "more than 2000" in page.text_content("#banner-title"), page.text_content("#banner")
+    assert page.locator("#map .preview-tag").count() == 0
+    grid.locator("input[name=x1]").fill(f"{gx + 0.10:.3f}")
+    grid.locator("input[name=y1]").fill(f"{gy + 0.05:.3f}")
+    grid.locator("input[name=spacing]").fill("5")
     page.click("#grid-preview")
     assert page.locator("#map .preview-tag").count() == 6
     grid.locator("button.primary").click()

@@ -526,3 +526,19 @@ def test_printable_signs_and_sheets_carry_their_physical_size(svc):
     import cv2
     import numpy as np
     assert cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (300, 300, 4)
+
+
+def test_the_dashboards_grid_limits_are_the_servers():
+    # The editor's grid preview refuses what POST /api/tags/grid would refuse; its copy of the
+    # limits must follow the server's.
+    import re
+    from pathlib import Path
+
+    from backend.api import schemas, tags
+    app_js = (Path(__file__).resolve().parents[2] / "frontend" / "js" / "app.js").read_text()
+    spacing = re.search(r"const GRID_SPACING_M = \[([\d.]+), ([\d.]+)\];", app_js)
+    max_tags = re.search(r"const GRID_MAX_TAGS = (\d+);", app_js)
+    assert spacing and max_tags
+    bounds = {type(m).__name__: m for m in schemas.TagGrid.model_fields["spacing"].metadata}
+    assert (float(spacing[1]), float(spacing[2])) == (bounds["Ge"].ge, bounds["Le"].le)
+    assert int(max_tags[1]) == tags.MAX_GRID_TAGS
