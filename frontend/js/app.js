@@ -310,8 +310,15 @@ document.addEventListener('keydown', (e) => {
   if (!state.editing || e.target.closest('input, textarea, select')) return;
   if ((e.ctrlKey || e.metaKey) && e.key.toLowerCase() === 'z') { e.preventDefault(); undoRedo(e.shiftKey ? 'redo' : 'undo'); }
   else if ((e.ctrlKey || e.metaKey) && e.key.toLowerCase() === 'y') { e.preventDefault(); undoRedo('redo'); }
-  else if ((e.key === 'Delete' || e.key === 'Backspace') && state.selected) { e.preventDefault(); deleteSelected(); }
+  // Only when the person's last touch was on the map: Backspace just after pressing a form's
+  // Apply button (the form is redrawn, focus falls to the page) meant nothing, yet deleted the table.
+  else if ((e.key === 'Delete' || e.key === 'Backspace') && state.selected && state.keysToMap) { e.preventDefault(); deleteSelected(); }
 });
+
+state.keysToMap = true;
+svg.addEventListener('pointerdown', () => { state.keysToMap = true; });
+document.addEventListener('pointerdown', (e) => { if (!e.target.closest?.('#map')) state.keysToMap = false; }, true);
+document.addEventListener('focusin', (e) => { if (!e.target.closest?.('#map')) state.keysToMap = false; });
 
 function undoRedo(which) {
   const what = state.draft?.[which]();

@@ -270,6 +270,25 @@ def test_add_renumber_turn_then_delete_with_undo(page, service):
     assert service.request("GET", f"/api/tables/{number}")[0] == 404
 
 
+def test_backspace_after_apply_does_not_delete_the_table(page, service):
+    # Pressing Apply leaves the focus on the button; a Backspace then (to correct a field, say)
+    # deleted the selected table. Delete and Backspace now act only with the map focused.
+    m = active_map(service)
+    t = m["tables"][0]
+    start_editing(page, service)
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    form = page.locator("#selection-form form")
+    form.wait_for()
+    form.locator("input[name=radius]").fill(f"{t['radius'] + 0.05:.2f}")
+    form.locator("button[type=submit]").click()
+    page.keyboard.press("Backspace")
+    assert page.locator(f"#map .table[data-number='{t['number']}']").count() == 1, "Backspace on the Apply button deleted the table"
+    # With the map focused (a click on it), Delete still deletes the selected table.
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    page.keyboard.press("Delete")
+    assert page.locator(f"#map .table[data-number='{t['number']}']").count() == 0
+
+
 def test_a_click_that_moves_nothing_keeps_redo(page, service):
     # Undo, then a click on a table to look at it, then Redo: the click changed nothing, so the
     # undone step is still there (before, any press on a table cleared Redo).
