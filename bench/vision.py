@@ -33,7 +33,7 @@ from backend.vision.detect import detect  # noqa: E402
 from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
 from backend.vision.locate import MIN_DEPTH_M, locate, sign_disparity  # noqa: E402
 from backend.vision import ocr  # noqa: E402
-from backend.vision.synth import facing_camera, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
+from backend.vision.synth import facing_camera, harsh_conditions, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
 
 CALIB = StereoCalibration.ideal()
 
@@ -130,10 +130,7 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
             cond = dict(gain=rng.uniform(0.6, 1.4), gamma=rng.uniform(0.7, 1.4), blur_sigma=rng.uniform(0, 1.0),
                         noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
         else:  # harsh: the conditions of tests/vision's hard scenes and beyond
-            cond = dict(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6),
-                        white_balance=tuple(rng.uniform(0.8, 1.2, 3)), gradient=rng.uniform(0, 0.4),
-                        gradient_angle=rng.uniform(0, 2 * np.pi), blur_sigma=rng.uniform(0.3, 1.6),
-                        noise_sigma=rng.uniform(1, 7), jpeg_quality=int(rng.integers(45, 85)))
+            cond = harsh_conditions(rng)
         left, _ = render_stereo_pair(CALIB, [(n, facing_camera(p, yaw=yaw, roll=rng.uniform(-0.08, 0.08), aim=True), 0.3)],
                                      rng=rng, conditions=cond)
         uv = project_point(CALIB, p)

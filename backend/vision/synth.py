@@ -123,6 +123,14 @@ class Conditions:
         raise TypeError("conditions must be a Conditions, a dict or None")
 
 
+def harsh_conditions(rng: np.random.Generator) -> dict:
+    """Random harsh camera conditions, as the reader's calibration and hard tests use them: gain
+    0.5–1.5, gamma 0.6–1.6, colour casts, light gradients, blur 0.3–1.6 px, noise 1–7, JPEG 45–85."""
+    return dict(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6), white_balance=tuple(rng.uniform(0.8, 1.2, 3)),
+                gradient=rng.uniform(0, 0.4), gradient_angle=rng.uniform(0, 2 * np.pi), blur_sigma=rng.uniform(0.3, 1.6),
+                noise_sigma=rng.uniform(1, 7), jpeg_quality=int(rng.integers(45, 85)))
+
+
 def sign_patch(number: int, T_camera_sign, diameter_m: float, texture_px: int = 256,
                antialias_sigma: float = 0.0) -> Patch:
     rgba = render_sign(number, texture_px)

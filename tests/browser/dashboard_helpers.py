@@ -103,3 +103,17 @@ def login(page, name: str, token: str) -> None:
     page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
     # The welcome message would cover part of the panel for a few seconds (it may have gone already).
     page.evaluate("() => { document.querySelector('#banner').hidden = true; }")
+
+
+def count_check_answers(page) -> None:
+    """From the next navigation on, `window.__validated` counts the answers to the editor's map
+    checks (POST /api/map/validate) that the page has received; it reads each right after, so a
+    test can wait for an answer to have been handled instead of sleeping."""
+    page.add_init_script("""
+        window.__validated = 0;
+        const orig = window.fetch;
+        window.fetch = async (...args) => {
+          const r = await orig(...args);
+          if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
+          return r;
+        };""")

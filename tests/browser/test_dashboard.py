@@ -9,7 +9,8 @@ import time
 
 import pytest
 
-from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, wait_for_settled_view, world_to_client
+from dashboard_helpers import (count_check_answers, drag, element_centre, free_spot, login, open_dashboard,
+                               wait_for_settled_view, world_to_client)
 
 pytestmark = pytest.mark.browser
 
@@ -332,15 +333,7 @@ def test_a_late_check_of_an_undone_edit_does_not_circle_problems_that_are_gone(p
     # The editor checks the draft on the server after each change. Answers can arrive out of
     # order: here the check of an overlap arrives after the undo's check said the map is fine.
     # Before, that stale answer was shown, circling a problem that no longer existed.
-    # Count the checks whose answers the page has received (the page reads them right after).
-    page.add_init_script("""
-        window.__validated = 0;
-        const orig = window.fetch;
-        window.fetch = async (...args) => {
-          const r = await orig(...args);
-          if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
-          return r;
-        };""")
+    count_check_answers(page)
     held = []
 
     def hold_the_first(route):

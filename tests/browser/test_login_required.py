@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from dashboard_helpers import count_check_answers
 from dashboard_service import running_service
 
 pytestmark = pytest.mark.browser
@@ -49,15 +50,7 @@ def test_a_late_refusal_from_before_a_new_login_does_not_log_the_page_out_again(
 
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     page = ctx.new_page()
-    # Count the checks whose answers the page has received (it reads them right after).
-    page.add_init_script("""
-        window.__validated = 0;
-        const orig = window.fetch;
-        window.fetch = async (...args) => {
-          const r = await orig(...args);
-          if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
-          return r;
-        };""")
+    count_check_answers(page)
     held = []
 
     def hold_the_first(route):

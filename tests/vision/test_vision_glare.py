@@ -16,7 +16,7 @@ import numpy as np
 from backend.vision import ocr
 from backend.vision.calibration import StereoCalibration
 from backend.vision.locate import detect as detect_and_read, locate
-from backend.vision.synth import facing_camera, project_point, render_stereo_pair
+from backend.vision.synth import facing_camera, harsh_conditions, project_point, render_stereo_pair
 
 CALIB = StereoCalibration.ideal()
 # numbers whose digits turn into other digits when a stroke is whitened (8→3, 9→7, 8→0, 5→3, 6→0)
@@ -79,9 +79,7 @@ def test_signs_without_glare_show_none():
     for _ in range(40):
         z = rng.uniform(0.7, 4.0)
         p = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.15, 0.15) * z, z])
-        cond = dict(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6), white_balance=tuple(rng.uniform(0.8, 1.2, 3)),
-                    gradient=rng.uniform(0, 0.4), gradient_angle=rng.uniform(0, 2 * np.pi), blur_sigma=rng.uniform(0.3, 1.6),
-                    noise_sigma=rng.uniform(1, 7), jpeg_quality=int(rng.integers(45, 85)))
+        cond = harsh_conditions(rng)
         left, right = render_stereo_pair(CALIB, [(int(rng.integers(1, 1000)), facing_camera(p, yaw=rng.uniform(-1, 1), aim=True), 0.3)],
                                          rng=rng, conditions=cond)
         grey = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)

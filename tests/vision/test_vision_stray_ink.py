@@ -14,7 +14,7 @@ import numpy as np
 from backend.vision import ocr
 from backend.vision.calibration import StereoCalibration
 from backend.vision.locate import detect as detect_and_read, locate
-from backend.vision.synth import facing_camera, project_point, render_patches, sign_patch, texture_px_for
+from backend.vision.synth import facing_camera, harsh_conditions, project_point, render_patches, sign_patch, texture_px_for
 
 CALIB = StereoCalibration.ideal()
 # numbers one stroke away from others (3→5 or 8 with a vertical stroke, 0→8 with a bar, 1→7, 6→8)
@@ -100,9 +100,7 @@ def test_harsh_light_and_far_signs_show_no_stray_ink():
     for _ in range(40):
         z = rng.uniform(0.7, 4.5)
         p = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.15, 0.15) * z, z])
-        cond = dict(gain=rng.uniform(0.5, 1.5), gamma=rng.uniform(0.6, 1.6), white_balance=tuple(rng.uniform(0.8, 1.2, 3)),
-                    gradient=rng.uniform(0, 0.4), gradient_angle=rng.uniform(0, 2 * np.pi), blur_sigma=rng.uniform(0.3, 1.6),
-                    noise_sigma=rng.uniform(1, 7), jpeg_quality=int(rng.integers(45, 85)))
+        cond = harsh_conditions(rng)
         number = int(rng.integers(1, 1000))
         T = facing_camera(p, yaw=rng.uniform(-1, 1), aim=True)
         tex, sigma = texture_px_for(0.3, z, CALIB.fx)
