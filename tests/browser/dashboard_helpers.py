@@ -117,3 +117,19 @@ def count_check_answers(page) -> None:
           if (String(args[0]).includes('/api/map/validate')) r.clone().text().then(() => { window.__validated += 1; });
           return r;
         };""")
+
+
+def hold_first_check(page) -> list:
+    """Hold back the page's next map check (POST /api/map/validate): the returned list gets its
+    route, which the test answers when it likes (`route.fetch()`, `route.fulfill(response=...)`);
+    later checks go through. For making answers arrive out of order."""
+    held: list = []
+
+    def handler(route):
+        if held:
+            route.continue_()
+        else:
+            held.append(route)
+
+    page.route("**/api/map/validate", handler)
+    return held

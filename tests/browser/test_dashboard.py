@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from dashboard_helpers import (count_check_answers, drag, element_centre, free_spot, login, open_dashboard,
-                               wait_for_settled_view, world_to_client)
+from dashboard_helpers import (count_check_answers, drag, element_centre, free_spot, hold_first_check, login,
+                               open_dashboard, wait_for_settled_view, world_to_client)
 
 pytestmark = pytest.mark.browser
 
@@ -334,15 +334,7 @@ def test_a_late_check_of_an_undone_edit_does_not_circle_problems_that_are_gone(p
     # order: here the check of an overlap arrives after the undo's check said the map is fine.
     # Before, that stale answer was shown, circling a problem that no longer existed.
     count_check_answers(page)
-    held = []
-
-    def hold_the_first(route):
-        if held:
-            route.continue_()
-        else:
-            held.append((route, route.fetch()))
-
-    page.route("**/api/map/validate", hold_the_first)
+    held = hold_first_check(page)
     m = active_map(service)
     a, b = m["tables"][0], m["tables"][1]
     start_editing(page, service)
@@ -355,7 +347,8 @@ def test_a_late_check_of_an_undone_edit_does_not_circle_problems_that_are_gone(p
         page.wait_for_timeout(50)
     page.click("#undo")
     page.wait_for_function("() => window.__validated >= 1", timeout=30000)  # the undo's check: fine
-    route, response = held[0]
+    route = held[0]
+    response = route.fetch()  # the held request's body is the overlapping draft
     assert response.json()["problems"], "the held check should have found the overlap"
     route.fulfill(response=response)
     page.wait_for_function("() => window.__validated >= 2", timeout=30000)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dashboard_helpers import count_check_answers
+from dashboard_helpers import count_check_answers, hold_first_check
 from dashboard_service import running_service
 
 pytestmark = pytest.mark.browser
@@ -51,14 +51,6 @@ def test_a_late_refusal_from_before_a_new_login_does_not_log_the_page_out_again(
     ctx = browser.new_context(viewport={"width": 1280, "height": 800})
     page = ctx.new_page()
     count_check_answers(page)
-    held = []
-
-    def hold_the_first(route):
-        if held:
-            route.continue_()
-        else:
-            held.append(route)
-
     try:
         page.goto(closed_service.base + "/")
         page.wait_for_selector("#login-dialog[open]", timeout=20000)
@@ -68,7 +60,7 @@ def test_a_late_refusal_from_before_a_new_login_does_not_log_the_page_out_again(
         page.wait_for_selector("#logout-button:not([hidden])", timeout=20000)
         page.click("#edit-toggle")
         page.wait_for_selector("#edit-tools:not([hidden])")
-        page.route("**/api/map/validate", hold_the_first)
+        held = hold_first_check(page)
         # Edit 1: its check is held back (sent under the session that is about to end).
         page.click("#map .table .table-top")
         page.keyboard.press("Delete")
