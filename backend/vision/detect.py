@@ -65,6 +65,7 @@ class Detection:
     in_image: bool = True                   # the whole outer ellipse lies inside the image
     edge_coverage: float = 1.0              # fraction of 24 sectors with points on the ring's inner edge (the
                                             # white disk's boundary; the outer edge when the inner is not fitted)
+    read: object | None = field(default=None, repr=False, compare=False)  # ocr.ReadDetails, once read
 
     @property
     def radius_px(self) -> float:
@@ -390,7 +391,36 @@ def _scaled(det: Detection, f: int) -> Detection:
                    axes_px=(f * det.axes_px[0], f * det.axes_px[1]))
 
 
-def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float, why) -> list[Detection]:
+def detect_near(image_bgr: np.ndarray, center, radius_px: float, search_px: float) -> list[Detection]:
+    """Signs of about `radius_px` (within 25 %) centred within `search_px` of `center`, in the
+    whole image's pixels. Only that region is segmented: this is the second eye's look at a sign
+    the first eye found (`locate`), a fraction of a millisecond instead of a whole image's pass.
+    A sign cut by the region's edge counts as not wholly in the image, as one cut by the image's."""
+    img = _check_image(image_bgr)
+    H, W = img.shape[:2]
+    half = 1.25 * radius_px + search_px + 3.0
+    x0, y0 = max(int(math.floor(center[0] - half)), 0), max(int(math.floor(center[1] - half)), 0)
+    x1, y1 = min(int(math.ceil(center[0] + half)) + 1, W), min(int(math.ceil(center[1] + half)) + 1, H)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return []
+    found = _detect_at_scale(img[y0:y1, x0:x1], max(MIN_RADIUS_PX, radius_px / 1.25), radius_px * 1.25, None,
+                             image_width=W)
+    out = []
+    for det in found:
+        moved = replace(det, center_px=(det.center_px[0] + x0, det.center_px[1] + y0),
+                        ellipse_center_px=(det.ellipse_center_px[0] + x0, det.ellipse_center_px[1] + y0))
+        # (a ring found from its white disk's edge alone is not held to the size range above)
+        if (math.hypot(moved.center_px[0] - center[0], moved.center_px[1] - center[1]) <= search_px
+                and radius_px / 1.25 <= moved.radius_px <= radius_px * 1.25):
+            out.append(moved)
+    return out
+
+
+def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float, why,
+                     image_width: int | None = None) -> list[Detection]:
+    """`image_width`: the full image's width when `img` is a region of it (the centre's
+    plausibility check bounds the focal length by it)."""
+    width = img.shape[1] if image_width is None else image_width
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     mask = ring_mask(hsv)
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
@@ -416,12 +446,12 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
             det = None
         else:
             det = _candidate(hsv, mask, cnt.reshape(-1, 2), [h.reshape(-1, 2) for h in holes],
-                             min_radius_px, max_radius_px, why)
+                             min_radius_px, max_radius_px, why, width)
         if det is None:
             # The ring may have merged with violet clutter around it; its inner edge (a hole of the
             # mask around the white disk) is still intact.
             for hole in holes:
-                det = _candidate_from_hole(hsv, mask, hole.reshape(-1, 2), min_radius_px, max_radius_px, why)
+                det = _candidate_from_hole(hsv, mask, hole.reshape(-1, 2), min_radius_px, max_radius_px, why, width)
                 if det is not None:
                     out.append(det)
         else:
@@ -451,7 +481,7 @@ def _check_image(image) -> np.ndarray:
     return image
 
 
-def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | None:
+def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None, image_width=None) -> Detection | None:
     """A blob's outer contour (and its holes) → a Detection, or None with the reason in `why`.
 
     The checks are those of the module doc; the cheap ones run first. The ring-structure check
@@ -515,10 +545,11 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
 
     fit_q = _clip(1.0 - _median(res) / tol, 0.0, 1.0)
     edge = inner_cov if inner_fit is not None else coverage
-    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge, struct)
+    return _finish(hsv, mask, (c, a, b, th), inner_fit, inner_ratio, scale, fit_q, coverage, why, edge, struct,
+                   image_width)
 
 
-def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection | None:
+def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None, image_width=None) -> Detection | None:
     min_inner = min_r * RING_INNER_RATIO
     if hole.shape[0] < 10 or cv2.contourArea(hole) < 0.8 * np.pi * min_inner ** 2 * MIN_AXIS_RATIO:
         return None
@@ -542,11 +573,11 @@ def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None) -> Detection |
     k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
     outer = (ci, ai * k, bi * k, thi)
     fit_q = _clip(1.0 - _median(res) / tol, 0.0, 1.0)
-    return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage)
+    return _finish(hsv, mask, outer, None, None, 1.0, fit_q, coverage, why, coverage, None, image_width)
 
 
 def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, why, edge_coverage=1.0,
-            struct=None) -> Detection | None:
+            struct=None, image_width=None) -> Detection | None:
     """The Detection of an accepted outer ellipse; `struct` is its `_structure` result when the
     caller has already checked it."""
     c, a, b, th = outer
@@ -561,7 +592,7 @@ def _finish(hsv, mask, outer, inner_fit, inner_ratio, scale, fit_q, coverage, wh
     if inner_fit is not None:
         cc = concentric_centre((c, a, b, th), inner_fit)
         if (cc is not None and math.isfinite(cc[0]) and math.isfinite(cc[1])
-                and _centre_plausible(cc, (c, a, b, th), mask.shape[1])):
+                and _centre_plausible(cc, (c, a, b, th), mask.shape[1] if image_width is None else image_width)):
             centre = cc
     score = _clip(0.4 * quality + 0.3 * fit_q + 0.3 * coverage, 0.0, 1.0)
     return Detection(center_px=(float(centre[0]), float(centre[1])), ellipse_center_px=(float(c[0]), float(c[1])),

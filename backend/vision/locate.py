@@ -10,6 +10,13 @@ along the same row of the right rectified image by zero-mean NCC (`cv2.matchTemp
 TM_CCOEFF_NORMED with the mask), over the whole disparity range, and the peak is refined to
 sub-pixel by a parabola through its neighbours. On a plane the disparity is affine in (u, v), so a
 window symmetric about the centre's image measures the disparity at the centre.
+
+The second eye's look: a sign the left eye could not read (a near tie of small digits at range,
+most often) is looked for in the right rectified image where its disparity puts it, found there by
+the detector on that region only, and read again (`ocr.second_look`: the right eye's reading must
+pass every rule on its own and be the left eye's best guess too). The eyes' sensor noise and JPEG
+blocks are independent, so this reads about 3 % more of the signs at 2–4 m
+(bench/reports/vision.md) for the cost of reading only the signs the left eye refused.
 """
 from __future__ import annotations
 
@@ -21,8 +28,9 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
-from backend.vision.detect import Detection, detect as _detect_signs
-from backend.vision.ocr import read_detections
+from backend.vision.detect import Detection, detect as _detect_signs, detect_near
+from backend.vision.ocr import read_detections, read_details, refused_for_the_sign, reported_margin, second_look, \
+    wholly_visible
 
 try:  # the GEOMETRY engineer's back-projection (paper eq. 2–4 with first-order covariance)
     from backend.localization.stereo import backproject
@@ -43,6 +51,8 @@ DISPARITY_SIGMA_PER_NCC = 0.5   # … plus this per unit the NCC peak falls shor
 DISPARITY_SIGMA_PER_PX = 0.0025 # … plus this per px of radius beyond DISPARITY_CLOSE_RADIUS_PX
 DISPARITY_CLOSE_RADIUS_PX = 30.0
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
+SECOND_LOOK_SEARCH_PX = 2.0      # how far from where its disparity puts it the sign may be found in the right image
+SECOND_LOOK_SEARCH_PER_PX = 0.1  # … plus this per px of radius (the centres' fit noise grows with the sign)
 
 
 @dataclass
@@ -62,6 +72,7 @@ class SignObservation:
     read_margin: float = 0.0
     ncc: float = 0.0
     center_rectified_px: tuple[float, float] | None = None
+    read_eye: str | None = None   # "left", or "right" when only the second look read it; None: not read
 
     def to_json(self) -> dict:
         return {"number": self.number,
@@ -196,11 +207,13 @@ def measurement_sigmas(radius_px: float, ncc_peak: float) -> tuple[float, float]
 
 
 def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration, numbers=None,
-           rectified: bool = False) -> list[SignObservation]:
+           rectified: bool = False, second_eye: bool = True) -> list[SignObservation]:
     """Signs in a raw (or, with `rectified`, already rectified) stereo pair, in the left camera frame.
 
     The position is in the raw left camera's optical frame (x right, y down, z forward), metres; its
     covariance is the first-order propagation of the centre's pixel noise and the disparity noise.
+    With `second_eye`, a sign the left image could not read is read in the right image too
+    (`ocr.second_look`).
     """
     if left_bgr is None or right_bgr is None:
         raise ValueError("both images are required")
@@ -223,6 +236,14 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     out = []
     for det, centre in zip(dets, centres):
         disp, peak = sign_disparity(lg, rg, det, max_disp)
+        number, score, margin = det.number, det.read_score, det.read_margin
+        eye = None if number is None else "left"
+        if number is None and second_eye and disp is not None and det.read is not None \
+                and not refused_for_the_sign(det.read):
+            right = _read_in_right(right_bgr, det, disp, numbers)
+            number = second_look(det.read, right)
+            if number is not None:
+                score, margin, eye = right.whole_score, reported_margin(right, number), "right"
         pos = cov = None
         if disp is not None and disp > 0.5:
             sigma_px, sigma_d = measurement_sigmas(det.radius_px, peak)
@@ -230,10 +251,29 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
             cov = R1t @ np.asarray(C, float) @ R1t.T
-        out.append(SignObservation(number=det.number, center_px=centre, radius_px=det.radius_px,
-                                   score=det.read_score, position=pos, cov=cov, disparity=disp,
-                                   read_margin=det.read_margin, ncc=peak, center_rectified_px=det.center_px))
+        out.append(SignObservation(number=number, center_px=centre, radius_px=det.radius_px,
+                                   score=score, position=pos, cov=cov, disparity=disp,
+                                   read_margin=margin, ncc=peak, center_rectified_px=det.center_px, read_eye=eye))
     return out
+
+
+def _read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbers):
+    """ocr.ReadDetails of the sign `det` (left rectified image) in the right rectified image, where
+    `disparity` puts it, or None when it is not found there wholly visible at about its size."""
+    u, v = det.center_px
+    search = SECOND_LOOK_SEARCH_PX + SECOND_LOOK_SEARCH_PER_PX * det.radius_px
+    found = [d for d in detect_near(right_bgr, (u - disparity, v), det.radius_px, search) if wholly_visible(d)]
+    if not found:
+        return None
+    d = min(found, key=lambda f: math.hypot(f.center_px[0] - (u - disparity), f.center_px[1] - v))
+    # Read from a crop around it (the reader needs the white disk and a margin, not the whole image).
+    h, w = right_bgr.shape[:2]
+    half = int(math.ceil(1.2 * d.radius_px)) + 3
+    x0, y0 = max(int(d.center_px[0]) - half, 0), max(int(d.center_px[1]) - half, 0)
+    x1, y1 = min(int(d.center_px[0]) + half + 1, w), min(int(d.center_px[1]) + half + 1, h)
+    grey = cv2.cvtColor(right_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
+    at = lambda p: (p[0] - x0, p[1] - y0)
+    return read_details(grey, at(d.center_px), d.shape_matrix(), d.radius_px, numbers, at(d.ellipse_center_px))
 
 
 def _grey_rows(image_bgr: np.ndarray, dets) -> np.ndarray:

@@ -553,10 +553,7 @@ def read_number(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: f
         return None, 0.0, 0.0
     details = read_details(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     number = decide(details)
-    margin = details.whole_margin
-    if number is not None and details.digit_number == number:
-        margin = max(margin, details.digit_margin)
-    return number, details.whole_score, margin
+    return number, details.whole_score, reported_margin(details, number)
 
 
 def decide_whole(d: "ReadDetails") -> int | None:
@@ -626,6 +623,38 @@ def decide(d: "ReadDetails") -> int | None:
     if d.effective_radius_px < BOTH_RULES_RADIUS_PX:
         return d.whole if whole and by_digits else None
     return d.whole if whole or by_digits else None
+
+
+def refused_for_the_sign(d: "ReadDetails") -> bool:
+    """Whether what is printed or lying on the sign (not the camera's noise) made the reader refuse:
+    no whole-sign reading at all (a mirror image, a sign turned, a blank or blurred disk), a letter
+    or mirror-image digit in some cell, glare or stray ink on the white disk, blur beyond the
+    calibrated range. The other eye sees the same sign, so its reading must not overrule these."""
+    return (d.whole is None or d.radius_px < READ_MIN_RADIUS_PX or d.letter_gap > LETTER_GAP
+            or d.mirror_gap > MIRRORED_DIGIT_GAP or d.glare > GLARE_MAX_FRACTION
+            or d.stray_ink > STRAY_INK_MAX_FRACTION or d.sigma >= MAX_READ_BLUR_CANON_PX)
+
+
+def second_look(first: "ReadDetails", second: "ReadDetails | None") -> int | None:
+    """The number of a sign the first eye refused, read by the other eye of the stereo pair, or None.
+
+    The two eyes see the sign through independent sensor noise and JPEG blocks (and a different
+    pixel phase), so at range, where most refusals are near ties of small digits, one eye often
+    reads what the other cannot. The second eye's reading must pass every rule of `decide` on its
+    own, and it is taken only when the first eye's own best guess (whole-sign top-1) is the same
+    number and the first eye did not refuse for what is on the sign (`refused_for_the_sign`)."""
+    if second is None or refused_for_the_sign(first):
+        return None
+    number = decide(second)
+    return number if number is not None and number == first.whole else None
+
+
+def reported_margin(d: "ReadDetails", number: int | None) -> float:
+    """The margin reported with a read: the whole-sign one, or the digits' when they read it and say more."""
+    margin = d.whole_margin
+    if number is not None and d.digit_number == number:
+        margin = max(margin, d.digit_margin)
+    return margin
 
 
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
@@ -822,16 +851,20 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
-    """Fill `number`, `read_score` and `read_margin` of each detection in place; returns them."""
+    """Fill `number`, `read_score`, `read_margin` and `read` (the ReadDetails, None when not
+    read at all) of each detection in place; returns them."""
     if grey is None:
         grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
     g = grey.astype(np.float32)
     for d in detections:
-        if not wholly_visible(d):
+        d.read = None
+        if not wholly_visible(d) or d.radius_px < READ_MIN_RADIUS_PX:
             d.number, d.read_score, d.read_margin = None, 0.0, 0.0
             continue
-        d.number, d.read_score, d.read_margin = read_number(g, d.center_px, d.shape_matrix(), d.radius_px, numbers,
-                                                            getattr(d, "ellipse_center_px", None))
+        d.read = read_details(g, d.center_px, d.shape_matrix(), d.radius_px, numbers,
+                              getattr(d, "ellipse_center_px", None))
+        d.number = decide(d.read)
+        d.read_score, d.read_margin = d.read.whole_score, reported_margin(d.read, d.number)
     return detections
 
 
