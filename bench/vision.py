@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from backend.vision.calibration import StereoCalibration  # noqa: E402
 from backend.vision.detect import detect  # noqa: E402
 from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
-from backend.vision.locate import MIN_DEPTH_M, locate, sign_disparity  # noqa: E402
+from backend.vision.locate import MIN_DEPTH_M, locate, read_in_right, sign_disparity  # noqa: E402
 from backend.vision import ocr  # noqa: E402
 from backend.vision.synth import facing_camera, harsh_conditions, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
 
@@ -90,6 +90,7 @@ def bench(n_pairs: int, seed: int) -> None:
     steps = [
         ("locate (map's 59 numbers)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers), 1),
         ("locate (all 999 numbers)", lambda l, r: locate(l, r, CALIB), 1),
+        ("locate, left eye only (59)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers, second_eye=False), 1),
         ("detect only (left image)", lambda l, r: detect(l), 1),
         ("sign disparity (its signs)", disparity_only, 1),
         ("StereoSGBM (64 d)", lambda l, r: sgbm_disparity(l, r, 64), 1),
@@ -111,7 +112,8 @@ def bench(n_pairs: int, seed: int) -> None:
 def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_share: float = 0.5,
                     tables: list[int] | None = None):
     """Single signs with a random number 1–999 under random (half of them harsh) conditions, read by
-    both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails).
+    both readers with all 999 candidates: rows of (Z, true number, ocr.ReadDetails, what the second
+    look at the right image reads when the left eye refused, else None).
 
     With `tables` (a restaurant's table numbers), every sign is one of them and is read against them,
     as the pipeline reads against its map."""
@@ -131,15 +133,27 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
                         noise_sigma=rng.uniform(0, 4), jpeg_quality=int(rng.integers(70, 95)))
         else:  # harsh: the conditions of tests/vision's hard scenes and beyond
             cond = harsh_conditions(rng)
-        left, _ = render_stereo_pair(CALIB, [(n, facing_camera(p, yaw=yaw, roll=rng.uniform(-0.08, 0.08), aim=True), 0.3)],
-                                     rng=rng, conditions=cond)
+        left, right = render_stereo_pair(CALIB, [(n, facing_camera(p, yaw=yaw, roll=rng.uniform(-0.08, 0.08), aim=True), 0.3)],
+                                         rng=rng, conditions=cond)
         uv = project_point(CALIB, p)
         g = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY).astype(np.float32)
         for d in detect(left):
             if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5 and ocr.wholly_visible(d):
-                rows.append((z, n, ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, table_map,
-                                                    d.ellipse_center_px)))
+                details = ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, table_map, d.ellipse_center_px)
+                rows.append((z, n, details, _second_look(left, right, d, details, table_map)))
     return rows
+
+
+def _second_look(left, right, det, details, numbers):
+    """What locate's second look at the right image reads of a sign the left eye refused (None
+    when the left eye read it, or nothing was read)."""
+    if ocr.decide(details) is not None or ocr.refused_for_the_sign(details):
+        return None
+    disp, _peak = sign_disparity(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY), det,
+                                 CALIB.fx * CALIB.baseline / MIN_DEPTH_M)
+    if disp is None:
+        return None
+    return ocr.second_look(details, read_in_right(right, det, disp, numbers))
 
 
 def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None,
@@ -175,11 +189,16 @@ def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, 
              ("shipped (ocr.decide)", np.array([ocr.decide(d) is not None for d in D]))]
     for mu in (0.0, 0.05, 0.1, 0.15, 0.2, 0.3):
         rules.append((f"agree, digit t >= {mu:.2f}", agree & (dm >= mu) & (radius >= ocr.READ_MIN_RADIUS_PX)))
+    second = [r[3] for r in rows]
+    both_eyes = np.array([ocr.decide(d) is not None or s is not None for d, s in zip(D, second)])
+    both_ok = np.array([(ocr.decide(d) if s is None else s) == t for d, s, t in zip(D, second, truth)])
+    rules.append(("shipped + the right eye", both_eyes))
     shipped = np.array([ocr.decide(d) == t for d, t in zip(D, truth)])
     k_digits = np.array([len(str(t)) for t in truth])
-    by_count = [f"{k}-digit {shipped[mid & (k_digits == k)].mean():.3f} of {int((mid & (k_digits == k)).sum())}"
-                for k in (1, 2, 3) if (mid & (k_digits == k)).any()]
-    print("shipped rule, read 2-4 m by digit count (3-digit numbers print smaller):", ", ".join(by_count) or "none")
+    for name, ok in (("shipped rule", shipped), ("shipped + the right eye (locate)", both_ok)):
+        by_count = [f"{k}-digit {ok[mid & (k_digits == k)].mean():.3f} of {int((mid & (k_digits == k)).sum())}"
+                    for k in (1, 2, 3) if (mid & (k_digits == k)).any()]
+        print(f"{name}, read 2-4 m by digit count:", ", ".join(by_count) or "none")
     for name, acc in rules:
         print(f"{name:28s} misreads {int((acc & ~whole_ok).sum()):3d}  read<2m {(acc & whole_ok)[z < 2].mean():.3f}  "
               f"read2-4m {(acc & whole_ok)[mid].mean():.3f}  read>4m {(acc & whole_ok)[z >= 4].mean():.3f}")
@@ -271,7 +290,7 @@ def main() -> None:
     ap.add_argument("--harsh-share", type=float, default=0.5, help="share of renders under harsh conditions")
     ap.add_argument("--tables", type=_table_spec, metavar="SPEC",
                     help="read against a restaurant's tables, e.g. 1-59 or 101-120,201-220 (default: all 999)")
-    ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails) here")
+    ap.add_argument("--dump", help="pickle the calibration rows (Z, number, ReadDetails, second look) here")
     ap.add_argument("--seeds", type=int, default=1, help="calibration seeds seed, seed+1, ...")
     ap.add_argument("--logs", nargs="+", metavar="LOGDIR", help="count misreads on sensor logs with truth")
     args = ap.parse_args()

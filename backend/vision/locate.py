@@ -240,7 +240,7 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
         eye = None if number is None else "left"
         if number is None and second_eye and disp is not None and det.read is not None \
                 and not refused_for_the_sign(det.read):
-            right = _read_in_right(right_bgr, det, disp, numbers)
+            right = read_in_right(right_bgr, det, disp, numbers)
             number = second_look(det.read, right)
             if number is not None:
                 score, margin, eye = right.whole_score, reported_margin(right, number), "right"
@@ -257,7 +257,7 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     return out
 
 
-def _read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbers):
+def read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbers):
     """ocr.ReadDetails of the sign `det` (left rectified image) in the right rectified image, where
     `disparity` puts it, or None when it is not found there wholly visible at about its size."""
     u, v = det.center_px

@@ -2,7 +2,7 @@
 
 At range most refusals are near ties between small digits; the two eyes see the sign through
 independent sensor noise and JPEG blocks, so one eye often reads what the other cannot
-(`ocr.second_look`, `locate._read_in_right`). The right eye's reading must pass every rule on
+(`ocr.second_look`, `locate.read_in_right`). The right eye's reading must pass every rule on
 its own and be the left eye's own best guess, and what is on the sign (a letter, a mirror image,
 glare, a straw) keeps its refusal whatever the other eye says.
 """
@@ -17,7 +17,7 @@ import pytest
 from backend.vision import ocr
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import detect, detect_near
-from backend.vision.locate import _read_in_right, locate
+from backend.vision.locate import read_in_right, locate
 from backend.vision.synth import facing_camera, project_point, render_patches, sign_patch, texture_px_for
 
 CALIB = StereoCalibration.ideal()
@@ -150,7 +150,7 @@ def test_a_sign_cut_by_the_right_images_edge_is_not_read_by_the_right_eye():
         left, right = render_patches(CALIB, [sign_patch(718, facing_camera(p, yaw=0.5, aim=True), 0.3, tex, sigma)],
                                      rng=np.random.default_rng(8804), conditions=dict(noise_sigma=2, jpeg_quality=85))
         det = _nearest([d for d in detect(left) if ocr.wholly_visible(d)], None)
-        got = _read_in_right(right, det, disparity, None)
+        got = read_in_right(right, det, disparity, None)
         assert (got is not None) == found
         if found:
             assert got.whole == 718
