@@ -191,6 +191,22 @@ class _EllipseCoords:
         return np.arctan2(self.yb[where], self.xa[where])
 
 
+def inner_edge_coverage(pts: np.ndarray, inner, outer_a: float) -> float:
+    """The share of 24 sectors of the fitted inner edge (the white disk's boundary) that have contour
+    points on it, within the fit's tolerance: how much of that boundary is seen (`edge_coverage`).
+
+    All the blob's contour points count, not only the band (0.63–0.88 of the outer radius) the edge
+    was fitted from: blur with a gamma above 1 thickens the ring's mask inwards, its inner edge then
+    lies at 0.64–0.66 of the outer radius instead of 0.76, and the sectors where it left the band
+    counted as unseen (14 of 300 unoccluded signs at 2–4 m in harsh renders were refused as not
+    wholly visible; 2 are now, each for an edge really not seen). A thing covering the white disk's
+    rim still leaves its sectors without points on the edge."""
+    ci, ai, bi, thi = inner
+    on_edge = _EllipseCoords(pts, ci, ai, bi, thi)
+    near = np.abs(on_edge.rho - 1.0) * bi <= max(1.2, 0.04 * outer_a)
+    return _coverage(on_edge.angles(near))
+
+
 def _normalized_radius(pts: np.ndarray, c: np.ndarray, a: float, b: float, theta: float) -> np.ndarray:
     return _EllipseCoords(pts, c, a, b, theta).rho
 
@@ -532,6 +548,7 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None, image_width=None) 
             if not (inner_cov < 0.4 or np.hypot(*(ci - c)) > 0.25 * b):
                 inner_fit = (ci, ai, bi, thi)
                 inner_ratio = float(np.sqrt(ai * bi / (a * b)))
+                inner_cov = inner_edge_coverage(allp, inner_fit, a)
     if inner_fit is not None:
         # The mask's edges move inwards/outwards by the same blur bias δ: outer = R − δ, inner = 0.7R + δ.
         lo = (RING_INNER_RATIO * a - 1.5) / (a + 1.5) - 0.06

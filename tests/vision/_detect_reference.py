@@ -3,8 +3,10 @@
 checks that the optimised detector finds exactly what this copy finds (centre, axes, angle, occlusion,
 coverage, inner ratio). What the speed work left alone (the constants, `Detection`, the multi-scale
 pass, the image checks, medians, coverage, hull distance, duplicate suppression) is imported, not
-copied. One rule is taken from the current detector on purpose: which concentric-conic centre is
-plausible (`_centre_plausible`, changed in 740fa89 to keep a close oblique sign's perspective centre).
+copied. Two rules are taken from the current detector on purpose: which concentric-conic centre is
+plausible (`_centre_plausible`, changed in 740fa89 to keep a close oblique sign's perspective centre),
+and how much of the inner edge is seen (`inner_edge_coverage`, changed on 2026-12-15 to count the
+edge's points outside the fitting band).
 See backend/vision/detect.py for what the algorithm does and why.
 """
 from __future__ import annotations
@@ -17,6 +19,7 @@ from backend.vision.detect import (HUE_HALF_WIDTH, MAX_RADIUS_PX, MIN_AXIS_RATIO
                                    MIN_SATURATION, MIN_VALUE,
                                    STRUCTURE_SAMPLES_ACROSS, Detection, _centre_plausible,
                                    _coverage, _ellipse_in_image, _hull_distance, _median, _percentile,
+                                   inner_edge_coverage,
                                    _suppress_duplicates, detect_at_scales)
 from backend.vision.signs import RING_HUE_OPENCV, RING_INNER_RATIO
 
@@ -180,6 +183,7 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
                 inner_fit = None
             else:
                 inner_ratio = float(np.sqrt(ai * bi / (a * b)))
+                inner_cov = inner_edge_coverage(allp, inner_fit, a)
     if inner_fit is not None:
         # The mask's edges move inwards/outwards by the same blur bias δ: outer = R − δ, inner = 0.7R + δ.
         lo = (RING_INNER_RATIO * a - 1.5) / (a + 1.5) - 0.06

@@ -273,3 +273,27 @@ def test_a_sign_whose_disk_is_not_wholly_visible_is_not_read(width_m):
         clear, _ = render_stereo_pair(CALIB, [(88, facing_camera([0.0, 0.0, z], aim=True), 0.3)], rng=rng,
                                       conditions=Conditions(noise_sigma=2))
         assert [d.number for d in detect(clear, numbers=numbers)] == [88]
+
+
+def test_blurred_signs_under_a_dark_gamma_are_seen_wholly():
+    """Blur, a gamma above 1 and a violet-leaning colour cast thicken the ring's mask inwards,
+    moving the white disk's edge out of the band its fit starts from; an unoccluded sign is still
+    wholly visible (`detect.inner_edge_coverage`), so it may be read. (Counted on the band alone,
+    8 of these 60 signs were refused as partly hidden.)"""
+    from backend.vision import ocr
+    rng = np.random.default_rng(4412)
+    seen = whole = 0
+    for _ in range(60):
+        z = rng.uniform(2.5, 4.0)
+        p = np.array([rng.uniform(-0.2, 0.2) * z, rng.uniform(-0.15, 0.15) * z, z])
+        cond = dict(gamma=rng.uniform(1.2, 1.6), blur_sigma=rng.uniform(1.0, 1.5), noise_sigma=rng.uniform(2, 6),
+                    jpeg_quality=int(rng.integers(55, 85)),
+                    white_balance=tuple(rng.uniform([1.0, 0.8, 1.0], [1.2, 0.95, 1.2])))
+        sign = (int(rng.integers(100, 1000)), facing_camera(p, yaw=rng.uniform(-0.9, 0.9), aim=True), 0.3)
+        left, _ = render_stereo_pair(CALIB, [sign], rng=rng, conditions=cond)
+        uv = project_point(CALIB, p)
+        near = [d for d in detect(left) if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5]
+        seen += bool(near)
+        whole += bool(near) and ocr.wholly_visible(near[0])
+    assert seen >= 57
+    assert whole >= 0.95 * seen, (whole, seen)
