@@ -147,7 +147,7 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
 def _second_look(left, right, det, details, numbers):
     """What locate's second look at the right image reads of a sign the left eye refused (None
     when the left eye read it, or nothing was read)."""
-    if ocr.decide(details) is not None or ocr.refused_for_the_sign(details):
+    if ocr.decide(details) is not None or not ocr.worth_a_second_look(details):
         return None
     disp, _peak = sign_disparity(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY), det,
                                  CALIB.fx * CALIB.baseline / MIN_DEPTH_M)

@@ -29,8 +29,8 @@ from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs, detect_near
-from backend.vision.ocr import read_detections, read_details, refused_for_the_sign, reported_margin, second_look, \
-    wholly_visible
+from backend.vision.ocr import read_detections, read_details, reported_margin, second_look, wholly_visible, \
+    worth_a_second_look
 
 try:  # the GEOMETRY engineer's back-projection (paper eq. 2–4 with first-order covariance)
     from backend.localization.stereo import backproject
@@ -234,12 +234,12 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     R1t = calib.R1.T  # rectified-left → raw-left frame
     centres = [d.center_px for d in dets] if rectified else _rectified_to_raw_left(calib, [d.center_px for d in dets])
     out = []
-    for det, centre in zip(dets, centres):
-        disp, peak = sign_disparity(lg, rg, det, max_disp)
+    matches = one_sign_per_right_image(dets, [sign_disparity(lg, rg, det, max_disp) for det in dets])
+    for det, centre, (disp, peak) in zip(dets, centres, matches):
         number, score, margin = det.number, det.read_score, det.read_margin
         eye = None if number is None else "left"
         if number is None and second_eye and disp is not None and det.read is not None \
-                and not refused_for_the_sign(det.read):
+                and worth_a_second_look(det.read):
             right = read_in_right(right_bgr, det, disp, numbers)
             number = second_look(det.read, right)
             if number is not None:
@@ -254,6 +254,32 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
         out.append(SignObservation(number=number, center_px=centre, radius_px=det.radius_px,
                                    score=score, position=pos, cov=cov, disparity=disp,
                                    read_margin=margin, ncc=peak, center_rectified_px=det.center_px, read_eye=eye))
+    return out
+
+
+def one_sign_per_right_image(dets, matches):
+    """The (disparity, NCC peak) of each left detection, with the disparity dropped (None) where
+    another left sign's match lands on the same place of the right image.
+
+    A sign hidden in the right eye (a post, a nearer sign in front) matches whatever looks most
+    like it along its row, and that can be another sign: 311 matched the 511 beside it, giving
+    0.7 m for a sign 3.5 m away, and the right eye's look then read the 511 there for it. One image
+    region is the image of one sign, but which of the two it is cannot be told from the fit: a 118
+    fitted its neighbour 218's image better (NCC 0.979) than the 218 itself did (0.973). So neither
+    keeps a depth from it, nor a reading by the right eye, in that frame.
+    """
+    out = list(matches)
+    for i, (di, pi) in enumerate(matches):
+        if di is None:
+            continue
+        ui, vi = dets[i].center_px
+        for j, (dj, _pj) in enumerate(matches):
+            if j == i or dj is None:
+                continue
+            uj, vj = dets[j].center_px
+            if math.hypot((ui - di) - (uj - dj), vi - vj) < 0.5 * min(dets[i].radius_px, dets[j].radius_px):
+                out[i] = (None, pi)
+                break
     return out
 
 

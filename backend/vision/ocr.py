@@ -645,15 +645,26 @@ def refused_for_the_sign(d: "ReadDetails") -> bool:
             or d.stray_ink > STRAY_INK_MAX_FRACTION or d.sigma >= MAX_READ_BLUR_CANON_PX)
 
 
+def worth_a_second_look(first: "ReadDetails") -> bool:
+    """Whether the other eye may read a sign this eye refused: this eye's two readers agree (the
+    whole-sign top-1 is the digits' reading, with the segmentation's digit count), every cell
+    looks like its digit, and the refusal was not for what is on the sign (`refused_for_the_sign`).
+    What is left is a reading this eye was not sure enough of. (When the digits here read another
+    number than the whole sign, it is that disagreement the other eye would settle, and something
+    seen by one eye only — a post in front, glare — made the other eye sure of the wrong one:
+    311 read as 313, 86 as 84, 171 as 173 in a hunt, this eye's digits reading them right.)"""
+    return not refused_for_the_sign(first) and readers_agree(first) and looks_like_digits(first)
+
+
 def second_look(first: "ReadDetails", second: "ReadDetails | None") -> int | None:
     """The number of a sign the first eye refused, read by the other eye of the stereo pair, or None.
 
     The two eyes see the sign through independent sensor noise and JPEG blocks (and a different
     pixel phase), so at range, where most refusals are near ties of small digits, one eye often
     reads what the other cannot. The second eye's reading must pass every rule of `decide` on its
-    own, and it is taken only when the first eye's own best guess (whole-sign top-1) is the same
-    number and the first eye did not refuse for what is on the sign (`refused_for_the_sign`)."""
-    if second is None or refused_for_the_sign(first):
+    own, and it is taken only when it is the first eye's own reading too (whole sign and digits,
+    `worth_a_second_look`)."""
+    if second is None or not worth_a_second_look(first):
         return None
     number = decide(second)
     return number if number is not None and number == first.whole else None

@@ -18,7 +18,7 @@ from backend.vision import ocr
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import detect, detect_near
 from backend.vision.locate import read_in_right, locate
-from backend.vision.synth import facing_camera, project_point, render_patches, sign_patch, texture_px_for
+from backend.vision.synth import Patch, facing_camera, project_point, render_patches, sign_patch, texture_px_for
 
 CALIB = StereoCalibration.ideal()
 
@@ -154,3 +154,68 @@ def test_a_sign_cut_by_the_right_images_edge_is_not_read_by_the_right_eye():
         assert (got is not None) == found
         if found:
             assert got.whole == 718
+
+
+def test_one_right_image_region_is_the_image_of_one_sign():
+    """Two left signs whose disparities put them on the same place of the right image: neither
+    keeps its disparity (the better NCC fit is not always the sign's own). Signs elsewhere keep theirs."""
+    from backend.vision.detect import Detection
+    from backend.vision.locate import one_sign_per_right_image
+
+    def det(u, v, r=20.0):
+        return Detection(center_px=(u, v), ellipse_center_px=(u, v), axes_px=(r, r), angle=0.0, score=1.0)
+
+    dets = [det(480.0, 200.0), det(426.0, 200.0), det(300.0, 100.0)]
+    matches = [(69.5, 0.80), (14.6, 0.97), (20.0, 0.90)]   # the first lands where the second's image is
+    assert one_sign_per_right_image(dets, matches) == [(None, 0.80), (None, 0.97), (20.0, 0.90)]
+    # a sign without a disparity claims nothing
+    assert one_sign_per_right_image(dets, [(None, 0.3), (14.6, 0.97), (None, 0.2)]) == \
+        [(None, 0.3), (14.6, 0.97), (None, 0.2)]
+    # 11 px apart in the right image (more than half a radius): two signs, both kept
+    assert one_sign_per_right_image(dets, [(58.5, 0.8), (14.6, 0.97), (20.0, 0.9)]) == [(58.5, 0.8), (14.6, 0.97), (20.0, 0.9)]
+
+
+def test_a_sign_hidden_in_the_right_eye_beside_a_look_alike_gets_no_depth_and_no_reading_from_it():
+    """Hunt regression: two signs side by side at one depth, a post nearer the camera over the
+    first one in the right eye only. The first sign's NCC matched its look-alike neighbour (311 the
+    511 beside it: 0.7 m for a sign 3.5 m away), and the right eye's look then read the neighbour
+    for it. Whatever is reported of it now is its own number and, if any, its own depth."""
+    wrong = []
+    locked = 0
+    for seed in range(900280, 900320):
+        rng = np.random.default_rng(seed)
+        a = int(rng.choice([311, 171, 86, 118, 606, 68, 18, 38, 113, 717]))
+        z = rng.uniform(2.4, 4.4)
+        r, d = 0.15 * CALIB.fx / z, CALIB.fx * CALIB.baseline / z
+        s = 2 * r + rng.uniform(3, 25)
+        uA = rng.uniform(s + r + 10, 512 - r - 5)
+        v = rng.uniform(r + 5, 384 - r - 5)
+        uB = uA - s
+        b = int(rng.choice(ocr.one_digit_variants(a)))
+        yaw = rng.uniform(-0.6, 0.6)
+        signs = []
+        for n, u in ((a, uA), (b, uB)):
+            p = np.array([(u - CALIB.cx) * z / CALIB.fx, (v - CALIB.cy) * z / CALIB.fy, z])
+            tex, sigma = texture_px_for(0.3, z, CALIB.fx)
+            signs.append(sign_patch(n, facing_camera(p, yaw=yaw, aim=True), 0.3, tex, sigma))
+        # the post: beside the first sign in the left eye, over it in the right eye (parallax)
+        wpx = rng.uniform(0.3, 1.0) * r
+        do = d + r + wpx / 2 + rng.uniform(2, 10)
+        zo = CALIB.fx * CALIB.baseline / do
+        uo = uA + (do - d) + rng.uniform(-0.4, 0.4) * r
+        tex = np.zeros((64, 8, 4), np.uint8)
+        tex[..., :3] = tuple(int(x) for x in rng.integers(20, 140, 3))
+        tex[..., 3] = 255
+        post = Patch(tex, facing_camera(np.array([(uo - CALIB.cx) * zo / CALIB.fx, (v - CALIB.cy) * zo / CALIB.fy, zo])),
+                     wpx * zo / CALIB.fx, 1.0, True, 0.0)
+        cond = dict(gain=rng.uniform(0.6, 1.3), noise_sigma=rng.uniform(1, 5), blur_sigma=rng.uniform(0.2, 1.0),
+                    jpeg_quality=int(rng.integers(60, 95)))
+        left, right = render_patches(CALIB, signs + [post], rng=rng, conditions=cond)
+        for o in locate(left, right, CALIB):
+            if np.hypot(o.center_px[0] - uA, o.center_px[1] - v) < 0.3 * r + 3:
+                bad_depth = o.disparity is not None and abs(o.disparity - d) > 3
+                locked += o.disparity is None
+                if o.number not in (None, a) or bad_depth:
+                    wrong.append((seed, a, b, o.number, o.read_eye, o.disparity, round(d, 1)))
+    assert wrong == []
+    assert locked >= 5  # the scenes do hide the sign from the right eye (its depth is not measured)
