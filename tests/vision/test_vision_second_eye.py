@@ -90,7 +90,8 @@ def test_an_eye_that_sees_another_number_is_not_believed(far_signs):
 
 def test_second_look_keeps_the_refusals_for_what_is_on_the_sign(far_signs):
     """On real details of a rescued sign: the rule takes the right eye's reading, and not once the
-    left eye saw a letter, a mirror image, glare or stray ink, or guessed another number."""
+    left eye saw a letter, a mirror image, glare or stray ink, guessed another number, or its two
+    readers disagreed."""
     number, _T, _cond, _uv, left, right, _one, _two = _rescued(far_signs)[0]
     first = _details(left, None)
     second = _details(right, None)
@@ -106,6 +107,12 @@ def test_second_look_keeps_the_refusals_for_what_is_on_the_sign(far_signs):
         else:
             changed = dataclasses.replace(first, **change)
         assert ocr.second_look(changed, second) is None, change
+    # the left eye's digits reading another number than its whole-sign guess (a hunt's 898: whole
+    # sign 899, digits 898, and the right eye sure of 899): the other eye does not settle that
+    other = str((int(first.digits[-1].digit) + 1) % 10)
+    cells = list(first.digits[:-1]) + [dataclasses.replace(first.digits[-1], digit=other)]
+    assert not ocr.readers_agree(dataclasses.replace(first, digits=cells))
+    assert ocr.second_look(dataclasses.replace(first, digits=cells), second) is None
 
 
 def _nearest(dets, uv):
