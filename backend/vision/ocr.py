@@ -128,11 +128,12 @@ number (171→121, 969→989) stays within the strokes' reach and is not seen.
 
 Round 7 (2026-12-15): the other eye (`second_look`, called by `locate`). A sign the left image
 refused is read in the right image too; the reading counts if it passes `decide` there and is the
-left eye's own top-1, and never when the left eye refused for what is on the sign
-(`refused_for_the_sign`). Of 415 such refusals in 4,000 renders (seeds 7101–7104, 9501–9502,
-9601–9604), the right eye read 101, all correctly. Held-out seeds 9501–9502 (`--calibrate-reader
---samples 300 --seeds 2`): 2–4 m 0.777 → 0.827; three-digit tables, nominal, 2–4 m: 0.874 → 0.899;
-0 misreads. A rule reading what neither eye is sure of but both say (both pass every check but the
+left eye's own reading (whole sign and digits agreeing, every cell like its digit), and never when
+the left eye refused for what is on the sign (`worth_a_second_look`, `refused_for_the_sign`). A
+hunt found the right eye sure of the left's wrong whole-sign guess where the left's digits had read
+the true number (898: whole sign 899, digits 898), hence the agreement. Held-out seeds 9501–9502
+(`--calibrate-reader --samples 300 --seeds 2`): 2–4 m 0.767 → 0.811; three-digit tables, nominal,
+2–4 m: 0.874 → 0.898; 0 misreads. Not caught: ink whitened to the paper's level in one eye. A rule reading what neither eye is sure of but both say (both pass every check but the
 λ/μ rules, digit margins ≥ 0.15 in each) added only 0.3–1 % more, and with margins ≥ 0 the two eyes
 once agreed on a wrong number (656 read as 686 by both at 23.6 px): not shipped.
 """
