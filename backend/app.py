@@ -151,7 +151,9 @@ class Runtime:
         """Pipeline events onto the bus: `on_event(kind, data)` with data naming its robot.
         Device faults become the WebSocket's `device` messages; others keep their kind."""
         data = dict(data) if isinstance(data, dict) else {"message": str(data)}
-        if kind in ("device_fault", "device"):
+        if kind == "lost":
+            self.bus.mark_lost(data.get("robot"), data.get("stamp"), data.get("message", ""))
+        elif kind in ("device_fault", "device"):
             self.bus.publish_event("device", {"robot": data.get("robot"), "device": data.get("device"),
                                               "status": data.get("status", "fault"),
                                               "message": data.get("message", "")})

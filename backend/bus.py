@@ -50,6 +50,13 @@ class Subscription:
             self._poses[robot] = item
         self._wake()
 
+    def _offer_lost(self, robot: str, item: tuple[dict, str]) -> None:
+        """The robot lost its pose: a pose of it still pending is no longer true and is dropped,
+        and the `lost` message goes out with the events."""
+        with self._lock:
+            self._poses.pop(robot, None)
+        self._offer_event(item)
+
     def _offer_event(self, item: tuple[dict, str]) -> None:
         if not self._wants_events:
             return
@@ -144,6 +151,7 @@ class Bus:
         self._latest: dict[str, dict] = {}
         self._latest_rest_json: dict[str, str] = {}     # filled on first ask, per published pose
         self._latest_items: dict[str, tuple[dict, str]] = {}
+        self._lost: dict[str, dict] = {}                 # robot -> its `lost` message, until its next pose
         self._listeners: dict[str, list[Callable[[dict], None]]] = {}
         self._subs: list[Subscription] = []
         self.rejected_poses = 0
@@ -175,9 +183,33 @@ class Bus:
             self._latest[robot] = pose
             self._latest_items[robot] = item
             self._latest_rest_json.pop(robot, None)
+            self._lost.pop(robot, None)
             subs = list(self._subs)
         for s in subs:
             s._offer_pose(item)
+
+    def mark_lost(self, robot: str, stamp: float | None = None, message: str = "") -> None:
+        """The robot's estimator has no pose any more: its last pose stops being served (REST
+        answers 503, `/api/robots` says LOST) and subscribers get `{"type": "lost", "robot",
+        "stamp", "message"}` instead of a stale pose, until the robot's next pose."""
+        robot = str(robot)
+        lost = {"type": "lost", "robot": robot,
+                "stamp": float(stamp) if isinstance(stamp, (int, float)) and math.isfinite(stamp) else None,
+                "message": str(message)}
+        item = (lost, _to_json(lost))
+        with self._lock:
+            self._latest.pop(robot, None)
+            self._latest_items.pop(robot, None)
+            self._latest_rest_json.pop(robot, None)
+            self._lost[robot] = lost
+            subs = list(self._subs)
+        for s in subs:
+            s._offer_lost(robot, item)
+
+    def lost(self, robot: str) -> dict | None:
+        """The `lost` message of a robot that has lost its pose (None while it has one, or never had)."""
+        with self._lock:
+            return self._lost.get(robot)
 
     def publish_event(self, kind: str, data: dict) -> None:
         """`{"type": kind, **data}`, e.g. ("map", {"version": 3}) or ("device", {"robot", "device", "status", "message"})."""

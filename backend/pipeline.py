@@ -450,6 +450,7 @@ class RobotPipeline:
         self._pending_frame = None
         self._threads: list[threading.Thread] = []
         self._published = 0
+        self._serving_pose = False   # a pose of this robot is out there (published, not yet withdrawn)
         self._events_seen = 0
         self._n_events_reported = 0
         self._head_search = {"t": -1e9, "pan": 0.0, "dir": 1.0}
@@ -586,10 +587,13 @@ class RobotPipeline:
                     p = self.localizer.pose(self.sensor_now())
                 if p is not None:
                     self._published += 1
+                    self._serving_pose = True
                     try:
                         self.publish(self._rest_pose(p))
                     except Exception as exc:  # noqa: BLE001
                         log.warning("robot %s: publish failed: %s", self.name, exc)
+                elif self._serving_pose:
+                    self._withdraw_pose()
                 self._emit_events()
 
     def _vision_loop(self) -> None:
@@ -649,6 +653,23 @@ class RobotPipeline:
         if not (math.isfinite(hfov) and hfov > 0):
             return HEAD_SEARCH_STEP
         return min(HEAD_SEARCH_OVERLAP * hfov, HEAD_SEARCH_LIMIT)
+
+    def _withdraw_pose(self) -> None:
+        """The estimator dropped its pose (a set pose the fixes contradicted, …): the last one
+        published must not go on being served as where the robot is."""
+        self._serving_pose = False
+        with self._lock:
+            t = self.localizer.estimator.core.t
+            last = [e for e in self.localizer.estimator.events if e.get("event")][-1:]
+        why = f" after {last[0]['event']}" if last else ""
+        log.warning("robot %s: lost its localization%s", self.name, why)
+        if self.on_event is not None:
+            try:
+                self.on_event("lost", {"robot": self.name, "stamp": t,
+                                       "message": f"the estimator has no pose any more{why}; it needs three signs in "
+                                                  f"view, the pantry tags, or a set-pose"})
+            except Exception as exc:  # noqa: BLE001
+                log.warning("robot %s: on_event failed: %s", self.name, exc)
 
     def _emit_events(self) -> None:
         if self.on_event is None:

@@ -154,13 +154,15 @@ class VizScene:
         """One batched update from bus messages (map events redraw the plan; poses move robots)."""
         if not batch:
             return
-        poses = [m for m in batch if m.get("type") == "pose"]
         redraw = any(m.get("type") == "map" and m.get("version") != self.map_version for m in batch)
         with self.server.atomic():
             if redraw:
                 self.draw_map(self.map_provider())
-            for pose in poses:
-                self.draw_robot(pose)
+            for m in batch:   # in order: a robot that lost its pose and found it again is drawn again
+                if m.get("type") == "pose":
+                    self.draw_robot(m)
+                elif m.get("type") == "lost":
+                    self.remove_robot_pose(str(m.get("robot")))
         self.frames_drawn += 1
 
     def draw_map(self, m: dict | None) -> None:
@@ -213,6 +215,15 @@ class VizScene:
             tags = np.array([[g["x"], g["y"], 0.005] for g in m["tags"]], np.float32)
             self._add("/map/tags", scene.add_point_cloud("/map/tags", tags, (255, 200, 0), point_size=0.028,
                                                          point_shape="square"))
+
+    def remove_robot_pose(self, name: str) -> None:
+        """The robot's marker and its covariance ellipse go (it has no pose); its trail stays, as history."""
+        base = f"/robots/{name}"
+        for n in [n for n in self.nodes if n in (base, f"/ellipses/{name}") or n.startswith(base + "/")]:
+            try:
+                self.nodes.pop(n).remove()
+            except Exception:
+                pass
 
     def draw_robot(self, pose: dict) -> None:
         from viser import transforms as vtf

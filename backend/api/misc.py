@@ -21,7 +21,8 @@ def health(request: Request, fleet: FleetDep) -> dict:
             devices, degraded = {"error": str(exc)}, True
         if any(isinstance(d, dict) and d.get("connected") is False for d in devices.values()):
             degraded = True
-        robots[name] = {"mode": (pose or {}).get("mode") or "starting", "devices": devices}
+        mode = (pose or {}).get("mode") or ("LOST" if runtime.bus.lost(name) else "starting")
+        robots[name] = {"mode": mode, "devices": devices}
     problems = list(runtime.problems)
     if not robots and runtime.fleet_error:   # robots were expected and none run
         degraded = True

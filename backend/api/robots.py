@@ -49,7 +49,8 @@ def _pipeline(robot_id: str, fleet, db=None, bus=None) -> Any:
 
 def _summary(name: str, bus, fleet) -> dict:
     pose = bus.latest_pose(name)
-    mode = (pose or {}).get("mode") or ("starting" if name in _pipelines(fleet) else "offline")
+    mode = (pose or {}).get("mode") or ("LOST" if bus.lost(name) else "starting" if name in _pipelines(fleet)
+                                        else "offline")
     return {"id": name, "name": name, "mode": mode, "pose": pose}
 
 
@@ -128,6 +129,10 @@ async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Re
     text = bus.latest_pose_json(robot_id)
     if text is None:
         await run_in_threadpool(_require, robot_id, db, fleet, bus)
+        lost = bus.lost(robot_id)
+        if lost is not None:
+            raise ApiError(503, f"robot {robot_id} lost its localization: {lost['message']} "
+                                f"(POST /api/robots/{robot_id}/set-pose)")
         raise ApiError(503, f"robot {robot_id} is not localized yet: it needs a sign in view, the pantry tags, or "
                             f"POST /api/robots/{robot_id}/set-pose")
     return Response(text, media_type="application/json")

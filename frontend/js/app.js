@@ -622,6 +622,7 @@ async function loadRobots() {
       const rec = robotRecord(id, r.name);
       rec.mode = r.mode;
       if (r.pose && (!rec.pose || (r.pose.stamp ?? 0) >= (rec.pose.stamp ?? 0))) acceptPose(id, r.pose);
+      else if (!r.pose && /lost/i.test(String(r.mode))) { rec.pose = null; refreshRobot(id); }
       else if (!r.pose && !rec.pose) refreshRobot(id);
     }
     for (const id of state.robots.keys()) if (!ids.has(id)) { state.robots.get(id).card?.remove(); state.robots.delete(id); }
@@ -907,6 +908,7 @@ function connectWs() {
     if (msg.type === 'pose' && msg.robot !== undefined) acceptPose(String(msg.robot), msg);
     else if (msg.type === 'map') onMapChanged(msg.version);
     else if (msg.type === 'device') onDeviceEvent(msg);
+    else if (msg.type === 'lost' && msg.robot !== undefined) onLost(String(msg.robot));
   };
   ws.onclose = () => { setConnection('down', 'Reconnecting…'); scheduleReconnect(); };
   ws.onerror = () => ws.close();
@@ -929,6 +931,14 @@ async function onMapChanged(version) {
   }
   await loadMap();
   if (state.editing && state.draft) { state.draft.reset(state.map); renderDraft(); }
+}
+
+// The robot's estimator dropped its pose: its last one is no longer where it is.
+function onLost(id) {
+  const r = robotRecord(id);
+  r.pose = null;
+  r.mode = 'LOST';
+  refreshRobot(id);
 }
 
 function onDeviceEvent(msg) {

@@ -369,3 +369,30 @@ def test_all_devices_silent_the_published_pose_degrades_with_time(tmp_path):
     assert degraded[-1]["cov"][0] > degraded[0]["cov"][0] > tracked[-1]["cov"][0]
     assert "unknown_motion" in degraded[-1]["sources"]
     assert np.diff([p["stamp"] for p in degraded]).min() >= 0
+
+
+def test_a_pose_the_estimator_drops_is_withdrawn_not_left_standing(tmp_path):
+    synthetic_log(tmp_path / "log", seconds=3.0)
+    devices = LogDeviceSet(tmp_path / "log", realtime=True, speed=1.0, load_images=False)
+    published, events = [], []
+    pipe = RobotPipeline("r1", ROBOT, MAP, None, devices, published.append, on_event=lambda k, d: events.append((k, d)))
+    pipe.start()
+    try:
+        time.sleep(0.2)
+        pipe.set_pose(1.0, 1.0, 0.0, np.diag([1e-4, 1e-4, 1e-4]))
+        deadline = time.time() + 5
+        while not published and time.time() < deadline:
+            time.sleep(0.02)
+        assert published
+        with pipe._lock:   # whatever made it (contradicting fixes roll a set pose back), the estimator is LOST
+            pipe.localizer.estimator.core.localized = False
+        deadline = time.time() + 5
+        while not any(k == "lost" for k, _ in events) and time.time() < deadline:
+            time.sleep(0.02)
+        n = len(published)
+        time.sleep(0.2)
+        assert len(published) == n          # nothing more is published while it has no pose
+    finally:
+        pipe.close()
+    lost = [d for k, d in events if k == "lost"]
+    assert len(lost) == 1 and lost[0]["robot"] == "r1" and "no pose" in lost[0]["message"]

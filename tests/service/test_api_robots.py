@@ -243,3 +243,26 @@ def test_a_bad_calibration_message_does_not_show_the_servers_scratch_path(svc):
     r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
     assert r.status_code == 422 and "calibration" in r.json()["detail"]
     assert "/tmp" not in r.text and "calib.yaml" not in r.text, r.text
+
+
+def test_a_robot_that_lost_its_pose_is_not_served_at_its_last_one(svc):
+    # The estimator dropped its pose (a set pose the fixes contradicted): the pipeline reports
+    # `lost`. Its last pose must not go on answering 200 as where the robot is.
+    c = svc.client
+    svc.bus.publish_pose(make_pose("r1", stamp=10.0, x=1.5))
+    with c.websocket_connect("/api/ws") as ws:
+        assert ws.receive_json()["type"] == "pose"          # the replayed latest pose
+        svc.runtime._on_event("lost", {"robot": "r1", "stamp": 11.0, "message": "the estimator has no pose any more"})
+        msg = ws.receive_json()
+        assert msg == {"type": "lost", "robot": "r1", "stamp": 11.0, "message": "the estimator has no pose any more"}
+        r = c.get("/api/robots/r1/pose")
+        assert r.status_code == 503 and "lost its localization" in r.json()["detail"]
+        robots = {x["id"]: x for x in c.get("/api/robots").json()}
+        assert robots["r1"]["mode"] == "LOST" and robots["r1"]["pose"] is None
+        assert c.get("/api/health").json()["robots"]["r1"]["mode"] == "LOST"
+        # Found again: served again, and the stream carries the new pose.
+        svc.bus.publish_pose(make_pose("r1", stamp=12.0, x=2.0))
+        msg = ws.receive_json()
+        assert msg["type"] == "pose" and msg["x"] == 2.0
+    assert c.get("/api/robots/r1/pose").json()["x"] == 2.0
+    assert svc.bus.lost("r1") is None

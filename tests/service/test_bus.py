@@ -113,3 +113,18 @@ def test_rest_pose_json_is_the_pose_model_exactly_and_follows_each_publish():
     assert json.loads(bus.latest_pose_json("r1"))["x"] == 2.0
     bus.publish_pose(make_pose("r1", stamp=7.0, x=float("nan")))                 # refused: the last good one stays
     assert json.loads(bus.latest_pose_json("r1"))["stamp"] == 6.0
+
+
+def test_lost_drops_a_pending_stale_pose_and_a_new_subscriber_gets_none():
+    bus = Bus()
+    sub = bus.subscribe()
+    bus.publish_pose(make_pose("r1", stamp=1.0))
+    bus.publish_pose(make_pose("r2", stamp=1.0))
+    bus.mark_lost("r1", 1.5, "no pose")
+    batch = sub.drain()
+    # r1's pose was pending when it was lost: the client gets the `lost`, never that pose.
+    assert [(m["type"], m["robot"]) for m in batch] == [("lost", "r1"), ("pose", "r2")]
+    assert bus.latest_pose("r1") is None and bus.latest_pose_json("r1") is None
+    assert [m["robot"] for m in bus.subscribe().drain()] == ["r2"]
+    bus.publish_pose(make_pose("r1", stamp=2.0))
+    assert bus.lost("r1") is None and bus.latest_pose("r1")["stamp"] == 2.0

@@ -102,3 +102,22 @@ def test_predicted_signs_in_view_follow_the_pose_and_head():
     # the head panned by 180° sees them again
     R2, t2 = camera_in_base(np.pi, 0.0, head)
     assert len(v._signs_in_view(1.6, 0.6, -np.pi / 2, R2, t2)) == len(ahead)
+
+
+def test_a_lost_robot_loses_its_marker_and_ellipse_and_gets_them_back(scene):
+    v, bus = scene
+    bus.publish_pose(make_pose("r1", stamp=1.0, x=1.0))
+    bus.publish_pose(make_pose("r10", stamp=1.0, x=2.0))
+
+    def wait(cond):
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not cond():
+            time.sleep(0.02)
+        return cond()
+
+    assert wait(lambda: "/robots/r1" in v.nodes and "/robots/r10" in v.nodes)
+    bus.mark_lost("r1", 1.5, "no pose")
+    assert wait(lambda: "/robots/r1" not in v.nodes and "/ellipses/r1" not in v.nodes)
+    assert "/robots/r10" in v.nodes and "/ellipses/r10" in v.nodes   # another robot whose name starts alike stays
+    bus.publish_pose(make_pose("r1", stamp=2.0, x=1.2))
+    assert wait(lambda: "/robots/r1" in v.nodes and v.nodes["/robots/r1"].position[0] == pytest.approx(1.2))
