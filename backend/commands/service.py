@@ -106,8 +106,13 @@ def _user_remove(args) -> int:
     db = _open(args.db)
     try:
         with db.write() as conn:
-            if not users.delete_user(conn, args.name):
+            row = conn.execute("SELECT role FROM users WHERE name = ?", (args.name,)).fetchone()
+            if row is None:
                 raise CliError(f"there is no user {args.name!r}")
+            if row["role"] == "admin" and users.count_admins(conn) == 1 and not args.force:
+                # as the API refuses: with no admin, nobody can manage users or robots over the API
+                raise CliError(f"{args.name} is the last admin; add another admin first (or --force)")
+            users.delete_user(conn, args.name)
     finally:
         db.close()
     emit({"removed": args.name}, args.json, f"removed {args.name}")
@@ -170,6 +175,7 @@ def register(sub) -> None:
     a.set_defaults(func=_user_list)
     a = usub.add_parser("remove", help="remove a user")
     a.add_argument("name")
+    a.add_argument("--force", action="store_true", help="remove the last admin too")
     a.add_argument("--db", default=DEFAULT_DB)
     a.add_argument("--json", action="store_true")
     a.set_defaults(func=_user_remove)

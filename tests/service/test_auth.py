@@ -119,11 +119,24 @@ def test_cli_user_add_prints_token_once_and_stores_a_hash(tmp_path):
     assert listed[0]["name"] == "boss" and "token" not in listed[0]
 
 
+def test_cli_refuses_to_remove_the_last_admin_as_the_api_does(tmp_path):
+    db = tmp_path / "cli.db"
+    assert _cli("user", "add", "boss", "--role", "admin", "--db", str(db)).returncode == 0
+    assert _cli("user", "add", "waiter", "--role", "viewer", "--db", str(db)).returncode == 0
+    r = _cli("user", "remove", "boss", "--db", str(db))
+    assert r.returncode != 0 and "last admin" in r.stderr
+    assert _cli("user", "remove", "waiter", "--db", str(db)).returncode == 0     # others go as before
+    assert _cli("user", "add", "boss2", "--role", "admin", "--db", str(db)).returncode == 0
+    assert _cli("user", "remove", "boss", "--db", str(db)).returncode == 0       # no longer the last
+    assert [u["name"] for u in json.loads(_cli("user", "list", "--db", str(db), "--json").stdout)] == ["boss2"]
+
+
 def test_cli_backup_and_restore(tmp_path):
     db = tmp_path / "live.db"
     _cli("user", "add", "boss", "--role", "admin", "--db", str(db), "--json")
     assert _cli("backup", "--db", str(db), "--out", str(tmp_path / "b.db")).returncode == 0
-    _cli("user", "remove", "boss", "--db", str(db))
+    assert _cli("user", "remove", "boss", "--force", "--db", str(db)).returncode == 0
+    assert json.loads(_cli("user", "list", "--db", str(db), "--json").stdout) == []
     r = _cli("restore", str(tmp_path / "b.db"), "--db", str(db), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(_cli("user", "list", "--db", str(db), "--json").stdout)[0]["name"] == "boss"
