@@ -203,18 +203,29 @@ class Runtime:
         calib_mod = importlib.import_module("backend.vision.calibration")
         pipelines = {}
         for cfg in self.settings.robots:
-            base = Path(cfg.get("_base", "."))
             name = cfg["name"]
             try:
-                robot_file = cfg.get("geometry") or json.loads((base / cfg["robot_file"]).read_text())
-                calib = calib_mod.StereoCalibration.load(base / (cfg.get("calibration") or robot_file["calibration"]))
-                devices = devices_mod.DeviceSet.from_config(cfg.get("devices") or {})
-                p = pipeline_mod.RobotPipeline(name, robot_file, map_file, calib, devices, self.bus.publish_pose,
-                                               on_event=self._on_event)
+                file_values = _config_file_values(cfg)
+                with self.db.read() as conn:
+                    stored = robot_repo.get_robot(conn, name)
+                # The configuration file and PUT /api/robots/{id} both configure a robot: per field,
+                # whichever changed last is used (robot_repo.merge_config_file), never a NULL over a
+                # stored calibration, and what is used is what the robots row then says.
+                used = robot_repo.merge_config_file(stored, file_values)
+                if not used["geometry"]:
+                    raise ValueError("no geometry: give 'geometry' or 'robot_file' in the configuration, "
+                                     f"or store one with PUT /api/robots/{name}")
+                if not used["calibration"]:
+                    raise ValueError("no stereo calibration: give 'calibration' in the configuration, "
+                                     f"or store one with PUT /api/robots/{name}")
+                calib = _load_calibration(calib_mod, used["calibration"])
+                devices = devices_mod.DeviceSet.from_config(used["devices"] or {})
+                p = pipeline_mod.RobotPipeline(name, used["geometry"], map_file, calib, devices,
+                                               self.bus.publish_pose, on_event=self._on_event)
                 p.start()
                 pipelines[name] = p
                 with self.db.write() as conn:
-                    robot_repo.upsert_robot(conn, name, robot_file, devices=cfg.get("devices") or {})
+                    robot_repo.record_start(conn, name, used, file_values)
             except Exception as exc:  # one broken robot is a warning, never the whole service
                 self.problems.append(f"robot {name} did not start: {exc}")
                 log.exception("robot %s did not start", name)
@@ -255,6 +266,37 @@ class Runtime:
                 stop()
             except Exception:
                 log.exception("stopping the %s failed", what)
+
+
+def _config_file_values(cfg: dict) -> dict:
+    """What a robot's entry in the configuration file gives: its geometry (inline, or the robot
+    file), its calibration (the YAML text of the file it names) and its devices; a key is absent
+    when the entry does not give it (then what is stored is used)."""
+    base = Path(cfg.get("_base", "."))
+    out: dict = {}
+    geometry = cfg.get("geometry")
+    if geometry is None and cfg.get("robot_file"):
+        geometry = json.loads((base / cfg["robot_file"]).read_text())
+    if geometry is not None:
+        out["geometry"] = geometry
+    calib_name = cfg.get("calibration") or (geometry or {}).get("calibration")
+    if calib_name:
+        try:
+            out["calibration"] = (base / calib_name).read_text()
+        except OSError as exc:
+            raise ValueError(f"cannot read the calibration {calib_name}: {exc.strerror}") from None
+    if cfg.get("devices") is not None:
+        out["devices"] = cfg["devices"]
+    return out
+
+
+def _load_calibration(calib_mod: Any, text: str) -> Any:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calib.yaml"
+        path.write_text(text)
+        return calib_mod.StereoCalibration.load(path)
 
 
 HARD_PROBLEMS = {"invalid", "duplicate_table", "duplicate_tag"}

@@ -71,8 +71,10 @@ def get_robot(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader)
             devices = jsonable(pipeline.device_health())
         except Exception as exc:
             devices = {"error": f"device health unavailable: {exc}"}
+    stored = None if row is None else {"devices": row["devices"], "calibration_stored": bool(row["calibration"]),
+                                       "updated_at": row["updated_at"]}
     return {**_summary(robot_id, bus, fleet), "geometry": row["geometry"] if row else None,
-            "devices": devices, "running": pipeline is not None}
+            "devices": devices, "running": pipeline is not None, "stored": stored}
 
 
 ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -109,7 +111,13 @@ def _check_calibration(text: str) -> None:
 
 
 @router.put("/{robot_id}", response_model=RobotDetail,
-            summary="Store a robot's geometry, devices and calibration (admin; used at the next start)")
+            summary="Store a robot's geometry, devices and calibration (admin; a hardware robot starts with them)",
+            description="Stored now; a running pipeline keeps what it started with. At the next start a hardware "
+                        "robot (`serve --config`) uses, field by field (geometry, calibration, devices), what is "
+                        "stored here — unless the configuration file changed that field since the last start: "
+                        "then the file's value is used, and stored. A field the file does not give is always "
+                        "the stored one. `GET /api/robots/{robot_id}` shows what is stored (`geometry`, "
+                        "`stored.devices`, `stored.calibration_stored`). Simulated robots ignore it.")
 def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: FleetDep, who: Admin) -> dict:
     if not ROBOT_NAME.fullmatch(robot_id):
         raise ApiError(422, f"robot name {robot_id!r} must be 1-64 ASCII letters, digits, '-' or '_'")
@@ -133,6 +141,9 @@ async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Re
         if lost is not None:
             raise ApiError(503, f"robot {robot_id} lost its localization: {lost['message']} "
                                 f"(POST /api/robots/{robot_id}/set-pose)")
+        if robot_id not in _pipelines(fleet):
+            raise ApiError(503, f"robot {robot_id} is not running (it is stored, but no pipeline runs it: is the "
+                                f"service running with --sim or a hardware configuration that lists it?)")
         raise ApiError(503, f"robot {robot_id} is not localized yet: it needs a sign in view, the pantry tags, or "
                             f"POST /api/robots/{robot_id}/set-pose")
     return Response(text, media_type="application/json")

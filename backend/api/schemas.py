@@ -193,10 +193,20 @@ class RobotSummary(BaseModel):
     pose: Pose | None
 
 
+class StoredRobotConfig(BaseModel):
+    """What the store holds for a robot (what its next start begins from), apart from its
+    geometry: the device configuration and whether a stereo calibration is stored."""
+    devices: dict
+    calibration_stored: bool
+    updated_at: str | None = None
+
+
 class RobotDetail(RobotSummary):
     geometry: dict | None
-    devices: dict
+    devices: dict = Field(description="device health of the running pipeline (empty when none runs); the stored "
+                                      "device configuration is `stored.devices`")
     running: bool
+    stored: StoredRobotConfig | None = None
 
 
 class SetPose(Strict):

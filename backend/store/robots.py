@@ -16,8 +16,40 @@ def upsert_robot(conn: sqlite3.Connection, name: str, geometry: dict, calibratio
 
 
 def _robot(row) -> dict:
+    keys = row.keys()
+    seen = row["config_file"] if "config_file" in keys else None
     return {"name": row["name"], "geometry": json.loads(row["geometry"]), "calibration": row["calibration"],
-            "devices": json.loads(row["devices"]), "created_at": row["created_at"], "updated_at": row["updated_at"]}
+            "devices": json.loads(row["devices"]), "created_at": row["created_at"], "updated_at": row["updated_at"],
+            "config_file": json.loads(seen) if seen else None}
+
+
+CONFIG_FIELDS = ("geometry", "calibration", "devices")
+
+
+def merge_config_file(stored: dict | None, file_values: dict) -> dict:
+    """What a hardware robot starts with: per field (geometry, calibration, devices), the
+    configuration file's value when the file gives one and it changed since the last start (or
+    nothing is stored), else what is stored — which includes what an admin stored with
+    PUT /api/robots/{id} since that start. A field the file does not give is never cleared."""
+    seen = (stored or {}).get("config_file") or {}
+    out = {}
+    for key in CONFIG_FIELDS:
+        mine = (stored or {}).get(key)
+        if key == "geometry" and not mine:
+            mine = None       # a row the simulator registered without a geometry
+        if key in file_values and (mine is None or key not in seen
+                                   or seen[key] != file_values[key]):
+            out[key] = file_values[key]
+        else:
+            out[key] = mine
+    return out
+
+
+def record_start(conn: sqlite3.Connection, name: str, used: dict, file_values: dict) -> None:
+    """Store what a robot started with, and what its configuration file said."""
+    upsert_robot(conn, name, used.get("geometry") or {}, used.get("calibration"), used.get("devices") or {})
+    conn.execute("UPDATE robots SET config_file = ? WHERE name = ?",
+                 (json.dumps(file_values, allow_nan=False), name))
 
 
 def list_robots(conn: sqlite3.Connection) -> list[dict]:

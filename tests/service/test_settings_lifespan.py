@@ -164,3 +164,77 @@ def test_serve_refuses_a_broken_map_file_before_starting(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "not JSON" in r.stderr
     assert not (tmp_path / "t.db").exists()                 # nothing was created
+
+
+def _hardware_app(tmp_path, robot: dict):
+    (tmp_path / "map.json").write_text(json.dumps(room_map()))
+    return create_app(Settings(db_path=tmp_path / "hw.db", sim=False, viz_enabled=False, map_file=tmp_path / "map.json",
+                               robots=[{**robot, "_base": str(tmp_path)}]))
+
+
+def _robot_row(db_path, name):
+    import sqlite3
+    conn = sqlite3.connect(db_path)
+    try:
+        return conn.execute("SELECT geometry, calibration, devices FROM robots WHERE name = ?", (name,)).fetchone()
+    finally:
+        conn.close()
+
+
+def test_a_robot_configuration_stored_over_the_api_survives_a_restart_and_is_used(tmp_path):
+    # Regression: PUT /api/robots/{id} promised "used at the next start", but the next start overwrote the row
+    # from the configuration file (calibration NULL, devices replaced) and nothing read what was stored.
+    pytest.importorskip("backend.pipeline")
+    calibration = pytest.importorskip("backend.vision.calibration")
+    from backend.store import users as user_repo
+    from backend.store.db import Database
+
+    calibration.StereoCalibration.ideal().save(tmp_path / "calib.yaml")
+    geometry = {"wheel_radius": 0.0635, "wheel_base": 0.392, "ticks_per_rev": 2048,
+                "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+                "head": {"base_to_pan": [0, 0, 1.12], "pan_to_camera": [0.05, 0.06, 0.05]}}
+    robot = {"name": "hw1", "geometry": geometry, "calibration": "calib.yaml", "devices": {}}
+    db = Database(tmp_path / "hw.db")
+    db.migrate()
+    with db.write() as conn:
+        token = user_repo.add_user(conn, "boss", "admin")
+    db.close()
+    admin = {"Authorization": f"Bearer {token}"}
+    stored_calib = calibration.StereoCalibration.ideal(fx=500.0)
+    stored_calib.save(tmp_path / "other.yaml")
+    mine = {**geometry, "wheel_radius": 0.07}
+    gyro = {"gyro": {"url": str(tmp_path / "no-such-tty")}}
+
+    with TestClient(_hardware_app(tmp_path, robot)) as c:
+        first = c.get("/api/robots/hw1").json()
+        assert first["running"] and first["stored"]["calibration_stored"] and first["stored"]["devices"] == {}
+        r = c.put("/api/robots/hw1", headers=admin,
+                  json={"geometry": mine, "devices": gyro, "calibration": (tmp_path / "other.yaml").read_text()})
+        assert r.status_code == 200, r.text
+        assert r.json()["stored"]["devices"] == gyro and r.json()["geometry"]["wheel_radius"] == 0.07
+
+    # The next start, the configuration file unchanged: the admin's configuration is what the robot runs on.
+    app = _hardware_app(tmp_path, robot)
+    with TestClient(app) as c:
+        d = c.get("/api/robots/hw1").json()
+        assert d["running"] and d["geometry"]["wheel_radius"] == 0.07
+        assert d["stored"] == {**d["stored"], "devices": gyro, "calibration_stored": True}
+        assert "gyro" in d["devices"]                       # the stored device is the one running
+        pipeline = app.state.runtime.fleet.pipelines["hw1"]
+        assert pipeline.calib.fx == pytest.approx(500.0)
+    geometry_json, calib_text, devices_json = _robot_row(tmp_path / "hw.db", "hw1")
+    assert json.loads(geometry_json)["wheel_radius"] == 0.07 and calib_text and json.loads(devices_json) == gyro
+
+    # The deployer edits the file's geometry: that field is the newest word and wins; the others stay the admin's.
+    robot2 = {**robot, "geometry": {**geometry, "wheel_base": 0.41}}
+    with TestClient(_hardware_app(tmp_path, robot2)) as c:
+        d = c.get("/api/robots/hw1").json()
+        assert d["geometry"]["wheel_base"] == 0.41 and d["geometry"]["wheel_radius"] == 0.0635
+        assert d["stored"]["devices"] == gyro and d["stored"]["calibration_stored"]
+
+    # A file that names no calibration never clears the stored one.
+    robot3 = {k: v for k, v in robot2.items() if k != "calibration"}
+    with TestClient(_hardware_app(tmp_path, robot3)) as c:
+        d = c.get("/api/robots/hw1").json()
+        assert d["running"] and d["stored"]["calibration_stored"]
+    assert _robot_row(tmp_path / "hw.db", "hw1")[1]
