@@ -116,24 +116,35 @@ def _noop(_):
     return None
 
 
-def _vision_job(job):
-    """One stereo pair of a log through VISION's locate (in a worker process), reading only the
-    map's numbers."""
-    import cv2
-    from backend.vision.locate import locate
+class _VisionJobFailed(Exception):
+    """What `locate` raised in a vision worker, carried back as its message (any exception
+    type need not pickle)."""
 
-    left_path, right_path, calib_path, numbers = job
+
+def _vision_job(job):
+    """One stereo line of a log through VISION's locate (in a worker process), reading only the
+    map's numbers. The frames are read as `drivers.log` reads them in a single-process replay,
+    so a missing or unreadable frame is the same `DeviceFault` (and OpenCV prints nothing);
+    returns that fault, ("ok", signs) or ("error", message)."""
+    from backend.vision.locate import locate
+    from drivers.log import parse_line
+
+    logdir, t, rel_left, rel_right, calib_path, numbers = job
     calib = _worker_calibs.get(calib_path)
     if calib is None:
         from backend.vision.calibration import StereoCalibration
         calib = _worker_calibs[calib_path] = StereoCalibration.load(calib_path)
-    left, right = cv2.imread(left_path, cv2.IMREAD_COLOR), cv2.imread(right_path, cv2.IMREAD_COLOR)
-    if left is None or right is None or left.shape != right.shape:
-        return None
+    ev = parse_line({"t": t, "type": "stereo", "left": rel_left, "right": rel_right}, Path(logdir))
+    if type(ev).__name__ != "StereoFrame":
+        return ev
     try:
-        return locate(left, right, calib, numbers=list(numbers) if numbers else None)
+        return "ok", locate(ev.left, ev.right, calib, numbers=list(numbers) if numbers else None)
     except Exception as exc:  # noqa: BLE001 — one bad frame is a fault, not the end of the replay
-        return exc
+        return "error", str(exc)
+
+
+def _frame_or_fault(frame, result):
+    return frame if isinstance(result, tuple) else result
 
 
 def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = None,
@@ -164,26 +175,41 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
     if workers is None:
         workers = min(4, os.cpu_count() or 1)
     pooled = vision and default_locate and (workers > 1 or pool is not None)
+    located = None
+
+    def precomputed(left, right, calib):
+        """The Localizer's locate in a pooled replay: the worker's answer for this frame, so the
+        frame goes through the very code (counts, warnings) of a single-process replay."""
+        kind, value = next(located)
+        if kind == "error":
+            raise _VisionJobFailed(value)
+        return value
+
     loc = Localizer(robot, map_file or {"tables": []}, calib if vision else None,
-                    locate=locate if vision else None, config=config)
+                    locate=(precomputed if pooled else locate) if vision else None, config=config)
     poses: list[dict] = []
     truth: list[tuple[float, float, float, float]] = []
     first_t = last_t = None
     wall0 = time.perf_counter()
-    located = None
     if pooled:
         events = list(read_log(logdir, load_images=False))
         calib_path = str((logdir / robot["calibration"]).resolve())
-        jobs = [(str(logdir / e.source[0]), str(logdir / e.source[1]), calib_path, loc.numbers) for e in events
+        jobs = [(str(logdir), e.t, e.source[0], e.source[1], calib_path, loc.numbers) for e in events
                 if type(e).__name__ == "StereoFrame"]
         own_pool = pool is None
         if own_pool:
             pool = vision_pool(workers)
         try:
-            located = iter(list(pool.map(_vision_job, jobs, chunksize=4)))
+            results = list(pool.map(_vision_job, jobs, chunksize=4))
         finally:
             if own_pool:
                 pool.shutdown()
+        # A frame the worker could not read becomes its DeviceFault in the event stream, where
+        # the single-process replay has it.
+        frame_results = iter(results)
+        events = [_frame_or_fault(e, next(frame_results)) if type(e).__name__ == "StereoFrame" else e
+                  for e in events]
+        located = iter(r for r in results if isinstance(r, tuple))
         source = iter(events)
     else:
         source = read_log(logdir, load_images=vision)
@@ -198,14 +224,7 @@ def replay(logdir, locate=None, use_vision: bool = True, workers: int | None = N
         if name == "DeviceFault" and ev.device == "camera":
             # a frame the log names but that is missing or unreadable: said once in the summary
             camera_faults.append(ev.message)
-        if name == "StereoFrame" and located is not None:
-            signs = next(located)
-            if signs is None or isinstance(signs, Exception):
-                loc.counters["vision_errors" if isinstance(signs, Exception) else "faults"] += 1
-            else:
-                loc.counters["frames"] += 1
-                loc.observe(ev.t, signs)
-        elif name == "StereoFrame" and not vision:
+        if name == "StereoFrame" and not vision:
             pass
         else:
             loc.handle(ev)
