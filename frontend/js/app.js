@@ -1105,5 +1105,18 @@ async function main() {
   document.body.dataset.ready = '1';
 }
 
+// A draft lives only in this page: reloading or closing the tab would drop it without a word.
+// The browser asks "Leave site?" while the draft (or one kept over a viewer's login) differs from
+// the saved map.
+export function hasUnsavedDraft() {
+  const d = state.draft || state.keptDraft;
+  return !!d && JSON.stringify(d.map) !== JSON.stringify(d.base);
+}
+window.addEventListener('beforeunload', (e) => {
+  if (!hasUnsavedDraft()) return;
+  e.preventDefault();
+  e.returnValue = '';   // older Chromium needs it set to show the prompt
+});
+
 window.tableside = { state, mapView }; // for the browser tests and for debugging in the console
 main();
