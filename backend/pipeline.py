@@ -495,7 +495,15 @@ class RobotPipeline:
     # ------------------------------------------------------------------ API
     def update_map(self, map_file: dict) -> None:
         with self._lock:
+            # Map edits notify after they commit, from their own threads: an older version can arrive
+            # after a newer one. Versions only grow, so a late older one is ignored, never applied.
+            version = map_file.get("version")
+            held = getattr(self, "_map_version", None)
+            if isinstance(version, int) and isinstance(held, int) and version <= held:
+                return
             self.localizer.update_map(map_file)
+            if isinstance(version, int):
+                self._map_version = version
 
     def set_pose(self, x: float, y: float, yaw: float, cov=None) -> None:
         with self._lock:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import logging
 import re
+import threading
+import weakref
 from typing import Any, Callable
 
 from fastapi import Response
@@ -80,7 +82,30 @@ def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str,
     return saved, result
 
 
+# Per bus: a lock that puts notifications in commit order, and the newest version notified. Two
+# edits commit one after the other under the write lock but notify after it, from their own threads;
+# without this the older one could reach the pipelines and the WebSocket last.
+_notified: "weakref.WeakKeyDictionary[Bus, list]" = weakref.WeakKeyDictionary()
+_notified_guard = threading.Lock()
+
+
 def notify_map_change(fleet: Any, bus: Bus, map_file: dict) -> None:
+    """Tell the pipelines and the bus of a committed version — unless a newer version was already
+    told (it arrived first): versions only grow, so the late older one is dropped, not applied."""
+    with _notified_guard:
+        state = _notified.setdefault(bus, [threading.Lock(), None])
+    lock = state[0]
+    with lock:
+        version = map_file.get("version")
+        if isinstance(version, int) and state[1] is not None and version <= state[1]:
+            log.info("map version %s was superseded by %s before it was announced", version, state[1])
+            return
+        _notify(fleet, bus, map_file)
+        if isinstance(version, int):
+            state[1] = version
+
+
+def _notify(fleet: Any, bus: Bus, map_file: dict) -> None:
     for name, pipeline in (getattr(fleet, "pipelines", None) or {}).items():
         try:
             pipeline.update_map(map_file)
