@@ -140,9 +140,11 @@ const mapView = new MapView(svg, {
     if (!state.editing) return false;
     if (state.tool !== 'select') return false;
     if (item.kind === 'table' || item.kind === 'tag' || item.kind === 'turn') {
-      state.draft.checkpoint(item.kind === 'turn' ? `turn table ${item.id}` : `move ${item.kind} ${item.id}`);
       const sel = item.kind === 'turn' ? { kind: 'table', id: item.id } : item;
-      if (state.selected?.kind !== sel.kind || state.selected?.id !== sel.id) { state.selected = sel; renderDraft(); }
+      const other = state.selected?.kind !== sel.kind || state.selected?.id !== sel.id;
+      if (other && !applyPendingEdits()) return false;   // stays on the item with the bad value
+      state.draft.checkpoint(item.kind === 'turn' ? `turn table ${item.id}` : `move ${item.kind} ${item.id}`);
+      if (other) { state.selected = sel; renderDraft(); }
       // Drag keeps the grab offset so the table does not jump under the finger.
       const obj = item.kind === 'tag' ? state.draft.tag(item.id) : state.draft.table(item.id);
       state.dragOffset = obj ? [obj.x - world[0], obj.y - world[1]] : [0, 0];
@@ -167,6 +169,7 @@ const mapView = new MapView(svg, {
   },
   onSelect: (item) => {
     if (state.editing && (item.kind === 'table' || item.kind === 'tag')) {
+      if ((state.selected?.kind !== item.kind || state.selected?.id !== item.id) && !applyPendingEdits()) return;
       state.selected = item;
       renderDraft();
     } else if (item.kind === 'table') {
@@ -184,6 +187,7 @@ const mapView = new MapView(svg, {
       return;
     }
     if (!state.editing) return;
+    if (!applyPendingEdits()) return;
     if (state.tool === 'add-table') {
       const t = state.draft.addTable(world[0], world[1]);
       state.selected = { kind: 'table', id: t.number };
@@ -420,17 +424,33 @@ function renderSelectionForm() {
   box.appendChild(form);
 }
 
+// Values typed in the selection form (or the pantry form) but not applied yet: the person means
+// them, so a Save or picking another item applies them first; one that cannot be applied stops
+// the action with the form's own message (a tester's typed radius was dropped without a word, and
+// the form went on showing it next to "Saved").
+function formHasPendingEdits(form) {
+  return !!form && [...form.elements].some((i) => i.name && 'defaultValue' in i && i.value !== i.defaultValue);
+}
+function applyPendingEdits() {
+  const form = $('#selection-form form');
+  if (formHasPendingEdits(form) && state.selected && !applySelectionForm(form)) return false;
+  const pf = $('#pantry-form');
+  if (state.draft?.map.pantry && formHasPendingEdits(pf) && !applyPantryForm(pf)) return false;
+  return true;
+}
+
 // A blank field is not 0: Number('') is, and a cleared x moved a table to the origin.
 const typedNumber = (v) => (String(v ?? '').trim() === '' ? NaN : Number(v));
 
 function applySelectionForm(form) {
   const s = state.selected;
+  if (!s) return false;
   const f = Object.fromEntries(new FormData(form));
   if (s.kind === 'table') {
     const number = Number(f.number);
-    if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return; }
-    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.'); return; }
-    if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return; }
+    if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return false; }
+    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.'); return false; }
+    if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return false; }
     const before = state.draft.table(s.id);
     // The sign's direction is shown in whole degrees: an untouched field keeps the stored radians.
     const yawUntouched = form.elements.sign_yaw && f.sign_yaw === form.elements.sign_yaw.defaultValue;
@@ -441,22 +461,23 @@ function applySelectionForm(form) {
       sign_colour: f.sign_colour.trim() === '' ? null : f.sign_colour.trim(),
     };
     for (const k of ['x', 'y', 'radius', 'sign_height', 'sign_yaw']) {
-      if (!Number.isFinite(fields[k])) { showBanner('error', `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).'); return; }
+      if (!Number.isFinite(fields[k])) { showBanner('error', `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).'); return false; }
     }
-    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) { showBanner('error', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.'); return; }
+    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) { showBanner('error', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.'); return false; }
     state.draft.updateTable(s.id, fields);
     state.selected = { kind: 'table', id: number };
   } else {
     const uid = String(f.uid).trim().toUpperCase();
-    if (!/^[0-9A-F]{2,32}$/.test(uid)) { showBanner('error', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.'); return; }
-    if (uid !== s.id && state.draft.tag(uid)) { showBanner('error', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.'); return; }
+    if (!/^[0-9A-F]{2,32}$/.test(uid)) { showBanner('error', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.'); return false; }
+    if (uid !== s.id && state.draft.tag(uid)) { showBanner('error', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.'); return false; }
     const x = typedNumber(f.x), y = typedNumber(f.y);
-    if (!Number.isFinite(x) || !Number.isFinite(y)) { showBanner('error', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.'); return; }
+    if (!Number.isFinite(x) || !Number.isFinite(y)) { showBanner('error', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.'); return false; }
     state.draft.updateTag(s.id, { uid, x, y });
     state.selected = { kind: 'tag', id: uid };
   }
   renderDraft();
   scheduleValidate();
+  return true;
 }
 
 let validateTimer = null;
@@ -489,7 +510,11 @@ async function runValidate() {
   }
 }
 
+// A typed value is an edit: Save (which applies it) is offered before Apply is pressed.
+for (const f of ['#selection-form', '#pantry-form']) $(f).addEventListener('input', () => { if (state.draft) $('#save').disabled = false; });
+
 $('#check').addEventListener('click', async () => {
+  if (!applyPendingEdits()) return;
   const res = await runValidate();
   if (res?.ok) showBanner('ok', 'The map is fine.', 'Save it to make it the active version.');
   else if (res) showBanner('error', `The map has ${res.problems.length} problem(s).`, 'Fix them before saving; they are circled in red.', res.problems);
@@ -497,7 +522,8 @@ $('#check').addEventListener('click', async () => {
 
 $('#save').addEventListener('click', async () => {
   const d = state.draft;
-  if (!d?.dirty) return;
+  if (!d || !applyPendingEdits()) return;
+  if (!d.dirty) return;
   const res = await runValidate();
   if (!res) return;
   if (!res.ok) {
@@ -515,6 +541,8 @@ $('#save').addEventListener('click', async () => {
     await loadMap();
     state.draft.reset(state.map);
     state.problems = [];
+    $('#selection-form').dataset.key = '';   // rebuild the form from the saved map
+    fillPantryForms();
     renderDraft();
     $('#rebase').hidden = true;
     showBanner('ok', `Saved as version ${version ?? state.map.version}.`, 'The robots use it from now on.');
@@ -545,7 +573,9 @@ function fillPantryForms() {
   const pf = $('#pantry-form');
   if (p) {
     pf.x.value = p.x; pf.y.value = p.y; pf.yaw.value = Math.round((p.yaw || 0) * DEG); pf.width.value = p.width; pf.depth.value = p.depth;
-    pf.yaw.defaultValue = pf.yaw.value;   // an untouched angle keeps its radians (see the submit handler)
+    // What is shown counts as untouched: an untouched angle keeps its radians (see applyPantryForm),
+    // and a changed field is a pending edit (see applyPendingEdits).
+    for (const k of ['x', 'y', 'yaw', 'width', 'depth']) pf[k].defaultValue = pf[k].value;
     // The grid goes on the floor in front of the pantry's service face by default.
     const a = pantryApproach(p);
     const gf = $('#grid-form');
@@ -554,20 +584,22 @@ function fillPantryForms() {
   }
 }
 
-$('#pantry-form').addEventListener('submit', (e) => {
-  e.preventDefault();
-  const f = Object.fromEntries(new FormData(e.target));
+$('#pantry-form').addEventListener('submit', (e) => { e.preventDefault(); applyPantryForm(e.target); });
+function applyPantryForm(form) {
+  const f = Object.fromEntries(new FormData(form));
   const p = state.draft.map.pantry;
-  const yawUntouched = p && f.yaw === e.target.yaw.defaultValue;
+  const yawUntouched = p && f.yaw === form.yaw.defaultValue;
   const fields = { x: typedNumber(f.x), y: typedNumber(f.y), yaw: yawUntouched ? p.yaw : Math.round((typedNumber(f.yaw) / DEG) * 1e4) / 1e4,
                    width: typedNumber(f.width), depth: typedNumber(f.depth) };
   if (!Object.values(fields).every(Number.isFinite) || fields.width <= 0 || fields.depth <= 0) {
-    showBanner('error', 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.'); return;
+    showBanner('error', 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.'); return false;
   }
   state.draft.updatePantry(fields);
+  fillPantryForms();   // what is shown is what the draft holds (and counts as untouched again)
   renderDraft();
   scheduleValidate();
-});
+  return true;
+}
 
 function gridRequest() {
   const f = Object.fromEntries(new FormData($('#grid-form')));

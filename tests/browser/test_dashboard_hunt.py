@@ -69,3 +69,51 @@ def test_no_prompt_once_the_draft_is_back_to_the_saved_map(page, service):
     page.reload()
     page.wait_for_selector("body[data-ready='1']", timeout=30000)
     assert dialogs == []
+
+
+def save_and_wait(page) -> str:
+    page.evaluate("() => { document.querySelector('#banner-title').textContent = ''; }")
+    page.click("#save")
+    page.wait_for_function("() => /Saved as version|Not saved|not a number|radius|number/.test(document.querySelector('#banner-title').textContent)",
+                           timeout=30000)
+    return banner_title(page)
+
+
+def test_a_typed_value_not_applied_is_saved_not_dropped(page, service):
+    # A tester typed a radius and pressed Save without Apply: "Saved", yet the server kept the old
+    # radius while the form went on showing the typed one.
+    m = active_map(service)
+    t = m["tables"][1]
+    new_r = round(t["radius"] - 0.03, 2)
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    form.locator("input[name=radius]").fill(str(new_r))
+    assert page.is_enabled("#save"), "a typed value is an edit that can be saved"
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    saved = next(x for x in active_map(service)["tables"] if x["number"] == t["number"])
+    assert saved["radius"] == pytest.approx(new_r)
+    shown = float(page.locator(f"#selection-form form[data-table='{t['number']}'] input[name=radius]").input_value())
+    assert shown == pytest.approx(saved["radius"])
+
+
+def test_picking_another_table_applies_the_typed_value_or_stays(page, service):
+    m = active_map(service)
+    t, other = m["tables"][2], m["tables"][3]
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    form.locator("input[name=sign_height]").fill(str(round(t["sign_height"] + 0.07, 2)))
+    select_table(page, other["number"])
+    draft = page.evaluate(f"() => window.tableside.state.draft.table({t['number']})")
+    assert draft["sign_height"] == pytest.approx(t["sign_height"] + 0.07), "the typed value went into the draft"
+    # A value that cannot be applied keeps the form (and its message) instead of vanishing.
+    form = page.locator(f"#selection-form form[data-table='{other['number']}']")
+    form.locator("input[name=x]").fill("")
+    page.click(f"#map .table[data-number='{t['number']}'] .table-top")
+    page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
+    assert page.locator(f"#selection-form form[data-table='{other['number']}']").count() == 1
+    assert page.evaluate("() => window.tableside.state.selected.id") == other["number"]
+    # Save refuses too, and nothing is stored.
+    before = active_map(service)["version"]
+    page.click("#save")
+    page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
+    assert active_map(service)["version"] == before
