@@ -14,8 +14,9 @@ Heading: EUL_Heading (0x1A LSB, 0x1B MSB), signed 16-bit, 1/16 degree in the def
 selection, 0..360° increasing *clockwise* seen from above. REP 103 yaw is counter-clockwise,
 so yaw = wrap(-heading). In IMU fusion mode (no magnetometer, right indoors near motors) the
 zero is wherever the robot pointed at power-on: an arbitrary zero, as the log format says.
-A chip reset (brown-out) is detected by checking OPR_MODE every `mode_check_s`; the driver
-re-initializes and emits a DeviceFault whose message says the heading zero changed.
+A chip reset (brown-out) is detected by checking OPR_MODE every `mode_check_s`, and on every
+reconnect once headings were published (a chip powered by its USB adapter resets with it); the
+driver re-initializes and emits a DeviceFault whose message says the heading zero changed.
 """
 from __future__ import annotations
 
@@ -164,6 +165,7 @@ class BNO055Gyro(PolledSerialDevice):
         self.retries = retries
         self.codec = BNO055Codec()
         self.link: Exchange | None = None  # bound to the port by initialize()
+        self._published = False  # a heading went out since the last (announced) zero
 
     @staticmethod
     def _reply_to(op: int):
@@ -196,10 +198,30 @@ class BNO055Gyro(PolledSerialDevice):
             raise ProtocolError(f"write 0x{register:02X} failed: {reply}")
 
     def initialize(self, port: serial.SerialBase) -> None:
+        """Check the chip and put it in the fusion mode. After headings were published (a
+        reconnect, a re-initialization after errors) a chip still in that mode kept fusing, and
+        is left alone: passing through CONFIG mode would restart fusion and move the zero. One
+        found in another mode lost power meanwhile (an unplugged USB adapter powers it): its
+        heading zero moved, and the fault says so before any new heading is published."""
         self.link = Exchange(port, self.codec, timeout=self.reply_timeout, count=self.count)
         chip = self.read(REG_CHIP_ID, 1)[0]
         if chip != CHIP_ID:
             raise ProtocolError(f"CHIP_ID 0x{chip:02X}, not a BNO055 (0xA0)")
+        if self._published:
+            mode = self.read(REG_OPR_MODE, 1)[0] & 0x0F
+            if mode == self.mode:
+                self._next_mode_check = time.monotonic() + self.mode_check_s
+                return
+            self._announce_reset(f"BNO055 found in mode 0x{mode:02X} on reconnect (lost power?): "
+                                 "re-initialized; heading zero changed")
+        self._configure()
+
+    def _announce_reset(self, message: str) -> None:
+        self.count("resets")
+        self.fault(message, force=True)
+        self._published = False  # once until the next heading: the estimator drops the old zero
+
+    def _configure(self) -> None:
         self.write(REG_OPR_MODE, bytes([MODE_CONFIG]))
         time.sleep(0.019)  # datasheet: 19 ms to enter CONFIG mode
         self.write(REG_UNIT_SEL, bytes([0x00]))  # degrees, Windows orientation
@@ -217,9 +239,8 @@ class BNO055Gyro(PolledSerialDevice):
         mode = self.read(REG_OPR_MODE, 1)[0] & 0x0F
         if mode == self.mode:
             return False
-        self.count("resets")
-        self.fault(f"BNO055 reset (found mode 0x{mode:02X}): re-initialized; heading zero changed", force=True)
-        self.initialize(port)
+        self._announce_reset(f"BNO055 reset (found mode 0x{mode:02X}): re-initialized; heading zero changed")
+        self._configure()
         return True
 
     def poll(self, port: serial.SerialBase) -> None:
@@ -234,3 +255,4 @@ class BNO055Gyro(PolledSerialDevice):
             raise ProtocolError(f"heading {raw / 16:.2f} deg out of range: corrupted reply")
         t = self.seen()
         self.emit(GyroYaw(t, heading_to_yaw(raw)))
+        self._published = True

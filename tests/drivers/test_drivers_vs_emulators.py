@@ -273,6 +273,38 @@ def test_bno055_chip_reset_is_detected_and_the_heading_resumes(collector):
         assert drv.health()["counters"]["resets"] == 1
 
 
+def _bno055_replug(collector, wait_until, reset_while_unplugged: bool):
+    world = {"cw": 40.0}
+    emu = BNO055Emulator(lambda: world["cw"]).start()
+    drv = BNO055Gyro(emu.port, collector, rate_hz=50)
+    with emu, drv:
+        collector.wait_for(lambda e: isinstance(e, GyroYaw) and e.yaw == pytest.approx(-math.radians(40.0)))
+        emu.inject("unplug")  # the USB adapter out: the chip it powers goes down with it
+        assert wait_until(lambda: not drv.health()["connected"], timeout=3.0)
+        if reset_while_unplugged:
+            emu.inject("reset")  # fusion restarts at power-up: the new zero is the heading of now
+        emu.inject("replug")
+        world["cw"] = 55.0
+        collector.drain()
+        first = collector.wait_for(lambda e: isinstance(e, GyroYaw), timeout=5.0)
+        return first, [e for e in collector.seen if isinstance(e, DeviceFault)], drv.health()
+
+
+def test_bno055_that_lost_power_while_unplugged_announces_the_new_zero(collector, wait_until):
+    first, faults, health = _bno055_replug(collector, wait_until, reset_while_unplugged=True)
+    assert first.yaw == pytest.approx(-math.radians(15.0))  # 55 - 40: the zero moved
+    zero = [f for f in faults if "heading zero changed" in f.message]
+    assert zero and zero[0].t <= first.t, [f.message for f in faults]
+    assert health["counters"]["resets"] == 1
+
+
+def test_bno055_that_kept_power_while_unplugged_keeps_its_zero(collector, wait_until):
+    first, faults, health = _bno055_replug(collector, wait_until, reset_while_unplugged=False)
+    assert first.yaw == pytest.approx(-math.radians(55.0))
+    assert not [f for f in faults if "heading zero changed" in f.message]
+    assert health["counters"].get("resets", 0) == 0
+
+
 def test_head_follows_commands(collector):
     goals = []
     emu = HeadEmulator(speed=20.0, on_goal=lambda pan, tilt: goals.append((pan, tilt))).start()

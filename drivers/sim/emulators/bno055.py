@@ -6,7 +6,8 @@ selects a fusion mode, like the chip. `overrun_rate` answers that fraction of re
 EE 07 (BUS_OVER_RUN) as a real part does under load; the `over_run` fault forces it.
 The protocol has no checksum: the `bad_checksum` fault corrupts the reply's length byte,
 which is the only thing a host can check. The `reset` fault is a brown-out: the chip comes
-back in CONFIG mode (Euler registers read zero) and its heading zero moves.
+back in CONFIG mode (Euler registers read zero) and its heading zero moves. `unplug`/`replug`
+cut the serial link only; the chip keeps fusing (inject `reset` meanwhile for a power loss).
 """
 from __future__ import annotations
 
@@ -25,16 +26,21 @@ class BNO055Emulator(PtyEmulator):
         self.heading_cw_deg = heading_cw_deg
         self.overrun_rate = overrun_rate
         self.heading_offset = 0.0  # heading at the last chip reset: fusion restarts from zero
-        self.on_plug()
+        self.power_on()
 
     def apply_fault(self, fault: str, count: int) -> None:
         if fault == "reset":  # brown-out: power-on registers (CONFIG mode), heading re-zeroed
             self.heading_offset = float(self.heading_cw_deg())
-            self.on_plug()
+            self.power_on()
         else:
             super().apply_fault(fault, count)
 
     def on_plug(self) -> None:
+        """`unplug`/`replug` is the serial link only: the chip keeps its power, mode and zero.
+        A chip that loses power with its adapter is `unplug`, `reset`, `replug`."""
+        self._buf = bytearray()
+
+    def power_on(self) -> None:
         self.registers = bytearray(0x80)
         self.registers[b.REG_CHIP_ID] = b.CHIP_ID
         self.registers[0x01] = 0xFB  # ACC_ID
