@@ -28,7 +28,7 @@ from backend.settings import Settings
 from backend.store import maps as map_repo
 from backend.store import robots as robot_repo
 from backend.store.db import Database
-from backend.store.validation import validate_map
+from backend.store.validation import HARD_KINDS, validate_map
 
 log = logging.getLogger(__name__)
 FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
@@ -299,7 +299,7 @@ def _load_calibration(calib_mod: Any, text: str) -> Any:
         return calib_mod.StereoCalibration.load(path)
 
 
-HARD_PROBLEMS = {"invalid", "duplicate_table", "duplicate_tag"}
+HARD_PROBLEMS = HARD_KINDS
 
 
 def check_map_file(path: str | Path) -> tuple[dict, list[str]]:

@@ -20,7 +20,7 @@ from backend.api.deps import SQLITE_INT_MAX, ApiError
 from backend.bus import Bus
 from backend.store import maps as map_repo
 from backend.store.db import Database
-from backend.store.validation import validate_map
+from backend.store.validation import HARD_KINDS, validate_map
 
 log = logging.getLogger(__name__)
 _ETAG = re.compile(r'^\s*(?:W/)?"?(\d+)"?\s*$')
@@ -47,11 +47,13 @@ def _problem_key(p: dict) -> tuple:
 
 
 def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str, if_match: int | None,
-               edit: Callable[[dict], Any], only_new_problems: bool = True) -> tuple[dict, Any]:
+               edit: Callable[[dict], Any], only_new_problems: bool = True,
+               also_accepted: tuple[dict, ...] = ()) -> tuple[dict, Any]:
     """Run `edit(map_dict)` (mutates it in place; returns what the route answers) and commit a new
     version. Refuses, changing nothing: 409 on a stale If-Match (with both versions), 422 with
     `problems` when the edit makes the map invalid. With `only_new_problems`, problems the map
-    already had do not block an unrelated edit."""
+    already had (or one of the maps `also_accepted` had: a version being re-activated) do not block
+    an edit — except the kinds that make a map unusable (HARD_KINDS), which are always refused."""
     with db.write() as conn:
         current_v = map_repo.active_version(conn)
         if current_v is None:
@@ -71,8 +73,8 @@ def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str,
         result = edit(draft)
         problems = validate_map(draft)
         if only_new_problems and problems:
-            before = {_problem_key(p) for p in validate_map(current)}
-            problems = [p for p in problems if _problem_key(p) not in before]
+            before = {_problem_key(p) for m in (current, *also_accepted) for p in validate_map(m)}
+            problems = [p for p in problems if p["kind"] in HARD_KINDS or _problem_key(p) not in before]
         if problems:
             raise ApiError(422, "; ".join(p["message"] for p in problems[:5]), problems=problems)
         version = map_repo.save_version(conn, draft, author=author, message=message, expected_version=current_v)

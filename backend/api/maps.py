@@ -35,7 +35,9 @@ def get_map(db: DbDep, response: Response, _: Reader,
 
 
 @router.put("", response_model=MapPublic, summary="Replace the whole map as a new version",
-            description='Send `If-Match: "<version>"` of the map you edited to be refused (409 with both versions) '
+            description='Refused (422, `problems`) when it is invalid or adds a problem the active map does not '
+                        'have; a warning the active map already has (e.g. two tables overlapping) does not block '
+                        'the save. Send `If-Match: "<version>"` of the map you edited to be refused (409 with both versions) '
                         'if someone changed it meanwhile. Without If-Match (or with `*`) the import replaces '
                         'whatever is active; the replaced map stays in `/api/map/versions` and can be re-activated.')
 def put_map(body: MapImport, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
@@ -51,8 +53,10 @@ def put_map(body: MapImport, db: DbDep, bus: BusDep, fleet: FleetDep, who: Edito
         draft.clear()
         draft.update(new)
 
+    # Like the per-table routes, only a problem the active map does not already have refuses the save:
+    # re-saving a map with a known warning (the dashboard saves the whole map) must not be blocked by it.
     saved, _ = apply_edit(db, fleet, bus, author=who["name"], message=body.message or "import", if_match=expected,
-                          edit=replace, only_new_problems=False)
+                          edit=replace)
     set_etag(response, saved["version"])
     return saved
 
@@ -71,7 +75,9 @@ def get_version(version: MapVersionPath, db: DbDep, response: Response, _: Reade
 
 
 @router.post("/versions/{version}/activate", response_model=MapPublic,
-             summary="Roll back or forward: a new version copying `version` becomes active")
+             summary="Roll back or forward: a new version copying `version` becomes active",
+             description="Problems `version` already had when it was stored, or the active map has, do not "
+                         "block it.")
 def activate(version: MapVersionPath, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
              if_match: Annotated[str | None, Header()] = None) -> dict:
     old = _load(db, version)
@@ -80,8 +86,9 @@ def activate(version: MapVersionPath, db: DbDep, bus: BusDep, fleet: FleetDep, w
         draft.clear()
         draft.update(map_repo.edited(old))
 
+    # A stored version's own problems were accepted when it was stored: they do not block its return.
     saved, _ = apply_edit(db, fleet, bus, author=who["name"], message=f"activate version {version}",
-                          if_match=parse_if_match(if_match), edit=copy_old, only_new_problems=False)
+                          if_match=parse_if_match(if_match), edit=copy_old, also_accepted=(old,))
     set_etag(response, saved["version"])
     return saved
 

@@ -12,6 +12,9 @@ import numpy as np
 from backend.store.maps import normalize_walls
 
 MAX_TABLES, MAX_TAGS, MAX_WALLS = 999, 20000, 2000   # bounds that keep a validation cheap
+# Problems that make a map unusable (it cannot be stored at all, whatever it had before); the other
+# kinds are warnings a stored map may carry, and only an edit that adds one is refused.
+HARD_KINDS = frozenset({"invalid", "duplicate_table", "duplicate_tag"})
 
 # A service robot's footprint radius (m): an aisle is floor at least this far from tables and walls.
 ROBOT_RADIUS = 0.25
