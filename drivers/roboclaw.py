@@ -242,6 +242,10 @@ class RoboClawWheels(PolledSerialDevice):
             self.baudrate = require_int(owner, "baudrate", baudrate, 2400, 460800)
         if not (isinstance(max_ticks_per_s, (int, float)) and math.isfinite(max_ticks_per_s) and max_ticks_per_s > 0):
             raise ValueError(f"{owner}: max_ticks_per_s must be a positive number, got {max_ticks_per_s!r}")
+        for key, value in (("invert_left", invert_left), ("invert_right", invert_right)):
+            # A string such as "false" from a template is truthy: it would invert the wheel.
+            if not isinstance(value, bool):
+                raise ValueError(f"{owner}: {key} must be true or false, got {value!r}")
         self.address = address
         self.left = left
         self.signs = (-1 if invert_left else 1, -1 if invert_right else 1)
