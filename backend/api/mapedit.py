@@ -71,6 +71,10 @@ def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str,
                            your_version=if_match, current_version=current_v, yours=yours, current=current)
         draft = map_repo.edited(current)
         result = edit(draft)
+        if current_v is not None and _same_map(draft, current):
+            # Nothing changed (PATCH {}, the values it already has, activating the active version): no new
+            # version, so another editor's If-Match stays good and the pipelines are not disturbed.
+            return current, result
         problems = validate_map(draft)
         if only_new_problems and problems:
             before = {_problem_key(p) for m in (current, *also_accepted) for p in validate_map(m)}
@@ -89,6 +93,13 @@ def apply_edit(db: Database, fleet: Any, bus: Bus, *, author: str, message: str,
 # without this the older one could reach the pipelines and the WebSocket last.
 _notified: "weakref.WeakKeyDictionary[Bus, list]" = weakref.WeakKeyDictionary()
 _notified_guard = threading.Lock()
+
+
+def _same_map(a: dict, b: dict) -> bool:
+    try:
+        return map_repo.canonical(a) == map_repo.canonical(b)
+    except (KeyError, TypeError, ValueError):   # a draft that cannot even be stored is not the same map
+        return False
 
 
 def notify_map_change(fleet: Any, bus: Bus, map_file: dict) -> None:

@@ -77,7 +77,8 @@ def get_version(version: MapVersionPath, db: DbDep, response: Response, _: Reade
 @router.post("/versions/{version}/activate", response_model=MapPublic,
              summary="Roll back or forward: a new version copying `version` becomes active",
              description="Problems `version` already had when it was stored, or the active map has, do not "
-                         "block it.")
+                         "block it. Activating a version identical to the active map changes nothing (no new "
+                         "version, the same ETag).")
 def activate(version: MapVersionPath, db: DbDep, bus: BusDep, fleet: FleetDep, who: Editor, response: Response,
              if_match: Annotated[str | None, Header()] = None) -> dict:
     old = _load(db, version)

@@ -1,5 +1,5 @@
-"""Map writes found by the API hunt: a stored warning never blocks rolling back or re-saving
-(real SQLite file, real app)."""
+"""Map writes found by the API hunt: a stored warning never blocks rolling back or re-saving, and a
+write that changes nothing makes no version (real SQLite file, real app)."""
 from __future__ import annotations
 
 import copy
@@ -42,3 +42,21 @@ def test_a_whole_map_save_still_refuses_a_new_problem(svc):
     assert r.status_code == 422 and "tables 5 and 6 overlap" in r.json()["detail"], r.text
     assert {p["kind"] for p in r.json()["problems"]} == {"table_overlap"}
     assert svc.snapshot() == before
+
+
+def test_writes_that_change_nothing_make_no_version(svc):
+    c, h = svc.client, svc.auth("editor")
+    v0 = svc.version()
+    t2 = c.get("/api/tables/2").json()
+    for request in (lambda: c.patch("/api/tables/2", json={}, headers=h),
+                    lambda: c.patch("/api/tables/2", json={"x": t2["x"], "sign_yaw": t2["sign_yaw"]}, headers=h),
+                    lambda: c.post(f"/api/map/versions/{v0}/activate", headers=h),
+                    lambda: c.put("/api/map", json=c.get("/api/map").json(), headers=h),
+                    lambda: c.patch(f"/api/tags/{c.get('/api/tags').json()[0]['uid']}", json={}, headers=h),
+                    lambda: c.put("/api/pantry", json=c.get("/api/pantry").json(), headers=h)):
+        r = request()
+        assert r.status_code == 200 and r.headers["etag"] == f'"{v0}"', (r.status_code, r.text)
+    assert len(c.get("/api/map/versions").json()) == 1
+    # another editor's pending edit, made against v0, still applies
+    r = c.patch("/api/tables/3", json={"x": 6.25}, headers={**h, "If-Match": f'"{v0}"'})
+    assert r.status_code == 200 and r.headers["etag"] == f'"{v0 + 1}"', r.text
