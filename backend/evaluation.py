@@ -60,9 +60,19 @@ def load_log_files(logdir: Path, require_calibration: bool = False) -> tuple[dic
     if not (logdir / "log.jsonl").is_file():
         raise EvaluationError(f"{logdir} is not a sensor log: log.jsonl is missing")
     robot = _load_json(logdir / "robot.json", "robot file")
+    if not isinstance(robot, dict):
+        raise EvaluationError(f"robot file {logdir / 'robot.json'} must hold a JSON object, "
+                              f"not a {type(robot).__name__}")
+    for key in ("map", "calibration"):
+        name = robot.get(key)
+        if name is not None and not isinstance(name, str):
+            raise EvaluationError(f"robot file {logdir / 'robot.json'}: {key!r} must be a file name, got {name!r}")
     map_file = None
     if robot.get("map"):
         map_file = _load_json(logdir / robot["map"], "map file")
+        if not isinstance(map_file, dict):
+            raise EvaluationError(f"map file {logdir / robot['map']} must hold a JSON object, "
+                                  f"not a {type(map_file).__name__}")
     calib = None
     if robot.get("calibration") and not (logdir / robot["calibration"]).is_file():
         if require_calibration:
@@ -270,7 +280,11 @@ def read_poses(path) -> list[dict]:
                 for k, v in [(k, p[k]) for k in ("t", "x", "y", "yaw")] + [("cov", c) for c in cov]:
                     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                         raise ValueError(f"{k} must be a finite number, got {v!r}")
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                if not isinstance(p["mode"], str):
+                    raise ValueError(f"mode must be a string, got {p['mode']!r}")
+            except KeyError as exc:
+                raise EvaluationError(f"{path}:{n}: not a pose line (field {exc} is missing)") from None
+            except (json.JSONDecodeError, TypeError, ValueError) as exc:
                 raise EvaluationError(f"{path}:{n}: not a pose line ({exc})") from None
             out.append(p)
     return out

@@ -120,6 +120,8 @@ def cmd_record(args) -> int:
 
     if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
         raise CliError("--duration must be a positive number of seconds")
+    if args.seed < 0:
+        raise CliError(f"--seed must be a non-negative integer, got {args.seed}")
     out = Path(args.out)
     if (out / LOG_NAME).exists():
         raise CliError(f"{out} already holds a log; choose a new directory")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -74,6 +75,7 @@ def cmd_replay(args) -> int:
 def cmd_evaluate(args) -> int:
     from backend.evaluation import (EvaluationError, aggregate, check_plot_path, load_log_files, plot, public,
                                     read_poses, read_truth, score)
+    from drivers.log import LogFormatError
 
     if args.poses and len(args.poses) != len(args.logdirs):
         raise CliError(f"--poses needs one file per LOGDIR ({len(args.logdirs)}), got {len(args.poses)}")
@@ -94,7 +96,7 @@ def cmd_evaluate(args) -> int:
                 res = _replay(logdir, args.no_vision, args.workers)
                 poses, truth, fixes, map_file, start = res.poses, res.truth, res.fixes, res.map_file, res.start_t
             run = score(poses, truth, map_file, fixes, start_t=start)
-        except (EvaluationError, FileNotFoundError) as exc:
+        except (EvaluationError, LogFormatError, FileNotFoundError) as exc:
             raise CliError(str(exc)) from None
         run["log"] = str(logdir)
         runs.append(run)
@@ -130,13 +132,15 @@ def cmd_simulate(args) -> int:
     if args.out.exists() and any(args.out.iterdir()):
         raise CliError(f"{args.out} exists and is not empty; choose a new directory")
     kwargs = {}
+    if args.seed < 0:
+        raise CliError(f"--seed must be a non-negative integer, got {args.seed}")
     if args.duration is not None:
-        if args.duration <= 0:
-            raise CliError("--duration must be positive")
+        if not (args.duration > 0 and math.isfinite(args.duration)):
+            raise CliError("--duration must be a positive number of seconds")
         kwargs["duration"] = args.duration
     try:
         info = generate_log(args.out, seed=args.seed, **kwargs)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise CliError(f"the simulator rejected the options: {exc}") from None
     summary = {"out": str(args.out), "seed": args.seed}
     if isinstance(info, dict):

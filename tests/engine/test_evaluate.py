@@ -129,3 +129,69 @@ def test_simulate_writes_a_log_and_refuses_to_overwrite(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert main(["simulate", "--seed", "3", "--out", str(tmp_path / "x"), "--duration", "-1"]) != 0
     assert "positive" in capsys.readouterr().err
+
+
+# ---- mistakes in the files evaluate and replay read: one line on stderr, never a traceback
+
+def _one_line_error(capsys, needle):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and needle in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def test_a_pose_line_without_a_mode_is_named(tmp_path, capsys):
+    logdir = tmp_path / "log"
+    truth = write_log(logdir, duration=1.0)
+    write_poses(tmp_path / "p.jsonl", truth, 0, 0, 0.01, 0)
+    lines = (tmp_path / "p.jsonl").read_text().splitlines()
+    pose = json.loads(lines[2])
+    del pose["mode"]
+    lines[2] = json.dumps(pose)
+    (tmp_path / "p.jsonl").write_text("\n".join(lines) + "\n")
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "p.jsonl")]) == 2
+    _one_line_error(capsys, "p.jsonl:3: not a pose line (field 'mode' is missing)")
+    pose["mode"] = 3
+    lines[2] = json.dumps(pose)
+    (tmp_path / "p.jsonl").write_text("\n".join(lines) + "\n")
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "p.jsonl")]) == 2
+    _one_line_error(capsys, "mode must be a string")
+
+
+def test_evaluate_poses_of_a_log_with_a_malformed_line(tmp_path, capsys):
+    logdir = tmp_path / "log"
+    truth = write_log(logdir, duration=1.0)
+    write_poses(tmp_path / "p.jsonl", truth, 0, 0, 0.01, 0)
+    with (logdir / "log.jsonl").open("a") as fh:
+        fh.write('{"t": 99, "type": "wheels", "left_ticks": "x"}\n')
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "p.jsonl")]) == 2
+    _one_line_error(capsys, "log.jsonl:")
+
+
+@pytest.mark.parametrize("robot,map_text,needle", [
+    ([1, 2], None, "robot.json must hold a JSON object, not a list"),
+    (dict(ROBOT, map=5), None, "'map' must be a file name, got 5"),
+    (dict(ROBOT, calibration=5), None, "'calibration' must be a file name, got 5"),
+    (ROBOT, "[1]", "map.json must hold a JSON object, not a list"),
+])
+def test_robot_and_map_files_of_the_wrong_json_type(tmp_path, capsys, robot, map_text, needle):
+    logdir = tmp_path / "log"
+    truth = write_log(logdir, duration=1.0)
+    (logdir / "robot.json").write_text(json.dumps(robot))
+    if map_text is not None:
+        (logdir / "map.json").write_text(map_text)
+    assert main(["replay", str(logdir), "--out", str(tmp_path / "o.jsonl"), "--no-vision"]) == 2
+    _one_line_error(capsys, needle)
+    write_poses(tmp_path / "p.jsonl", truth, 0, 0, 0.01, 0)
+    assert main(["evaluate", str(logdir), "--poses", str(tmp_path / "p.jsonl")]) == 2
+    _one_line_error(capsys, needle)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--duration", "nan"], "--duration must be a positive number"),
+    (["--duration", "inf"], "--duration must be a positive number"),
+    (["--seed", "-1", "--duration", "0.5"], "--seed must be a non-negative integer"),
+])
+def test_simulate_refuses_bad_numbers(tmp_path, capsys, args, needle):
+    assert main(["simulate", "--out", str(tmp_path / "sim"), *args]) == 2
+    _one_line_error(capsys, needle)
+    assert not (tmp_path / "sim").exists()
