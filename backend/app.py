@@ -311,6 +311,12 @@ def check_map_file(path: str | Path) -> tuple[dict, list[str]]:
         raise ValueError(f"cannot read the map file {path}: {exc.strerror}") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"the map file {path} is not JSON: {exc}") from None
+    from backend.api.maps import map_from_import
+
+    try:   # the same schema and normalisation as PUT /api/map: one set of rules for every way a map gets in
+        doc = map_from_import(doc)
+    except ValueError as exc:
+        raise ValueError(f"the map file {path} cannot be imported: {exc}") from None
     problems = validate_map(doc)
     hard = [p["message"] for p in problems if p["kind"] in HARD_PROBLEMS]
     if hard:

@@ -34,6 +34,25 @@ def get_map(db: DbDep, response: Response, _: Reader,
     return m
 
 
+def schema_errors(exc: ValidationError) -> list[str]:
+    """Schema errors as the API words them (`tables.0.number: Input should be ...`)."""
+    return [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'body') or 'body'}: {e.get('msg')}"
+            for e in exc.errors()]
+
+
+def map_from_import(doc: Any) -> dict:
+    """A whole map as `PUT /api/map` takes it: the MapImport schema (ranges, patterns, angles wrapped
+    to (−π, π]) and walls normalised to segments. ValueError with the API's messages when refused;
+    the map file imported at start-up goes through this too, so one set of rules lets a map in."""
+    try:
+        new = MapImport.model_validate(doc).model_dump(exclude={"version", "message"})
+    except ValidationError as exc:
+        errors = schema_errors(exc)
+        raise ValueError("; ".join(errors[:5]) + (f" (and {len(errors) - 5} more)" if len(errors) > 5 else "")) from None
+    new["walls"] = map_repo.normalize_walls(new["walls"])
+    return new
+
+
 @router.put("", response_model=MapPublic, summary="Replace the whole map as a new version",
             description='Refused (422, `problems`) when it is invalid or adds a problem the active map does not '
                         'have; a warning the active map already has (e.g. two tables overlapping) does not block '

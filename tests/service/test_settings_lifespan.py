@@ -238,3 +238,65 @@ def test_a_robot_configuration_stored_over_the_api_survives_a_restart_and_is_use
         d = c.get("/api/robots/hw1").json()
         assert d["running"] and d["stored"]["calibration_stored"]
     assert _robot_row(tmp_path / "hw.db", "hw1")[1]
+
+
+def test_a_map_file_goes_through_the_apis_schema_angles_wrapped(tmp_path):
+    # Regression: the start-up import checked only validate_map, so it stored what PUT /api/map refuses
+    # (an unwrapped angle here; table 1500, a colour that is not one, a uid that is not hex below).
+    import math
+
+    from backend.store import users as user_repo
+    from backend.store.db import Database
+
+    m = room_map()
+    m["tables"][0]["sign_yaw"] = 40.0
+    (tmp_path / "map.json").write_text(json.dumps(m))
+    db = Database(tmp_path / "m.db")
+    db.migrate()
+    with db.write() as conn:
+        token = user_repo.add_user(conn, "ed", "editor")
+    db.close()
+    app = create_app(Settings(db_path=tmp_path / "m.db", sim=False, viz_enabled=False, seed_demo=False,
+                              map_file=tmp_path / "map.json"))
+    with TestClient(app) as c:
+        exported = c.get("/api/map").json()
+        assert -math.pi < exported["tables"][0]["sign_yaw"] <= math.pi
+        assert exported["tables"][0]["sign_yaw"] == pytest.approx(math.remainder(40.0, 2 * math.pi))
+        assert c.post("/api/map/validate", json=exported).json()["ok"] is True
+        r = c.put("/api/map", json=exported, headers={"Authorization": f"Bearer {token}"})
+        assert r.status_code == 200, r.text
+
+
+@pytest.mark.parametrize("change,fragment", [
+    (lambda m: m["tables"][0].update(number=1500), "tables.0.number: Input should be less than or equal to 999"),
+    (lambda m: m["tables"][0].update(sign_colour="purple"), "tables.0.sign_colour: String should match pattern"),
+    (lambda m: m["tags"][0].update(uid="not-hex!"), "tags.0.uid: String should match pattern"),
+    (lambda m: m.update(version=3, robots=[]), "robots: Extra inputs are not permitted"),
+])
+def test_a_map_file_the_api_would_refuse_is_refused_at_serve_time_with_the_apis_message(tmp_path, svc, change,
+                                                                                         fragment):
+    from backend.app import check_map_file
+
+    m = room_map()
+    change(m)
+    (tmp_path / "map.json").write_text(json.dumps(m))
+    with pytest.raises(ValueError) as err:
+        check_map_file(tmp_path / "map.json")
+    assert fragment in str(err.value) and "cannot be imported" in str(err.value)
+    # PUT /api/map answers the same body with the same words
+    r = svc.client.put("/api/map", json=m, headers=svc.auth("editor"))
+    assert r.status_code == 422 and fragment in r.json()["detail"], r.text
+
+
+def test_serve_refuses_a_map_file_with_a_table_number_the_api_refuses(tmp_path):
+    import subprocess
+    import sys
+
+    bad = room_map()
+    bad["tables"][0]["number"] = 1500
+    (tmp_path / "map.json").write_text(json.dumps(bad))
+    (tmp_path / "c.yaml").write_text("service:\n  db: t.db\nmap: map.json\n")
+    r = subprocess.run([sys.executable, "-m", "backend.cli", "serve", "--config", str(tmp_path / "c.yaml")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "tables.0.number: Input should be less than or equal to 999" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "t.db").exists()
