@@ -295,14 +295,20 @@ $('#redo').addEventListener('click', () => undoRedo('redo'));
 $('#rebase').addEventListener('click', async () => {
   try {
     await loadMap();
-    const both = state.draft.rebase(state.map);
+    if (!applyPendingEdits()) return;
+    const { conflicts, notes } = state.draft.rebase(state.map);
+    // The selected item may have been renumbered or removed on their map.
+    if (state.selected && !(state.selected.kind === 'table' ? state.draft.table(state.selected.id) : state.draft.tag(state.selected.id))) state.selected = null;
+    $('#selection-form').dataset.key = '';
     fillPantryForms();
     $('#rebase').hidden = true;
     state.problems = [];
     renderDraft();
     scheduleValidate();
-    showBanner(both.length ? 'error' : 'ok', `Your changes are now on version ${state.map.version}.`,
-      both.length ? `You and the other person both changed: ${both.join(', ')}. Yours is shown; check it before saving.` : 'Check the map, then save.');
+    const lines = [...conflicts, ...notes].map((m) => ({ message: m }));
+    showBanner(conflicts.length ? 'error' : notes.length ? 'info' : 'ok', `Your changes are now on version ${state.map.version}, with theirs.`,
+      conflicts.length ? 'You both changed the same things, listed below: check each one before saving.'
+        : notes.length ? 'Check the map, then save.' : 'Only what you changed was carried over. Check the map, then save.', lines);
   } catch (err) { showError(err, 'Could not load the newer map'); }
 });
 $('#discard').addEventListener('click', () => {

@@ -136,32 +136,84 @@ export class MapDraft {
     return { map: data, version: etag ?? data?.version };
   }
 
-  // After a 409: carry this draft's changes (per table, tag and the pantry, against the version it
-  // started from) over onto the newer server map. Returns the items both sides changed, where
-  // this draft's version wins, so the editor can check them before saving.
+  // After a 409 (or a newer version announced): carry this draft's changes over onto the newer
+  // server map, field by field against the version the draft started from, so their changes stay:
+  // only the fields I changed are carried over; a table I added whose number they took meanwhile
+  // is renumbered; what we both changed differently is listed. Returns
+  // {conflicts: [sentences], notes: [sentences]} (a tester's rebase kept his whole copy of every
+  // table both touched, deleting the other editor's new table and undoing their edits).
   rebase(newServerMap) {
     const theirs = clone(newServerMap);
-    const both = [];
+    const conflicts = [], notes = [];
+    const same = (a, b) => JSON.stringify(a) === JSON.stringify(b);
+    const show = (f, v) => (v === undefined ? 'none' : f === 'sign_yaw' || f === 'yaw' ? `${Math.round(v * 180 / Math.PI)}°`
+      : typeof v === 'number' ? `${round(v, 3)}${['x', 'y', 'radius', 'sign_height', 'sign_diameter', 'width', 'depth'].includes(f) ? ' m' : ''}` : String(v));
+    // My changed fields of one object, onto theirs; a field both changed differently keeps mine and is named.
+    const mergeFields = (label, b, m, t) => {
+      const out = { ...t };
+      for (const f of new Set([...Object.keys(b), ...Object.keys(m)])) {
+        if (same(b[f], m[f])) continue;
+        if (!same(t[f], b[f]) && !same(t[f], m[f])) {
+          conflicts.push(`${label} ${f.replaceAll('_', ' ')}: yours ${show(f, m[f])}, theirs ${show(f, t[f])} (yours is kept; type theirs back if it is right)`);
+        }
+        if (m[f] === undefined) delete out[f]; else out[f] = m[f];
+      }
+      return out;
+    };
     const merge = (key, id, label) => {
       const base = new Map((this.base[key] || []).map((x) => [x[id], x]));
       const mine = new Map((this.map[key] || []).map((x) => [x[id], x]));
       const next = new Map((theirs[key] || []).map((x) => [x[id], x]));
+      const added = [];
       for (const k of new Set([...base.keys(), ...mine.keys()])) {
-        const b = base.get(k), m = mine.get(k);
-        if (JSON.stringify(b) === JSON.stringify(m)) continue;
-        // Changed by both: they edited, added or deleted what I changed too (a deletion counts:
-        // carrying my edit over silently brought back a table someone else had removed).
-        const theyChanged = b === undefined ? next.has(k) : JSON.stringify(next.get(k)) !== JSON.stringify(b);
-        if (theyChanged) both.push(`${label} ${k}`);
-        if (m) next.set(k, m); else next.delete(k);
+        const b = base.get(k), m = mine.get(k), t = next.get(k);
+        if (same(b, m)) continue;
+        if (b === undefined) { added.push(m); continue; }          // I added it
+        if (m === undefined) {                                      // I deleted it
+          if (t === undefined || same(t, b)) next.delete(k);
+          else conflicts.push(`${label} ${k}: you removed it, they changed it (it is kept; remove it again if it should go)`);
+          continue;
+        }
+        if (t === undefined) {                                      // I changed it, they deleted it
+          conflicts.push(`${label} ${k}: they removed it, you changed it (it stays removed; add it again if it is still there)`);
+          continue;
+        }
+        next.set(k, mergeFields(`${label} ${k}`, b, m, t));
+      }
+      for (const m of added) {
+        const t = next.get(m[id]);
+        if (t === undefined) { next.set(m[id], m); continue; }
+        if (same(t, m)) continue;                                   // we both added the same thing
+        if (key === 'tables') {
+          // Both added a table with this number: theirs keeps it, mine gets the next free one.
+          const used = new Set([...next.keys(), ...mine.keys()]);
+          let n = 1;
+          while (used.has(n)) n++;
+          notes.push(`Your new table ${m.number} is now table ${n}: they added a table ${m.number} too.`);
+          next.set(n, { ...m, number: n });
+        } else {
+          // One physical tag has one place: both placed it; mine is kept and named.
+          next.set(m[id], mergeFields(`${label} ${m[id]}`, {}, m, t));
+          conflicts.push(`${label} ${m[id]}: you both added it, at different places (yours is kept)`);
+        }
       }
       theirs[key] = [...next.values()];
     };
     merge('tables', 'number', 'table');
     merge('tags', 'uid', 'tag');
-    if (JSON.stringify(this.base.pantry) !== JSON.stringify(this.map.pantry)) {
-      if (JSON.stringify(theirs.pantry) !== JSON.stringify(this.base.pantry)) both.push('pantry');
-      theirs.pantry = clone(this.map.pantry);
+    const bp = this.base.pantry, mp = this.map.pantry, tp = theirs.pantry;
+    if (!same(bp, mp)) {
+      if (bp && mp && tp) theirs.pantry = mergeFields('pantry', bp, mp, tp);
+      else {
+        if (!same(tp, bp)) conflicts.push('pantry: you both changed it (yours is kept)');
+        theirs.pantry = clone(mp);
+      }
+    }
+    // Anything else the draft changed (the editor does not change walls or the name, but be safe).
+    for (const k of Object.keys({ ...this.base, ...this.map })) {
+      if (['tables', 'tags', 'pantry', 'version'].includes(k) || same(this.base[k], this.map[k])) continue;
+      if (!same(theirs[k], this.base[k]) && !same(theirs[k], this.map[k])) conflicts.push(`${k.replaceAll('_', ' ')}: you both changed it (yours is kept)`);
+      theirs[k] = clone(this.map[k]);
     }
     const undo = JSON.stringify(this.map);
     this.base = clone(newServerMap);
@@ -169,7 +221,7 @@ export class MapDraft {
     this.map = theirs;
     this.undoStack = [{ state: undo, what: 'carry changes over to the newer map' }];
     this.redoStack = [];
-    return both;
+    return { conflicts, notes };
   }
 
   // A short list of what the draft changes against the version it started from.

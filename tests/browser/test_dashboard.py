@@ -451,9 +451,9 @@ def test_carrying_changes_over_names_a_table_the_other_editor_deleted(page, serv
         d.updateTable(9, { radius: 0.5 });
         d.updateTable(10, { radius: 0.5 });
         const theirs = { ...base, version: 2, tables: [base.tables[1]] };   // they deleted table 9
-        return d.rebase(theirs);
+        return d.rebase(theirs).conflicts;
     }""")
-    assert both == ["table 9"]
+    assert len(both) == 1 and both[0].startswith("table 9: they removed it"), both
 
 
 def test_a_concurrent_edit_is_a_conflict_that_says_what_to_do(page, service, artifacts_dir):

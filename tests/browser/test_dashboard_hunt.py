@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from dashboard_helpers import drag, element_centre, login, open_dashboard, wait_for_settled_view, wall_bounds, world_to_client
+from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, wait_for_settled_view, wall_bounds, world_to_client
 
 pytestmark = pytest.mark.browser
 
@@ -117,3 +117,81 @@ def test_picking_another_table_applies_the_typed_value_or_stays(page, service):
     page.click("#save")
     page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
     assert active_map(service)["version"] == before
+
+
+REBASE_JS = """async ([base, edit, theirs]) => {
+    const { MapDraft } = await import('/js/editor.js');
+    const d = new MapDraft(base);
+    for (const [op, ...args] of edit) d[op](...args);
+    const out = d.rebase(theirs);
+    return { ...out, map: d.map, version: d.version };
+}"""
+
+
+def table(n, x, y, **kw):
+    return {"number": n, "x": x, "y": y, "radius": 0.4, "sign_height": 1.3, "sign_yaw": 0, **kw}
+
+
+def test_carrying_changes_over_keeps_the_other_editors_fields_and_new_table(page, service):
+    # A tester's "Put my changes on their map": both editors added a table 15 and both edited
+    # table 5 (radius here, sign height there). The result kept only his table 15 and put the
+    # other editor's sign height back.
+    open_dashboard(page, service)
+    base = {"version": 1, "tables": [table(n, n, 1) for n in range(1, 15)], "tags": [], "pantry": None}
+    theirs = {**base, "version": 2, "tables": [table(n, n, 1, **({"sign_height": 1.5} if n == 5 else {})) for n in range(1, 15)]
+              + [table(15, 7.65, 2.35)]}
+    edit = [["updateTable", 5, {"radius": 0.5}], ["addTable", 2.35, 2.35]]
+    out = page.evaluate(REBASE_JS, [base, edit, theirs])
+    tables = {t["number"]: t for t in out["map"]["tables"]}
+    assert out["version"] == 2
+    assert tables[5]["radius"] == 0.5 and tables[5]["sign_height"] == 1.5, "both edits of table 5 are kept"
+    assert (tables[15]["x"], tables[15]["y"]) == (7.65, 2.35), "their new table 15 stays"
+    mine = [t for n, t in tables.items() if n > 15]
+    assert len(mine) == 1 and (mine[0]["x"], mine[0]["y"]) == (2.35, 2.35), "mine is renumbered, not dropped"
+    assert out["conflicts"] == []
+    assert out["notes"] == [f"Your new table 15 is now table {mine[0]['number']}: they added a table 15 too."]
+
+
+def test_carrying_changes_over_lists_a_field_both_changed(page, service):
+    open_dashboard(page, service)
+    base = {"version": 1, "tables": [table(5, 1, 1), table(6, 3, 1)], "tags": [], "pantry": None}
+    theirs = {**base, "version": 2, "tables": [table(5, 1, 1, radius=0.55), table(6, 3, 1, sign_height=1.1)]}
+    edit = [["updateTable", 5, {"radius": 0.45}], ["deleteTable", 6]]
+    out = page.evaluate(REBASE_JS, [base, edit, theirs])
+    tables = {t["number"]: t for t in out["map"]["tables"]}
+    assert tables[5]["radius"] == 0.45
+    assert 6 in tables and tables[6]["sign_height"] == 1.1, "a table they changed is not deleted silently"
+    assert len(out["conflicts"]) == 2
+    assert out["conflicts"][0].startswith("table 5 radius: yours 0.45 m, theirs 0.55 m")
+    assert out["conflicts"][1].startswith("table 6: you removed it, they changed it")
+
+
+def test_put_my_changes_on_their_map_saves_both_editors_work(page, service):
+    m = active_map(service)
+    t = m["tables"][4]
+    spot_mine = free_spot(m)
+    spot_theirs = free_spot(m, avoid=[spot_mine])
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    form.locator("input[name=radius]").fill(str(round(t["radius"] - 0.04, 2)))
+    form.locator("button[type=submit]").click()
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    mine_no = page.evaluate("([x, y]) => window.tableside.state.draft.addTable(x, y).number", list(spot_mine))
+    # The other editor saves first: a table with the same number, and another field of the same table.
+    other = {k: v for k, v in m.items() if k != "version"}
+    other["tables"] = [dict(x, sign_height=round(x["sign_height"] + 0.1, 2)) if x["number"] == t["number"] else x
+                       for x in m["tables"]] + [table(mine_no, *spot_theirs)]
+    status, _, body = service.request("PUT", "/api/map", {**other, "message": "the other editor"}, token=service.tokens["ed"],
+                                      headers={"If-Match": f'"{m["version"]}"'})
+    assert status == 200, body
+    page.wait_for_selector("#rebase:not([hidden])", timeout=30000)
+    page.click("#rebase")
+    page.wait_for_function("() => /now on version/.test(document.querySelector('#banner-title').textContent)")
+    assert f"is now table" in page.text_content("#banner")
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    final = {x["number"]: x for x in active_map(service)["tables"]}
+    assert final[t["number"]]["radius"] == pytest.approx(t["radius"] - 0.04)
+    assert final[t["number"]]["sign_height"] == pytest.approx(t["sign_height"] + 0.1)
+    assert (final[mine_no]["x"], final[mine_no]["y"]) == pytest.approx(spot_theirs), "their new table is kept"
+    assert any((x["x"], x["y"]) == pytest.approx(spot_mine) and n != mine_no for n, x in final.items()), \
+        "mine is saved under another number"
