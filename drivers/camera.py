@@ -66,7 +66,7 @@ class StereoCamera:
                  rate_hz: float = 10.0, clock: Callable[[], float] = time.time, max_failures: int = 5):
         self.emit = emit or _noop
         self.name = name
-        self.rate_hz = rate_hz
+        self.rate_hz = _positive_number(f"{name} ({self.device})", "rate_hz", rate_hz, 1000.0)
         self.clock = clock
         self.max_failures = max_failures
         self.frames = 0
@@ -132,6 +132,18 @@ class StereoCamera:
             self._thread.start()
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # noqa: BLE001 — the thread is ending: health must say why
+            message = f"camera thread ended ({type(exc).__name__}: {exc})"
+            log.exception("%s (%s): %s", self.name, self.device, message)
+            self.opened = False
+            try:
+                self.fault(message)
+            except Exception:  # an emit that fails too: health still holds the message
+                self.last_error = message
+
+    def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         backoff = 0.05
         while not self._stop.is_set():
@@ -162,6 +174,7 @@ class StereoCamera:
 
     def health(self) -> dict:
         return {"device": self.device, "connected": self.opened, "frames": self.frames,
+                "running": self._thread is not None and self._thread.is_alive(),
                 "errors": self.errors, "last_seen": self.last_seen, "last_error": self.last_error,
                 "counters": {"reconnects": self.reconnects}, "finished": self.finished}
 
@@ -370,12 +383,31 @@ class LogCamera(StereoCamera):
         return None
 
 
+def _positive_number(owner: str, key: str, value: object, most: float) -> float:
+    """`value` as a float if it is a number in (0, most]; a ValueError naming the option if not
+    (a rate of 0 would divide by zero in the capture thread, a negative one run unthrottled)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= most:
+        raise ValueError(f"{owner}: {key} must be a number in (0, {most:g}], got {value!r}")
+    return float(value)
+
+
 def camera_from_config(config: dict, emit: Callable[[object], None] | None = None) -> StereoCamera:
     """`{"kind": "uvc", "device": 0, "width", "height", "fps"}` | `{"kind": "dual", "left", "right", ...}`
     | `{"kind": "directory", "path", "loop"}` | `{"kind": "log", "path"}`; `rate_hz` for any."""
+    if not isinstance(config, dict):
+        raise ValueError(f"device config 'camera' must be an object, got {type(config).__name__}")
     config = dict(config)
     kind = config.pop("kind", "uvc")
-    rate = float(config.pop("rate_hz", 10.0))
+    if not isinstance(kind, str):
+        raise ValueError(f"device config 'camera': kind must be a string (uvc, dual, directory, log), got {kind!r}")
+    owner = "device config 'camera'"
+    rate = _positive_number(owner, "rate_hz", config.pop("rate_hz", 10.0), 1000.0)
+    for key in ("width", "height"):
+        value = config.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= 16384):
+            raise ValueError(f"{owner}: {key} must be a whole number of pixels 1..16384, got {value!r}")
+    if config.get("fps") is not None:
+        _positive_number(owner, "fps", config["fps"], 1000.0)
     try:
         if kind == "uvc":
             return UvcStereoCamera(config.pop("device"), emit=emit, rate_hz=rate, **config)

@@ -143,6 +143,41 @@ def test_bad_camera_config(config):
         camera_from_config(config)
 
 
+@pytest.mark.parametrize("config,needle", [
+    ([1], "device config 'camera' must be an object, got list"),
+    ({"kind": ["uvc"]}, "kind must be a string"),
+    ({"kind": "directory", "path": "x", "rate_hz": 0}, "rate_hz must be a number in (0, 1000], got 0"),
+    ({"kind": "directory", "path": "x", "rate_hz": -5}, "rate_hz must be a number in (0, 1000]"),
+    ({"kind": "directory", "path": "x", "rate_hz": float("nan")}, "rate_hz must be a number"),
+    ({"kind": "directory", "path": "x", "rate_hz": "10"}, "rate_hz must be a number"),
+    ({"kind": "uvc", "device": 0, "width": "640"}, "width must be a whole number of pixels"),
+    ({"kind": "uvc", "device": 0, "height": 0}, "height must be a whole number of pixels"),
+    ({"kind": "uvc", "device": 0, "fps": float("inf")}, "fps must be a number"),
+])
+def test_bad_camera_values_are_named(config, needle):
+    with pytest.raises(ValueError) as info:
+        camera_from_config(config)
+    assert needle in str(info.value)
+
+
+def test_a_camera_thread_that_dies_shows_in_health():
+    """A bug outside the capture's own guard ends the thread: health must not look idle-but-fine."""
+    import time
+
+    got = []
+    camera = FunctionCamera(lambda: (np.zeros((4, 4, 3), np.uint8),) * 2, emit=got.append, rate_hz=50)
+    camera.rate_hz = 0  # what an unchecked config used to give: 1 / 0 in the thread
+    camera.start()
+    deadline = time.monotonic() + 3
+    while camera.health()["running"] and time.monotonic() < deadline:
+        time.sleep(0.01)
+    health = camera.health()
+    camera.close()
+    assert not health["running"] and not health["connected"]
+    assert "camera thread ended (ZeroDivisionError" in health["last_error"] and health["errors"] == 1
+    assert any(isinstance(e, DeviceFault) and "thread ended" in e.message for e in got)
+
+
 def test_camera_refusing_the_requested_size_is_warned_about(tmp_path, caplog):
     video = tmp_path / "sbs.avi"
     _write_video(video, [_sbs_frame()] * 2)

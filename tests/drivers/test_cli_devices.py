@@ -81,7 +81,8 @@ def test_record_writes_a_log(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("content,needle", [("{bad", "not JSON"), ('{"sonar": {}}', "unknown sections"),
-                                            ("{}", "configures no devices")])
+                                            ("{}", "configures no devices"),
+                                            ('{"camera": [1]}', "device config 'camera' must be an object")])
 def test_record_bad_config(tmp_path, capsys, content, needle):
     config = tmp_path / "c.json"
     config.write_text(content)
@@ -101,6 +102,12 @@ def test_record_sim_writes_a_complete_simulated_log(tmp_path, capsys):
     assert {"WheelTicks", "GyroYaw", "HeadAngles", "Truth"} <= kinds
     assert summary["lines"]["truth"] == summary["lines"]["wheels"]
     assert all(a.t <= b.t for a, b in zip(events, events[1:]))
+
+
+def test_record_sim_refuses_a_negative_seed(tmp_path, capsys):
+    assert main(["record", "--sim", "--no-camera", "--seed", "-1", "--out", str(tmp_path / "x"), "--duration", "1"]) == 2
+    assert "--seed must be a non-negative integer" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_record_needs_exactly_one_source(tmp_path, capsys):
