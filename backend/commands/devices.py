@@ -22,7 +22,8 @@ def register(subparsers) -> None:
                    help="map id 0..65535, or a map name (its id is CRC-16/XMODEM of the name)")
     p.add_argument("--x", required=True, type=float, help="tag x in the map frame, metres")
     p.add_argument("--y", required=True, type=float, help="tag y in the map frame, metres")
-    p.add_argument("--wait", type=float, default=5.0, help="seconds to wait for a tag on the reader")
+    p.add_argument("--wait", type=float, default=5.0,
+                   help="seconds to wait for a tag on the reader (0: look once)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tag_write)
 
@@ -68,6 +69,9 @@ def cmd_tag_write(args) -> int:
     for axis, value in (("x", args.x), ("y", args.y)):
         if not math.isfinite(value):
             raise CliError(f"--{axis} must be a finite number of metres")
+    if not (math.isfinite(args.wait) and args.wait >= 0):
+        # NaN never reaches a deadline (it waited for ever); inf is not a number of seconds either
+        raise CliError(f"--wait must be a finite number of seconds, 0 or more, got {args.wait:g}")
     try:
         block = tag_format.encode_record(map_id, args.x, args.y)
     except ValueError as exc:

@@ -61,6 +61,15 @@ def test_tag_write_without_a_tag_or_reader(tmp_path, capsys):
     assert "cannot open" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("wait", ["nan", "inf", "-1"])
+def test_tag_write_refuses_a_wait_that_is_not_a_number_of_seconds(capsys, wait):
+    # before the port is opened: nan used to wait for ever, -1 said "within -1 s"
+    assert main(["tag-write", "--port", "/nonexistent/tty", "--map-id", "903", "--x", "1", "--y", "2",
+                 "--wait", wait]) == 2
+    err = capsys.readouterr().err
+    assert "--wait must be a finite number of seconds, 0 or more" in err and "cannot open" not in err, err
+
+
 def test_record_writes_a_log(tmp_path, capsys):
     with BNO055Emulator(lambda: 180.0) as emu:
         config = tmp_path / "devices.json"
