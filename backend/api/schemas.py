@@ -242,15 +242,30 @@ class RobotGeometry(BaseModel):
     head: Head
 
 
-def _non_finite_at(value, path: str = "") -> str | None:
-    """The path of the first NaN or ±Infinity in a JSON-like value, or None."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return path or "value"
-    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
-    for key, item in items:
-        found = _non_finite_at(item, f"{path}.{key}" if path else str(key))
-        if found:
-            return found
+# Bounds on the free-form JSON a robot configuration may carry (the geometry's extra keys, the device
+# configuration): nesting deeper than this, or more values than this, is no robot file and would make
+# every later read of the robot fail to serialise (a 500 for everyone) once stored.
+FREE_FORM_MAX_DEPTH = 16
+FREE_FORM_MAX_ITEMS = 10_000
+
+
+def _free_form_problem(value, where: str) -> str | None:
+    """Why a free-form JSON value cannot be stored (too deep, too large, not finite), or None.
+    Iterative, so a value nested thousands deep is refused, not a RecursionError."""
+    stack, seen = [(value, where, 0)], 0
+    while stack:
+        item, path, depth = stack.pop()
+        seen += 1
+        if seen > FREE_FORM_MAX_ITEMS:
+            return f"{where} holds more than {FREE_FORM_MAX_ITEMS} values; keep free-form fields small"
+        if depth > FREE_FORM_MAX_DEPTH:
+            return f"{path} is nested more than {FREE_FORM_MAX_DEPTH} levels deep"
+        if isinstance(item, float) and not math.isfinite(item):
+            return f"{path} must be a finite number"
+        if isinstance(item, dict):
+            stack.extend((v, f"{path}.{k}", depth + 1) for k, v in item.items())
+        elif isinstance(item, list):
+            stack.extend((v, f"{path}.{i}", depth + 1) for i, v in enumerate(item))
     return None
 
 
@@ -264,7 +279,8 @@ class RobotConfig(Strict):
         # allow_inf_nan covers the declared fields only: the geometry's extra keys and the device
         # configuration are free-form JSON, and SQLite's json_valid() refuses NaN (a 500, before).
         for where, value in (("geometry", self.geometry.model_extra or {}), ("devices", self.devices)):
-            found = _non_finite_at(value)
-            if found:
-                raise ValueError(f"{where}.{found} must be a finite number")
+            for key, item in value.items():
+                problem = _free_form_problem(item, f"{where}.{key}")
+                if problem:
+                    raise ValueError(problem)
         return self

@@ -266,3 +266,33 @@ def test_a_robot_that_lost_its_pose_is_not_served_at_its_last_one(svc):
         assert msg["type"] == "pose" and msg["x"] == 2.0
     assert c.get("/api/robots/r1/pose").json()["x"] == 2.0
     assert svc.bus.lost("r1") is None
+
+
+@pytest.mark.parametrize("where,value,fragment", [
+    ("geometry", "[" * 500 + "]" * 500, "nested more than"),
+    ("devices", '{"x": ' + "[" * 40 + "]" * 40 + "}", "nested more than"),
+    ("geometry", "[" + ",".join(["1"] * 20000) + "]", "more than"),
+])
+def test_deep_or_huge_free_form_robot_fields_are_refused_before_anything_is_stored(svc, where, value, fragment):
+    # Regression: geometry.notes nested 500 deep was committed, then the answer (and every later GET of the
+    # robot, an open read) was a plain-text 500: pydantic could not serialise it.
+    import json
+    geometry = json.dumps(GEOMETRY)
+    if where == "geometry":
+        body = '{"geometry": ' + geometry[:-1] + ', "notes": ' + value + "}}"
+    else:
+        body = '{"geometry": ' + geometry + ', "devices": ' + value + "}"
+    before = _robots_rows(svc)
+    r = svc.client.put("/api/robots/deep", content=body, headers={**svc.auth("admin"), "content-type": "application/json"})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/json", r.text[:300]
+    assert fragment in r.json()["detail"] and where in r.json()["detail"], r.text[:300]
+    assert _robots_rows(svc) == before
+    assert svc.client.get("/api/robots/deep").status_code == 404
+
+
+def test_an_unexpected_server_error_is_json(svc):
+    svc.fleet.pipelines["r1"].diagnostics = lambda: 1 / 0
+    from fastapi.testclient import TestClient
+    c = TestClient(svc.app, raise_server_exceptions=False)   # not entered: the running app's lifespan stays
+    r = c.get("/api/robots/r1/diagnostics")
+    assert r.status_code == 500 and r.headers["content-type"] == "application/json" and "internal" in r.json()["detail"]
