@@ -939,7 +939,14 @@ function connectWs() {
   let ws;
   try { ws = new WebSocket(url); } catch { scheduleReconnect(); return; }
   state.ws = ws;
-  ws.onopen = () => { state.wsBackoff = 500; setConnection('live', 'Live'); };
+  ws.onopen = () => {
+    state.wsBackoff = 500;
+    setConnection('live', 'Live');
+    // Whatever happened while the socket was down (a save, a restart, a restore) was not announced:
+    // read the map and the robots again (a tester's page showed a restored-away version for good).
+    if (state.wsOpened) resync();
+    state.wsOpened = true;
+  };
   ws.onmessage = (ev) => {
     let msg;
     try { msg = JSON.parse(ev.data); } catch { return; }
@@ -957,9 +964,20 @@ function scheduleReconnect() {
 }
 function setConnection(s, text) { const c = $('#connection'); c.dataset.state = s; c.textContent = text; }
 
-async function onMapChanged(version) {
+async function resync() {
+  loadRobots();
+  try {
+    const { data, etag } = await api.get('/api/map');
+    const version = data.version ?? etag;
+    const strip = (m) => JSON.stringify({ ...m, version: undefined });
+    // A restore can bring back a version number with other content: compare both.
+    if (!state.map || String(version) !== String(state.map.version) || strip(data) !== strip(state.map)) onMapChanged(version, true);
+  } catch { /* the connection indicator says so; the next reconnect tries again */ }
+}
+
+async function onMapChanged(version, force = false) {
   if (state.saving) { state.announcedVersion = version; return; }  // handled when the save ends
-  if (state.map && String(version) === String(state.map.version)) return;
+  if (!force && state.map && String(version) === String(state.map.version)) return;
   if (state.editing && state.draft?.dirty) {
     showBanner('info', `Someone saved map version ${version} while you edit version ${state.draft.version}.`,
       'Press "Put my changes on their map" to carry yours over to it before saving, or "Discard changes" to start from theirs.');

@@ -195,3 +195,41 @@ def test_put_my_changes_on_their_map_saves_both_editors_work(page, service):
     assert (final[mine_no]["x"], final[mine_no]["y"]) == pytest.approx(spot_theirs), "their new table is kept"
     assert any((x["x"], x["y"]) == pytest.approx(spot_mine) and n != mine_no for n, x in final.items()), \
         "mine is saved under another number"
+
+
+# From the next navigation on, the page's WebSocket drops map announcements while
+# `window.__dropMap` is set and counts them in `window.__droppedMap`: a change the page cannot hear
+# of, as while the socket is down (a restart, a restore, a network gap).
+DROP_MAP_MESSAGES = """
+    window.__dropMap = false; window.__droppedMap = 0;
+    const Orig = window.WebSocket;
+    window.WebSocket = class extends Orig {
+      set onmessage(fn) {
+        super.onmessage = (ev) => {
+          let type = null;
+          try { type = JSON.parse(ev.data).type; } catch {}
+          if (window.__dropMap && type === 'map') { window.__droppedMap += 1; return; }
+          fn(ev);
+        };
+      }
+    };"""
+
+
+def test_after_a_reconnect_the_page_reads_the_map_again(page, service):
+    # A tester restored a backup while the page was open: after the restart it said "Live" and
+    # went on showing the restored-away version, because map changes come only as stream messages.
+    m = active_map(service)
+    t = m["tables"][5]
+    page.add_init_script(DROP_MAP_MESSAGES)
+    open_dashboard(page, service)
+    page.wait_for_function("v => document.body.dataset.mapVersion === String(v)", arg=m["version"])
+    page.evaluate("() => { window.__dropMap = true; }")
+    status, _, _ = service.request("PATCH", f"/api/tables/{t['number']}", {"sign_height": round(t["sign_height"] + 0.05, 2)},
+                                   token=service.tokens["ed"], headers={"If-Match": f'"{m["version"]}"'})
+    assert status == 200
+    page.wait_for_function("() => window.__droppedMap >= 1", timeout=30000)
+    new_version = active_map(service)["version"]
+    assert page.evaluate("() => document.body.dataset.mapVersion") == str(m["version"]), "the page missed it"
+    # The socket drops and comes back (backoff 0.5 s).
+    page.evaluate("() => { window.__dropMap = false; window.tableside.state.ws.close(); }")
+    page.wait_for_function("v => document.body.dataset.mapVersion === String(v)", arg=new_version, timeout=30000)
