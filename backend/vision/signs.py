@@ -42,6 +42,7 @@ TEXT_RADIUS_RATIO = 0.95
 THREE_DIGIT_WIDTH = 0.8
 DEFAULT_DIAMETER_M = 0.30
 MAX_SIGN_PX = 20_000
+MAX_SHEET_PX = 140_000_000   # about an A0 page at 300 dpi (9933 x 14043 px): 420 MB of RGB already
 MIN_NUMBER, MAX_NUMBER = 1, 999
 
 _FONT = cv2.FONT_HERSHEY_DUPLEX
@@ -199,6 +200,14 @@ def render_sheet(numbers, diameter_m: float = DEFAULT_DIAMETER_M, dpi: int = 300
     bar_h = int(round(0.02 * px_per_m))
     width = columns * (d_px + margin) + margin
     height = rows * (d_px + label_h + margin) + margin + bar_h
+    # Each option has its range, but not their product: check the size before allocating it.
+    if d_px > MAX_SIGN_PX:
+        raise ValueError(f"a {diameter_m * 1000:.0f} mm sign at {dpi} dpi is {d_px} px, more than anyone prints "
+                         f"(at most {MAX_SIGN_PX} px); lower the dpi")
+    if width * height > MAX_SHEET_PX:
+        raise ValueError(f"a sheet of {len(nums)} sign(s) of {diameter_m * 1000:.0f} mm at {dpi} dpi would be "
+                         f"{width} x {height} px ({width * height / 1e6:.0f} Mpx), more than {MAX_SHEET_PX / 1e6:.0f} "
+                         f"Mpx (about an A0 page at 300 dpi); put fewer numbers on a sheet or lower the dpi")
     sheet = np.full((height, width, 3), 255, np.uint8)
     font_scale = label_h / 30.0
     thick = max(1, int(round(label_h / 15)))
