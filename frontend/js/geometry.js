@@ -85,10 +85,14 @@ export function parseWalls(walls) {
   return out;
 }
 
+// What the view fits: the room (its walls), not every item, so one tag typed at (1000, -50) does
+// not shrink the restaurant to a dot and dragging a table past a wall does not re-fit the view.
+// A map without walls fits its items.
 export function mapBounds(map) {
   const xs = [], ys = [];
   const add = (x, y) => { if (Number.isFinite(x) && Number.isFinite(y)) { xs.push(x); ys.push(y); } };
   for (const line of parseWalls(map?.walls)) for (const [x, y] of line) add(x, y);
+  if (xs.length) return { minX: Math.min(...xs), minY: Math.min(...ys), maxX: Math.max(...xs), maxY: Math.max(...ys) };
   for (const t of map?.tables || []) { const r = t.radius || 0.4; add(t.x - r, t.y - r); add(t.x + r, t.y + r); }
   for (const g of map?.tags || []) add(g.x, g.y);
   for (const [x, y] of pantryCorners(map?.pantry)) add(x, y);

@@ -43,7 +43,7 @@ export class MapView {
     svg.addEventListener('pointermove', (e) => this.onPointerMove(e));
     svg.addEventListener('pointerup', (e) => this.onPointerUp(e));
     svg.addEventListener('pointercancel', (e) => this.onPointerUp(e));
-    new ResizeObserver(() => { if (!this.userMovedView) this.fit(); }).observe(svg);
+    new ResizeObserver(() => { if (!this.userMovedView && !this.gesture) this.fit(); }).observe(svg);
   }
 
   size() {
@@ -136,7 +136,8 @@ export class MapView {
       el('title', {}, g).textContent = `Table ${t.number}: (${t.x.toFixed(2)}, ${t.y.toFixed(2)}) m, sign facing ${Math.round(yaw * DEG)}°`;
     }
     this.showProblems(problems);
-    if (first || !this.userMovedView) this.fit();
+    // Never under a person's finger or during an edit: the table would run away from the cursor.
+    if (first || (!this.userMovedView && !editing && !this.gesture)) this.fit();
   }
 
   showProblems(problems) {

@@ -233,3 +233,35 @@ def test_after_a_reconnect_the_page_reads_the_map_again(page, service):
     # The socket drops and comes back (backoff 0.5 s).
     page.evaluate("() => { window.__dropMap = false; window.tableside.state.ws.close(); }")
     page.wait_for_function("v => document.body.dataset.mapVersion === String(v)", arg=new_version, timeout=30000)
+
+
+def test_dragging_a_table_past_the_wall_keeps_the_view_and_the_table_under_the_cursor(page, service):
+    # A tester dragged a table over the wall: the view zoomed out mid-drag and the table ran away
+    # from the cursor (dropped at x -0.8 m, it landed at -1.5 m).
+    m = active_map(service)
+    x0, _, _, _ = wall_bounds(m)
+    t = min(m["tables"], key=lambda x: x["x"])
+    start_editing(page, service)
+    scale = page.evaluate("() => window.tableside.mapView.view.scale")
+    start = element_centre(page, f"#map .table[data-number='{t['number']}'] .table-top")
+    end = world_to_client(page, x0 - 0.8, t["y"])
+    page.mouse.move(*start)
+    page.mouse.down()
+    scales = []
+    for k in range(1, 16):
+        page.mouse.move(start[0] + (end[0] - start[0]) * k / 15, start[1] + (end[1] - start[1]) * k / 15)
+        scales.append(page.evaluate("() => window.tableside.mapView.view.scale"))
+    page.mouse.up()
+    assert scales == [scale] * 15, "the view must not re-fit under the finger"
+    dropped = page.evaluate(f"() => window.tableside.state.draft.table({t['number']})")
+    assert dropped["x"] == pytest.approx(x0 - 0.8, abs=0.05)
+    assert page.evaluate("() => window.tableside.mapView.view.scale") == scale, "nor after the drop"
+
+
+def test_one_far_away_tag_does_not_shrink_the_restaurant(page, service):
+    m = active_map(service)
+    open_dashboard(page, service)
+    bounds = page.evaluate("""async (m) => { const g = await import('/js/geometry.js');
+        return g.mapBounds({...m, tags: [...m.tags, {uid: 'FF', x: 1000, y: -50}]}); }""", m)
+    x0, y0, x1, y1 = wall_bounds(m)
+    assert (bounds["minX"], bounds["minY"], bounds["maxX"], bounds["maxY"]) == pytest.approx((x0, y0, x1, y1))
