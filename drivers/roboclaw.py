@@ -38,6 +38,8 @@ CMD_RESET_ENCODERS = 20
 CMD_READ_VERSION = 21
 CMD_READ_ENCODERS = 78
 ACK = 0xFF
+MAX_REPLY_BYTES = 48     # the version reply: up to 46 bytes of text and its CRC (user manual, command 21)
+REPLY_MARGIN_S = 0.1
 
 STATUS_UNDERFLOW = 0x01
 STATUS_BACKWARD = 0x02
@@ -230,7 +232,7 @@ class RoboClawWheels(PolledSerialDevice):
 
     def __init__(self, url: str, emit: Callable[[object], None], *, address: int = DEFAULT_ADDRESS,
                  left: str = "m1", invert_left: bool = False, invert_right: bool = False,
-                 max_ticks_per_s: float = 50_000.0, reply_timeout: float = 0.1,
+                 max_ticks_per_s: float = 50_000.0, reply_timeout: float | None = None,
                  rate_hz: float = 50.0, baudrate: int | None = None, **kw):
         super().__init__(url, emit, name=kw.pop("name", "wheels"), rate_hz=rate_hz, **kw)
         owner = f"{self.name} ({self.device})"
@@ -249,7 +251,11 @@ class RoboClawWheels(PolledSerialDevice):
         self.address = address
         self.left = left
         self.signs = (-1 if invert_left else 1, -1 if invert_right else 1)
-        self.reply_timeout = reply_timeout
+        # The longest exchange (a version request and its reply of up to 48 bytes) on the wire at
+        # 10 bits a byte, plus the controller's and the host's latency: 0.11 s at 38400 baud, but
+        # 0.31 s at 2400, where a fixed 0.1 s cut every version reply short.
+        self.reply_timeout = (reply_timeout if reply_timeout is not None
+                              else REPLY_MARGIN_S + (2 + MAX_REPLY_BYTES) * 10 / self.baudrate)
         self.codec = RoboClawCodec(address)
         self.link: Exchange | None = None  # bound to the port by initialize()
         self.unwrap = {"m1": EncoderUnwrapper(max_ticks_per_s), "m2": EncoderUnwrapper(max_ticks_per_s)}

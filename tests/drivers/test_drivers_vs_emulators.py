@@ -234,6 +234,17 @@ def test_roboclaw_controller_reset_keeps_cumulative_counts(collector):
         assert drv.health()["counters"]["resets"] >= 2 and world.ticks[0] == before[0] + 25
 
 
+@pytest.mark.parametrize("baud", [2400, 9600])
+def test_roboclaw_at_a_slow_baud_rate_initializes(collector, baud):
+    """The version reply takes 0.12 s on the wire at 2400 baud: the reply timeout allows for it."""
+    emu = RoboClawEmulator(lambda: (1000, 2000), wire_baud=baud).start()
+    drv = RoboClawWheels(emu.port, collector, baudrate=baud, rate_hz=10)
+    with emu, drv:
+        collector.wait_for(lambda e: isinstance(e, WheelTicks) and (e.left_ticks, e.right_ticks) == (1000, 2000),
+                           timeout=5.0)
+        assert drv.health()["firmware"]
+
+
 def test_roboclaw_wraparound_is_seamless(collector):
     world = World()
     world.ticks = [2**32 - 100, 50]

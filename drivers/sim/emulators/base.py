@@ -16,6 +16,8 @@ Faults (`inject(kind, count=1, duration=None)`):
 - `vanish`       the next reply cut off mid-frame by an unplug (stays unplugged until `replug`);
 - `unplug` / `replug`.
 Subclasses may add their own (RoboClaw `reset`, BNO055 `over_run`).
+`wire_baud` paces replies as a UART at that rate would (10 bit times a byte), for drivers whose
+timeouts must allow for a slow line.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ class PtyEmulator:
     extra_faults: tuple[str, ...] = ()
 
     def __init__(self, *, link_dir: str | os.PathLike | None = None, seed: int | None = None,
-                 echo: bool = False):
+                 echo: bool = False, wire_baud: int | None = None):
         self._own_dir = link_dir is None
         self._dir = Path(link_dir or tempfile.mkdtemp(prefix=f"tableside-{self.name}-"))
         self.port = str(self._dir / f"tty{self.name}")
@@ -53,6 +55,8 @@ class PtyEmulator:
         # A half-duplex adapter (one wire for TX and RX, as on a Dynamixel TTL bus) hands the
         # host its own bytes back before the device answers.
         self.echo = echo
+        # A pty moves bytes at once; a UART at `wire_baud` takes 10 bit times a byte (8N1).
+        self.wire_baud = wire_baud
         self._master: int | None = None
         self._slave: int | None = None
         self._lock = threading.RLock()
@@ -204,6 +208,21 @@ class PtyEmulator:
             self._write(reply)
 
     def _write(self, data: bytes) -> None:
+        if self._master is None:
+            return
+        if self.wire_baud and len(data) > 1:
+            began, byte_s = time.monotonic(), 10.0 / self.wire_baud
+            for i in range(len(data)):  # each byte when the line has carried it, never sooner
+                delay = began + (i + 1) * byte_s - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                self._write_now(data[i:i + 1])
+            return
+        if self.wire_baud:
+            time.sleep(10.0 / self.wire_baud)
+        self._write_now(data)
+
+    def _write_now(self, data: bytes) -> None:
         if self._master is None:
             return
         try:
