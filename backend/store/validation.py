@@ -9,12 +9,19 @@ from typing import Any
 
 import numpy as np
 
+from backend.localization.rfid import TAG_SIZE
 from backend.store.maps import normalize_walls
 
 MAX_TABLES, MAX_TAGS, MAX_WALLS = 999, 20000, 2000   # bounds that keep a validation cheap
 # Problems that make a map unusable (it cannot be stored at all, whatever it had before); the other
 # kinds are warnings a stored map may carry, and only an edit that adds one is refused.
 HARD_KINDS = frozenset({"invalid", "duplicate_table", "duplicate_tag"})
+
+# Two floor tags whose centres are closer than one tag's side (TAG_SIZE, 28 mm: the paper's §4.1 tags,
+# the size the RFID fix's uncertainty is computed from) cannot both lie flat: their squares, whatever
+# their turn, overlap (each holds a circle of half that side). Such tags are stacked or typed twice,
+# and a reader over them reports whichever answers, so the map says the floor holds what it cannot.
+MIN_TAG_SPACING = TAG_SIZE
 
 # A service robot's footprint radius (m): an aisle is floor at least this far from tables and walls.
 ROBOT_RADIUS = 0.25
@@ -249,6 +256,7 @@ def validate_map(map_file: Any) -> list[dict]:
     placed = [i for i, g in enumerate(raw_tags)
               if isinstance(g, dict) and _num(g.get("x")) is not None and _num(g.get("y")) is not None]
     tag_inside = dict(zip(placed, room.contains_all([(_num(raw_tags[i]["x"]), _num(raw_tags[i]["y"])) for i in placed])))
+    kept: list[tuple[str, float, float]] = []
     for i, g in enumerate(raw_tags):
         if not isinstance(g, dict) or not isinstance(g.get("uid"), str) or not g["uid"]:
             problems.append(_problem("invalid", f"tag entry {i} needs a uid (hex string)"))
@@ -265,7 +273,34 @@ def validate_map(map_file: Any) -> list[dict]:
         if bounds and not tag_inside[i]:
             problems.append(_problem("tag_outside", f"tag {uid} at ({x:.2f}, {y:.2f}) m is outside the map: "
                                      f"it must lie within {room.describe()}", tag=uid))
+        kept.append((uid, x, y))
+    problems.extend(_stacked_tags(kept))
     return problems
+
+
+def _stacked_tags(tags: list[tuple[str, float, float]]) -> list[dict]:
+    """A problem for each pair of tags closer than MIN_TAG_SPACING (a grid of cells that size: only
+    neighbouring cells can hold such a pair, so 20,000 tags stay cheap)."""
+    cells: dict[tuple[int, int], list[int]] = {}
+    for i, (_, x, y) in enumerate(tags):
+        cells.setdefault((math.floor(x / MIN_TAG_SPACING), math.floor(y / MIN_TAG_SPACING)), []).append(i)
+    out = []
+    for i, (uid, x, y) in enumerate(tags):
+        cx, cy = math.floor(x / MIN_TAG_SPACING), math.floor(y / MIN_TAG_SPACING)
+        for j in (j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in cells.get((cx + dx, cy + dy), ())):
+            if j >= i:
+                continue
+            other, ox, oy = tags[j]
+            d = math.hypot(x - ox, y - oy)
+            if d < MIN_TAG_SPACING:
+                # named in uid order, so the same pair is the same problem however the list is ordered
+                first, second = sorted((other, uid), key=str.lower)
+                out.append(_problem("tag_overlap",
+                                    f"tags {first} and {second} are {d * 1000:.0f} mm apart: a tag is "
+                                    f"{TAG_SIZE * 1000:.0f} mm wide, so they would lie on each other; "
+                                    f"move one at least {MIN_TAG_SPACING * 1000:.0f} mm away or remove it",
+                                    tag=second, other=first))
+    return out
 
 
 class _SignViews:

@@ -226,15 +226,16 @@ def test_tags_crud_grid_and_validation(svc):
     assert c.get("/api/tags/DEADBEEF").status_code == 404
     n_before = len(c.get("/api/tags").json())
     v = svc.version()
-    # local x runs out of the service face (along yaw), y along the face
-    r = c.post("/api/tags/grid", json={"x0": 0.6, "y0": -0.3, "x1": 1.2, "y1": 0.3, "spacing": 0.3,
+    # local x runs out of the service face (along yaw), y along the face; clear of the room's grid
+    # (x 10.2..10.6): a tag on top of another is refused (test_map_writes.py)
+    r = c.post("/api/tags/grid", json={"x0": 1.4, "y0": -0.3, "x1": 2.0, "y1": 0.3, "spacing": 0.3,
                                        "relative_to_pantry": True}, headers=h)
     assert r.status_code == 201, r.text
     grid = r.json()
     assert len(grid) == 3 * 3 and svc.version() == v + 1          # one version for the whole grid
-    # pantry at (11.4, 4.0) facing west (yaw π): local (0.6, -0.3) → map (11.4 - 0.6, 4.0 + 0.3)
-    assert grid[0]["x"] == pytest.approx(10.8) and grid[0]["y"] == pytest.approx(4.3)
-    assert grid[-1]["x"] == pytest.approx(10.2) and grid[-1]["y"] == pytest.approx(3.7)
+    # pantry at (11.4, 4.0) facing west (yaw π): local (1.4, -0.3) → map (11.4 - 1.4, 4.0 + 0.3)
+    assert grid[0]["x"] == pytest.approx(10.0) and grid[0]["y"] == pytest.approx(4.3)
+    assert grid[-1]["x"] == pytest.approx(9.4) and grid[-1]["y"] == pytest.approx(3.7)
     assert len({g["uid"] for g in grid}) == 9 and len(c.get("/api/tags").json()) == n_before + 9
     before = svc.snapshot()   # the same grid turned the wrong way lands behind the wall: refused whole
     r = c.post("/api/tags/grid", json={"x0": -0.7, "y0": -0.3, "x1": -1.3, "y1": 0.3, "spacing": 0.3,

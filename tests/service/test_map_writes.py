@@ -60,3 +60,30 @@ def test_writes_that_change_nothing_make_no_version(svc):
     # another editor's pending edit, made against v0, still applies
     r = c.patch("/api/tables/3", json={"x": 6.25}, headers={**h, "If-Match": f'"{v0}"'})
     assert r.status_code == 200 and r.headers["etag"] == f'"{v0 + 1}"', r.text
+
+
+def test_stacked_tags_are_refused_on_every_write_path_and_flagged_by_validate(svc):
+    # Regression: two tags at one spot (or closer than a tag is wide, 28 mm) were stored, and
+    # POST /api/map/validate said ok: true of a tag placed exactly on another.
+    c, h = svc.client, svc.auth("editor")
+    first = c.get("/api/tags").json()[0]
+    before = svc.snapshot()
+    for x_offset in (0.0, 0.015):
+        r = c.post("/api/tags", json={"uid": "ff01", "x": first["x"] + x_offset, "y": first["y"]}, headers=h)
+        assert r.status_code == 422 and "tag_overlap" in {p["kind"] for p in r.json()["problems"]}, r.text
+        assert first["uid"] in r.json()["detail"] and "ff01" in r.json()["detail"]
+    m = c.get("/api/map").json()
+    m["tags"].append({"uid": "ff01", "x": first["x"], "y": first["y"]})
+    v = c.post("/api/map/validate", json=m).json()
+    assert v["ok"] is False and [p["kind"] for p in v["problems"]] == ["tag_overlap"]
+    assert c.put("/api/map", json=m, headers=h).status_code == 422
+    second = c.get("/api/tags").json()[1]
+    r = c.patch(f"/api/tags/{second['uid']}", json={"x": first["x"] + 0.01, "y": first["y"]}, headers=h)
+    assert r.status_code == 422, r.text
+    # a grid laid over the existing one (10.2..10.6 × 3.8..4.0 at 0.1 m): its tags land on the old ones
+    r = c.post("/api/tags/grid", json={"x0": 10.2, "y0": 3.8, "x1": 10.6, "y1": 4.0, "spacing": 0.05}, headers=h)
+    assert r.status_code == 422 and "tag_overlap" in {p["kind"] for p in r.json()["problems"]}, r.text
+    assert svc.snapshot() == before
+    # 30 mm apart is fine: from one tag side (28 mm) on, two tags lie flat side by side
+    r = c.post("/api/tags", json={"uid": "ff01", "x": first["x"] - 0.03, "y": first["y"]}, headers=h)
+    assert r.status_code == 201, r.text
