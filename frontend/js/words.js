@@ -28,7 +28,10 @@ const MODE_WORDS = [
   [/pantry|rfid|tag|precise/, 'good', 'Exactly placed by the floor tags', 'Precise enough to dock at the pantry.'],
   [/odom|dead|reckon|coast|wheel/, 'warn', 'Going by its wheels only',
     'No table sign seen for a while; the position drifts slowly until it sees one again.'],
-  [/degrad|fault|error/, 'warn', 'Working, but a device has a problem', 'See the device list below.'],
+  // DEGRADED (README): the wheels are silent, so the covariance grows as fast as the robot could move.
+  [/degrad/, 'warn', 'No wheel readings: position uncertain and growing',
+    'Its wheels stopped reporting, so it cannot tell how far it moves; the uncertainty grows until they report again or it reads table signs. Check the wheels in the device list below.'],
+  [/fault|error/, 'warn', 'Working, but a device has a problem', 'See the device list below.'],
 ];
 
 export function describeState(pose, { ageSec = 0, staleAfterSec = 5, mode = null } = {}) {
@@ -52,7 +55,12 @@ export function describeState(pose, { ageSec = 0, staleAfterSec = 5, mode = null
   for (const [pattern, level, headline, detail] of MODE_WORDS) {
     if (!pattern.test(poseMode)) continue;
     if (level === 'lost') return { level, headline, detail };
-    return { level: err > 0.5 ? 'lost' : level, headline: `${headline} (${pm})`, detail };
+    // The colour follows the legend, and the headline agrees with the colour: red is "lost".
+    if (err > 0.5) {
+      return { level: 'lost', headline: `Lost: ${headline[0].toLowerCase()}${headline.slice(1)} (${pm})`,
+        detail: `${detail} Its position is too uncertain to serve until then.` };
+    }
+    return { level, headline: `${headline} (${pm})`, detail };
   }
   if (err <= 0.05) return { level: 'good', headline: `Knows where it is (${pm})`, detail: 'Reading table signs as it drives.' };
   if (err <= 0.2) return { level: 'fair', headline: `Knows roughly where it is (${pm})`, detail: 'Good enough to drive; it sharpens at the next sign.' };

@@ -265,3 +265,24 @@ def test_one_far_away_tag_does_not_shrink_the_restaurant(page, service):
         return g.mapBounds({...m, tags: [...m.tags, {uid: 'FF', x: 1000, y: -50}]}); }""", m)
     x0, y0, x1, y1 = wall_bounds(m)
     assert (bounds["minX"], bounds["minY"], bounds["maxX"], bounds["maxY"]) == pytest.approx((x0, y0, x1, y1))
+
+
+def test_a_degraded_robot_says_its_wheels_are_silent_in_the_legends_colour(page, service):
+    # A tester saw DEGRADED (README: the wheels are silent, the covariance grows) read "Working, but
+    # a device has a problem" in the red the legend calls lost.
+    open_dashboard(page, service)
+    out = page.evaluate("""async () => { const w = await import('/js/words.js');
+        const pose = (sx, mode) => ({x: 1, y: 2, yaw: 0, cov: [sx*sx, 0, 0, 0, sx*sx, 0, 0, 0, 0.01], mode});
+        return { small: w.describeState(pose(0.1, 'DEGRADED')), big: w.describeState(pose(0.38, 'DEGRADED')),
+                 wheels: w.describeState(pose(0.4, 'odometry')), colours: w.LEVEL_COLOURS }; }""")
+    legend = dict(page.evaluate("""() => [...document.querySelectorAll('#legend span')].map(s =>
+        [s.textContent.trim(), getComputedStyle(s.querySelector('i')).backgroundColor])"""))
+    rgb = lambda h: f"rgb({int(h[1:3], 16)}, {int(h[3:5], 16)}, {int(h[5:7], 16)})"   # noqa: E731
+    assert out["small"]["level"] == "warn" and rgb(out["colours"]["warn"]) == legend["unsure / wheels only"]
+    assert out["small"]["headline"].startswith("No wheel readings: position uncertain and growing (±")
+    assert "wheels stopped reporting" in out["small"]["detail"]
+    assert "device has a problem" not in out["small"]["headline"]
+    # Too uncertain: red, and the headline says lost too.
+    for s in (out["big"], out["wheels"]):
+        assert s["level"] == "lost" and rgb(out["colours"]["lost"]) == legend["lost"]
+        assert s["headline"].startswith("Lost: "), s
