@@ -296,3 +296,25 @@ def test_an_unexpected_server_error_is_json(svc):
     c = TestClient(svc.app, raise_server_exceptions=False)   # not entered: the running app's lifespan stays
     r = c.get("/api/robots/r1/diagnostics")
     assert r.status_code == 500 and r.headers["content-type"] == "application/json" and "internal" in r.json()["detail"]
+
+
+def test_health_names_a_disconnected_device_in_its_problems(svc):
+    # Regression: "degraded" with problems: [] — the dashboard showed "Live · degraded" and no reason.
+    svc.fleet.pipelines["r2"].device_health = lambda: {
+        "gyro": {"connected": False, "url": "/dev/ttyUSB7", "last_error": "could not open /dev/ttyUSB7"},
+        "wheels": {"connected": True}}
+    h = svc.client.get("/api/health").json()
+    assert h["status"] == "degraded"
+    mine = [p for p in h["problems"] if "r2" in p]
+    assert len(mine) == 1 and "gyro" in mine[0] and "not connected" in mine[0] and "could not open" in mine[0]
+
+
+def test_health_shows_anonymous_callers_only_the_status_when_reads_need_a_login(service_factory):
+    svc = service_factory(require_login_for_reads=True)
+    svc.fleet.pipelines["r2"].device_health = lambda: {"gyro": {"connected": False, "url": "/dev/ttyUSB7",
+                                                                "last_error": "could not open /dev/ttyUSB7"}}
+    r = svc.client.get("/api/health")
+    assert r.status_code == 200 and r.json()["status"] == "degraded"      # the Docker healthcheck still works
+    assert set(r.json()) == {"status", "version", "schema_version"} and "ttyUSB7" not in r.text
+    full = svc.client.get("/api/health", headers=svc.auth("viewer")).json()
+    assert full["robots"]["r2"]["devices"]["gyro"]["url"] == "/dev/ttyUSB7" and full["problems"]
