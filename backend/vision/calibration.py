@@ -30,6 +30,7 @@ def _as_matrix(value, shape, name) -> np.ndarray:
 
 
 MAX_BASELINE_M = 2.0
+MAX_IMAGE_PX = 65_536        # a side longer than any camera's: a typo (or DBL_MAX from a string)
 
 
 @dataclass
@@ -47,8 +48,9 @@ class StereoCalibration:
     def __post_init__(self):
         self.image_width = int(self.image_width)
         self.image_height = int(self.image_height)
-        if self.image_width <= 0 or self.image_height <= 0:
-            raise CalibrationError("image_width and image_height must be positive")
+        if not (0 < self.image_width <= MAX_IMAGE_PX and 0 < self.image_height <= MAX_IMAGE_PX):
+            raise CalibrationError(f"image_width and image_height must be 1..{MAX_IMAGE_PX} pixels, "
+                                   f"got {self.image_width}x{self.image_height}")
         self.K1 = _as_matrix(self.K1, (3, 3), "K1")
         self.K2 = _as_matrix(self.K2, (3, 3), "K2")
         self.D1 = np.asarray(self.D1, dtype=np.float64).reshape(-1)
@@ -71,6 +73,19 @@ class StereoCalibration:
                                    f"metres (a robot's stereo baseline is centimetres; at most {MAX_BASELINE_M} m)")
         if self.K1[0, 0] <= 0 or self.K1[1, 1] <= 0 or self.K2[0, 0] <= 0 or self.K2[1, 1] <= 0:
             raise CalibrationError("focal lengths must be positive")
+        for name in ("K1", "K2"):
+            K = getattr(self, name)
+            # An intrinsic matrix is [[fx, s, cx], [0, fy, cy], [0, 0, 1]]; another last row would
+            # project every point somewhere else (or to infinity) without any error.
+            if not np.allclose(K[1:, :], [[0.0, K[1, 1], K[1, 2]], [0.0, 0.0, 1.0]], rtol=0.0, atol=1e-6):
+                raise CalibrationError(f"{name} is not a camera matrix: its rows must be [fx, s, cx], "
+                                       f"[0, fy, cy], [0, 0, 1], got last rows {K[1:].tolist()}")
+        right_centre = -self.R.T @ self.T      # the right eye's centre in the left optical frame
+        if right_centre[0] <= 0 and abs(right_centre[0]) >= max(abs(right_centre[1]), abs(right_centre[2])):
+            raise CalibrationError(
+                f"T = {self.T.tolist()} puts the right camera {abs(right_centre[0]):g} m to the LEFT of the left "
+                "one: the eyes (or the sign of T) are swapped; cv2.stereoCalibrate gives T = (-baseline, 0, 0) "
+                "for a right camera to the right (x_right = R x_left + T)")
 
     # ---------------------------------------------------------------- construction / files
     @classmethod
@@ -102,9 +117,14 @@ class StereoCalibration:
                 node = fs.getNode(key)
                 if node.empty():
                     raise CalibrationError(f"{path}: missing {key}")
+                if not (node.isInt() or node.isReal()):
+                    # node.real() of a string is DBL_MAX, which is a whole number
+                    shown = node.string() if node.isString() else "not a number"
+                    raise CalibrationError(f"{path}: {key} must be a whole number of pixels, got {shown!r}")
                 value = float(node.real())
-                if not np.isfinite(value) or value != int(value):
-                    raise CalibrationError(f"{path}: {key} must be a whole number of pixels, got {value}")
+                if not np.isfinite(value) or value != int(value) or not 0 < value <= MAX_IMAGE_PX:
+                    raise CalibrationError(f"{path}: {key} must be a whole number of pixels 1..{MAX_IMAGE_PX}, "
+                                           f"got {value:g}")
                 values[key] = int(value)
             for key in ("K1", "D1", "K2", "D2", "R", "T"):
                 node = fs.getNode(key)
