@@ -356,7 +356,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.cors_origins:  # closed unless origins are configured
         app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_credentials=True,
                            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
-                           allow_headers=["Authorization", "Content-Type", "If-Match"], expose_headers=["ETag"])
+                           allow_headers=["Authorization", "Content-Type", "If-Match"], expose_headers=["ETag", "X-Truncated", "X-Oldest-Stamp"])
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:

@@ -149,14 +149,28 @@ async def get_pose(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Re
     return Response(text, media_type="application/json")
 
 
-@router.get("/{robot_id}/poses", response_model=list[Pose], summary="Pose history (downsampled) over [since, until]")
-def get_poses(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader, since: StampQuery = None,
-              until: StampQuery = None, limit: Annotated[int, Query(ge=1, le=100000)] = 10000) -> list[dict]:
+@router.get("/{robot_id}/poses", response_model=list[Pose], summary="Pose history (downsampled) over [since, until]",
+            description="About one pose a second, kept for `pose_log_retention_s`. The answer is the **newest** `limit` "
+                        "poses within [since, until], in ascending `stamp` order. When older poses of the window were "
+                        "left out, the answer carries `X-Truncated: true` and `X-Oldest-Stamp` (the first stamp "
+                        "returned): ask again with `until` just below it for the ones before.",
+            responses={200: {"headers": {
+                "X-Truncated": {"description": "`true` when more than `limit` poses matched (the oldest were left "
+                                               "out), else `false`", "schema": {"type": "string", "enum": ["true", "false"]}},
+                "X-Oldest-Stamp": {"description": "the stamp of the first (oldest) pose returned, when any",
+                                   "schema": {"type": "string"}}}}})
+def get_poses(robot_id: str, db: DbDep, bus: BusDep, fleet: FleetDep, _: Reader, response: Response,
+              since: StampQuery = None, until: StampQuery = None,
+              limit: Annotated[int, Query(ge=1, le=100000, description="at most this many, the newest")] = 10000) -> list[dict]:
     _require(robot_id, db, fleet, bus)
     if since is not None and until is not None and until < since:
         raise ApiError(422, f"until ({until}) is before since ({since})")
     with db.read() as conn:
-        return robot_repo.poses(conn, robot_id, since, until, max(1, min(limit, 100000)))
+        rows, truncated = robot_repo.poses_page(conn, robot_id, since, until, max(1, min(limit, 100000)))
+    response.headers["X-Truncated"] = "true" if truncated else "false"
+    if rows:
+        response.headers["X-Oldest-Stamp"] = repr(rows[0]["stamp"])
+    return rows
 
 
 @router.get("/{robot_id}/diagnostics")

@@ -78,6 +78,13 @@ def log_pose(conn: sqlite3.Connection, pose: dict) -> bool:
 
 def poses(conn: sqlite3.Connection, robot: str, since: float | None = None, until: float | None = None,
           limit: int = 10000) -> list[dict]:
+    """The newest `limit` poses of `robot` within [since, until], in ascending stamp order."""
+    return poses_page(conn, robot, since, until, limit)[0]
+
+
+def poses_page(conn: sqlite3.Connection, robot: str, since: float | None = None, until: float | None = None,
+               limit: int = 10000) -> tuple[list[dict], bool]:
+    """`poses`, and whether older poses in the window were left out (more than `limit` matched)."""
     q = "SELECT * FROM pose_log WHERE robot = ?"
     args: list = [robot]
     if since is not None:
@@ -86,11 +93,13 @@ def poses(conn: sqlite3.Connection, robot: str, since: float | None = None, unti
     if until is not None:
         q += " AND stamp <= ?"
         args.append(until)
-    q += " ORDER BY stamp LIMIT ?"
-    args.append(limit)
-    return [{"robot": r["robot"], "stamp": r["stamp"], "frame": "map", "x": r["x"], "y": r["y"], "yaw": r["yaw"],
-             "cov": json.loads(r["cov"]), "mode": r["mode"], "sources": json.loads(r["sources"])}
-            for r in conn.execute(q, args)]
+    q += " ORDER BY stamp DESC LIMIT ?"
+    args.append(limit + 1)
+    rows = conn.execute(q, args).fetchall()
+    truncated = len(rows) > limit
+    return ([{"robot": r["robot"], "stamp": r["stamp"], "frame": "map", "x": r["x"], "y": r["y"], "yaw": r["yaw"],
+              "cov": json.loads(r["cov"]), "mode": r["mode"], "sources": json.loads(r["sources"])}
+             for r in reversed(rows[:limit])], truncated)
 
 
 def prune_poses(conn: sqlite3.Connection, older_than: float) -> int:

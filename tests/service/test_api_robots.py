@@ -318,3 +318,22 @@ def test_health_shows_anonymous_callers_only_the_status_when_reads_need_a_login(
     assert set(r.json()) == {"status", "version", "schema_version"} and "ttyUSB7" not in r.text
     full = svc.client.get("/api/health", headers=svc.auth("viewer")).json()
     assert full["robots"]["r2"]["devices"]["gyro"]["url"] == "/dev/ttyUSB7" and full["problems"]
+
+
+def test_pose_history_limit_keeps_the_newest_and_says_it_cut(svc):
+    # Regression: ?limit=3 gave the three OLDEST poses of the whole history, with nothing saying so.
+    from backend.store import robots as robot_repo
+    with svc.runtime.db.write() as conn:
+        for i in range(10):
+            robot_repo.log_pose(conn, make_pose("r1", stamp=2000.0 + i, x=float(i)))
+    c = svc.client
+    r = c.get("/api/robots/r1/poses?limit=3")
+    assert [p["stamp"] for p in r.json()] == [2007.0, 2008.0, 2009.0]
+    assert r.headers["x-truncated"] == "true" and float(r.headers["x-oldest-stamp"]) == 2007.0
+    r = c.get(f"/api/robots/r1/poses?limit=3&until={2007.0 - 1e-6}")          # the page before
+    assert [p["stamp"] for p in r.json()] == [2004.0, 2005.0, 2006.0]
+    r = c.get("/api/robots/r1/poses?since=2003&until=2005&limit=3")
+    assert [p["stamp"] for p in r.json()] == [2003.0, 2004.0, 2005.0] and r.headers["x-truncated"] == "false"
+    assert c.get("/api/robots/r1/poses").headers["x-truncated"] == "false"
+    spec = c.get("/openapi.json").json()["paths"]["/api/robots/{robot_id}/poses"]["get"]
+    assert "X-Truncated" in spec["responses"]["200"]["headers"] and "newest" in spec["description"]
