@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from backend.vision.calibration import StereoCalibration  # noqa: E402
 from backend.vision.detect import detect  # noqa: E402
 from backend.vision.disparity import dense_disparity, sgbm_disparity  # noqa: E402
-from backend.vision.locate import MIN_DEPTH_M, locate, read_in_right, sign_disparity  # noqa: E402
+from backend.vision.locate import MIN_DEPTH_M, locate, read_in_right, right_eye_objects, sign_disparity  # noqa: E402
 from backend.vision import ocr  # noqa: E402
 from backend.vision.synth import facing_camera, harsh_conditions, project_point, render_stereo_pair, single_sign_samples  # noqa: E402
 
@@ -139,20 +139,24 @@ def _reader_samples(samples: int, seed: int, zmin: float, zmax: float, harsh_sha
         for d in detect(left):
             if np.hypot(d.center_px[0] - uv[0], d.center_px[1] - uv[1]) < 5 and ocr.wholly_visible(d):
                 details = ocr.read_details(g, d.center_px, d.shape_matrix(), d.radius_px, table_map, d.ellipse_center_px)
-                rows.append((z, n, details, _second_look(left, right, d, details, table_map)))
+                rows.append((z, n, details, *_right_eye(left, right, d, details, table_map)))
     return rows
 
 
-def _second_look(left, right, det, details, numbers):
-    """What locate's second look at the right image reads of a sign the left eye refused (None
-    when the left eye read it, or nothing was read)."""
-    if ocr.decide(details) is not None or not ocr.worth_a_second_look(details):
-        return None
+def _right_eye(left, right, det, details, numbers):
+    """What locate's right eye does with a sign: (what its second look reads of a sign the left
+    eye refused, else None; the number it objects to a left-eye reading with, else None)."""
+    left_read = ocr.decide(details)
+    if left_read is None and not ocr.worth_a_second_look(details):
+        return None, None
     disp, _peak = sign_disparity(cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY), det,
                                  CALIB.fx * CALIB.baseline / MIN_DEPTH_M)
     if disp is None:
-        return None
-    return ocr.second_look(details, read_in_right(right, det, disp, numbers))
+        return None, None
+    if left_read is not None:
+        det.read, det.number = details, left_read
+        return None, right_eye_objects(right, det, disp, CALIB.fx)
+    return ocr.second_look(details, read_in_right(right, det, disp, numbers)), None
 
 
 def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, dump: str | None = None,
@@ -189,8 +193,14 @@ def calibrate_reader(samples: int, seeds, zmin: float = 0.5, zmax: float = 6.0, 
     for mu in (0.0, 0.05, 0.1, 0.15, 0.2, 0.3):
         rules.append((f"agree, digit t >= {mu:.2f}", agree & (dm >= mu) & (radius >= ocr.READ_MIN_RADIUS_PX)))
     second = [r[3] for r in rows]
-    both_eyes = np.array([ocr.decide(d) is not None or s is not None for d, s in zip(D, second)])
-    both_ok = np.array([(ocr.decide(d) if s is None else s) == t for d, s, t in zip(D, second, truth)])
+    objection = [r[4] for r in rows]
+    both = [ocr.decide(d) if s is None else s for d, s in zip(D, second)]
+    both = [None if o is not None else b for b, o in zip(both, objection)]
+    both_eyes = np.array([b is not None for b in both])
+    both_ok = np.array([b == t for b, t in zip(both, truth)])
+    left_ok = np.array([ocr.decide(d) == t for d, t in zip(D, truth)])
+    print(f"the right eye objected to {sum(o is not None for o in objection)} left-eye readings, "
+          f"{int(sum(o is not None and ok for o, ok in zip(objection, left_ok)))} of them right")
     rules.append(("shipped + the right eye", both_eyes))
     shipped = np.array([ocr.decide(d) == t for d, t in zip(D, truth)])
     k_digits = np.array([len(str(t)) for t in truth])

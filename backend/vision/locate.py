@@ -17,6 +17,10 @@ the detector on that region only, and read again (`ocr.second_look`: the right e
 pass every rule on its own and be the left eye's best guess too). The eyes' sensor noise and JPEG
 blocks are independent, so this reads about 3 % more of the signs at 2–4 m
 (bench/reports/vision.md) for the cost of reading only the signs the left eye refused.
+
+The other eye's objection: a sign the left eye read is dropped when the right eye's view of it
+fits a one-digit variant better by the reader's margin (`ocr.other_eye_objects`); glare is
+view-dependent, and a stroke whitened to the paper's level in one eye is not in the other.
 """
 from __future__ import annotations
 
@@ -29,8 +33,8 @@ from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs, detect_near
-from backend.vision.ocr import read_detections, read_details, reported_margin, second_look, wholly_visible, \
-    worth_a_second_look
+from backend.vision.ocr import PROJECTIVE_MIN_RADIUS_PX, other_eye_objects, read_detections, read_details, \
+    reported_margin, second_look, sign_homography, wholly_visible, worth_a_second_look
 
 try:  # the GEOMETRY engineer's back-projection (paper eq. 2–4 with first-order covariance)
     from backend.localization.stereo import backproject
@@ -237,8 +241,12 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     matches = one_sign_per_right_image(dets, [sign_disparity(lg, rg, det, max_disp) for det in dets])
     for det, centre, (disp, peak) in zip(dets, centres, matches):
         number, score, margin = det.number, det.read_score, det.read_margin
+        objected = (number is not None and second_eye and disp is not None
+                    and right_eye_objects(right_bgr, det, disp, fx) is not None)
+        if objected:
+            number = None   # the eyes disagree: glare or something in front of one eye (ocr.other_eye_objects)
         eye = None if number is None else "left"
-        if number is None and second_eye and disp is not None and det.read is not None \
+        if number is None and not objected and second_eye and disp is not None and det.read is not None \
                 and worth_a_second_look(det.read):
             right = read_in_right(right_bgr, det, disp, numbers)
             number = second_look(det.read, right)
@@ -292,14 +300,66 @@ def read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbe
     if not found:
         return None
     d = min(found, key=lambda f: math.hypot(f.center_px[0] - (u - disparity), f.center_px[1] - v))
-    # Read from a crop around it (the reader needs the white disk and a margin, not the whole image).
-    h, w = right_bgr.shape[:2]
-    half = int(math.ceil(1.2 * d.radius_px)) + 3
-    x0, y0 = max(int(d.center_px[0]) - half, 0), max(int(d.center_px[1]) - half, 0)
-    x1, y1 = min(int(d.center_px[0]) + half + 1, w), min(int(d.center_px[1]) + half + 1, h)
-    grey = cv2.cvtColor(right_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
+    grey, (x0, y0) = _grey_crop(right_bgr, d.center_px, d.radius_px)
     at = lambda p: (p[0] - x0, p[1] - y0)
     return read_details(grey, at(d.center_px), d.shape_matrix(), d.radius_px, numbers, at(d.ellipse_center_px))
+
+
+def right_eye_objects(right_bgr: np.ndarray, det: Detection, disparity: float, fx: float) -> int | None:
+    """The number the right eye's view of a sign the left eye read fits better than the left's
+    reading (`ocr.other_eye_objects`), or None. A sign not wholly inside the right image, where its
+    disparity puts it, is not judged."""
+    if det.read is None or det.number is None:
+        return None
+    u, v = det.center_px
+    h, w = right_bgr.shape[:2]
+    r = det.radius_px
+    if u - disparity - r < 0 or u - disparity + r > w - 1 or v - r < 0 or v + r > h - 1:
+        return None
+    grey, (x0, y0) = _grey_crop(right_bgr, (u - disparity, v), r)
+    crop = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    warps = [crop @ W for W in left_to_right_warps(det, disparity, fx)]
+    return other_eye_objects(grey, det.center_px, det.shape_matrix(), det.read,
+                             getattr(det, "ellipse_center_px", None), warps)
+
+
+def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.ndarray]:
+    """Hypotheses of the map from left to right rectified pixels over a sign's plane (3×3):
+    x_r = x − d(x, y), where d is `disparity` at the sign's centre and changes across a turned sign.
+
+    A sign large enough to be read through its projective view (`ocr.sign_homography`, which knows
+    which side of the sign is nearer) has one exact map: the homography's third coordinate is the
+    depth, so d = d₀·w(centre)/w(x), i.e. H_right = H − d₀·H₂₂·e_x·e₃ᵀ. Affine ones always: a sign
+    turned by θ has its depth change along the ellipse's minor axis m, and d = f·b/Z by
+    (d/f)·tan θ per pixel along m (0.15 at 1 m and 52°: 7 px across a 49 px sign); whether it
+    nears or recedes along m the ellipse cannot tell, so both signs (one for a facing sign)."""
+    S = det.shape_matrix()
+    vals, vecs = np.linalg.eigh(S)             # ascending: minor first
+    b, a = max(float(vals[0]), 1e-6), float(vals[1])
+    slope = (disparity / fx) * math.sqrt(max(a * a / (b * b) - 1.0, 0.0))
+    cx, cy = det.center_px
+    out = []
+    ec = getattr(det, "ellipse_center_px", None)
+    if ec is not None and det.radius_px >= PROJECTIVE_MIN_RADIUS_PX:
+        H = sign_homography(det.center_px, S, ec)
+        W = np.eye(3)
+        W[0] -= disparity * np.linalg.inv(H / H[2, 2])[2]
+        out.append(W)
+    for sign in ((1.0, -1.0) if slope > 1e-3 else (0.0,)):
+        gx, gy = sign * slope * vecs[:, 0]
+        out.append(np.array([[1.0 - gx, -gy, gx * cx + gy * cy - disparity], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    return out
+
+
+def _grey_crop(image_bgr: np.ndarray, centre, radius_px: float):
+    """(float32 grey crop around a sign, the crop's top-left corner in the image): the reader needs
+    the white disk and a margin, not the whole image."""
+    h, w = image_bgr.shape[:2]
+    half = int(math.ceil(1.2 * radius_px)) + 3
+    x0, y0 = max(int(centre[0]) - half, 0), max(int(centre[1]) - half, 0)
+    x1, y1 = min(int(centre[0]) + half + 1, w), min(int(centre[1]) + half + 1, h)
+    grey = cv2.cvtColor(image_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return grey, (x0, y0)
 
 
 def _grey_rows(image_bgr: np.ndarray, dets) -> np.ndarray:

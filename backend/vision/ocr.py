@@ -458,13 +458,16 @@ def sign_homography(center, shape_matrix: np.ndarray, ellipse_center=None) -> np
 
 
 def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None,
-                  ellipse_center=None, out: np.ndarray | None = None) -> np.ndarray:
+                  ellipse_center=None, out: np.ndarray | None = None, warp: np.ndarray | None = None) -> np.ndarray:
     """The canonical views (len(STAGE2_ROTATIONS), 52, 52) of a detected sign, one per in-plane
     rotation (or only the rotations indexed by `which`). With the outer ellipse's centre the view
     is the sign's projective rectification (`sign_homography`), without it the affine one.
 
     With `out` ((len(STAGE2_ROTATIONS), 52, 52) float32), view k is written to out[k] and the
-    others are left as they are (the reader fills the rotations it needs as it needs them)."""
+    others are left as they are (the reader fills the rotations it needs as it needs them).
+
+    With `warp` (3×3 affine), the sign was found in another image and `grey` is an image whose
+    pixels are `warp` of that one's (the other eye's, `other_eye_objects`)."""
     n = 2 * (_HALF + _PAD)
     rots = range(len(_ROTATIONS)) if which is None else which
     if out is None:
@@ -475,6 +478,8 @@ def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None
     if ellipse_center is None:
         S = np.asarray(shape_matrix, float)
         c0 = np.asarray(center, float)
+        if warp is not None:
+            S, c0 = warp[:2, :2] @ S, warp[:2, :2] @ c0 + warp[:2, 2]
         M = np.empty((2, 3))
         for i, k in zip(slots, rots):
             A = S @ _ROTATIONS[k] / CANON_RADIUS
@@ -484,6 +489,8 @@ def rectify_views(grey: np.ndarray, center, shape_matrix: np.ndarray, which=None
                            borderMode=cv2.BORDER_REPLICATE)
     else:
         H = sign_homography(center, shape_matrix, ellipse_center)
+        if warp is not None:
+            H = warp @ H
         for i, k in zip(slots, rots):
             cv2.warpPerspective(grey, H @ _VIEW_FROM_UNIT_DISK[k], (n, n), dst=out[i],
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
@@ -671,6 +678,47 @@ def second_look(first: "ReadDetails", second: "ReadDetails | None") -> int | Non
     return number if number is not None and number == first.whole else None
 
 
+OTHER_EYE_MARGIN = READ_MARGIN  # by how much the other eye must prefer a one-digit variant to overrule a reading
+
+
+def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first: "ReadDetails",
+                      ellipse_center=None, warps=()) -> int | None:
+    """A one-digit variant of the number `first` read that the other eye's view of the sign fits
+    better than that number by the reader's own relative margin (OTHER_EYE_MARGIN), or None when
+    the other eye does not object. The sign (`center`, `shape_matrix`, `ellipse_center`) is where
+    the first eye found it; `warps` are the hypotheses (3×3 affine) of how the other eye's image is
+    related to it there (the disparity and its gradient over the sign's plane); the one that fits
+    the number read best is judged.
+
+    Glare is view-dependent: a highlight that whitens part of a stroke to the paper's level in one
+    eye (so the glare check cannot see it, and 808 reads as a sure 803) lies elsewhere, or is
+    weaker, in the other, which then fits the printed number better. In a hunt of such scenes,
+    every one of 17 left-eye misreads was one the right eye read confidently as the truth, a
+    one-digit variant. The test is the reader's stage 2 on the other view at the first eye's
+    scale, blur and rotation (±1 step), so it costs a fraction of a read."""
+    if first.whole is None or first.rotation < 0 or not warps:
+        return None
+    number = int(first.whole)
+    rots = [k for k in (first.rotation - 1, first.rotation, first.rotation + 1) if 0 <= k < len(_ROTATIONS)]
+    if grey.dtype != np.float32:
+        grey = grey.astype(np.float32)
+    if first.radius_px < PROJECTIVE_MIN_RADIUS_PX:
+        ellipse_center = None   # as the first eye read it (`_whole_sign`)
+    S_matrix = np.asarray(shape_matrix, float) * first.scale
+    candidates = [number] + one_digit_variants(number)
+    T = _templates(candidates, first.sigma)
+    best = None
+    for warp in warps:
+        views = rectify_views(grey, center, S_matrix, rots, ellipse_center, warp=np.asarray(warp, float))
+        O, norms = _gather(views, _SHIFTED_MASK_IDX)
+        S = _ncc(T, O, norms).max(axis=1)
+        if best is None or S[0] > best[0]:
+            best = S
+    t = (best[1:] - best[0]) / np.maximum(1.0 - T[1:] @ T[0], MARGIN_SIMILARITY_FLOOR)
+    k = int(np.argmax(t))
+    return candidates[k + 1] if float(t[k]) >= OTHER_EYE_MARGIN else None
+
+
 def reported_margin(d: "ReadDetails", number: int | None) -> float:
     """The margin reported with a read: the whole-sign one, or the digits' when they read it and say more."""
     margin = d.whole_margin
@@ -682,7 +730,7 @@ def reported_margin(d: "ReadDetails", number: int | None) -> float:
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
                    numbers=None, ellipse_center=None) -> tuple[int | None, float, float]:
     """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
-    number, best, margin, _views, _sigma, _row = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, _views, _sigma, _row, _scale = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     return number, best, margin
 
 
@@ -700,6 +748,8 @@ class ReadDetails:
     minor_px: float = 0.0       # the sign ellipse's minor semi-axis (0: unknown, taken as radius_px)
     glare: float = 0.0          # `glare_fraction` of the centred view
     stray_ink: float = 0.0      # `stray_ink_fraction` of the best-fitting view of the number read
+    scale: float = 1.0          # the READ_SCALES correction of the fitted size the number was read at
+    rotation: int = -1          # … and the STAGE2_ROTATIONS view it fitted best (-1: none)
 
     @property
     def effective_radius_px(self) -> float:
@@ -751,7 +801,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    number, best, margin, views, sigma, row = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, views, sigma, row, scale = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     (s00, s01), (_s10, s11) = np.asarray(shape_matrix, float)  # S = R·diag(a, b)·Rᵀ: its smaller eigenvalue
     minor = max(0.5 * (s00 + s11) - float(np.hypot(0.5 * (s00 - s11), s01)), 0.0)
     if views is None:
@@ -763,7 +813,8 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     sigmas = [_canon_sigma(s, to_canon) for s in IMAGE_SIGMAS]
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
     stray = stray_ink_fraction(views, number, sigma, row) if number is not None else 0.0
-    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred), stray)
+    return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred), stray,
+                       scale, row // len(SHIFTS) ** 2)
 
 
 def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -798,7 +849,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     n_tf = len(_STAGE1_TRANSFORM_IDX)
     O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
     if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
-        return None, 0.0, 0.0, None, None, None  # a blank disk (grey-level σ < 2): nothing printed to read
+        return None, 0.0, 0.0, None, None, None, 1.0  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
@@ -806,10 +857,10 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
-        return None, 0.0, 0.0, None, None, None
+        return None, 0.0, 0.0, None, None, None, 1.0
     # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
-        return None, 0.0, 0.0, None, None, None
+        return None, 0.0, 0.0, None, None, None, 1.0
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
@@ -841,7 +892,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
         # ink fits the blurred "8" best. Nothing sure can be read from it.
-        return None, 0.0, 0.0, None, None, None
+        return None, 0.0, 0.0, None, None, None, 1.0
     sc = sc[:-1]
     b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
     sigma, s2 = sigmas[b], sc[b]
@@ -863,13 +914,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
             return (number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), MARGIN_SIMILARITY_FLOOR)),
-                    views, sigma, int(np.argmax(R[0])))
+                    views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale])
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
     t = (S[0] - S[1:]) / np.maximum(1.0 - sim, MARGIN_SIMILARITY_FLOOR)
     margin = float(np.min(t)) if t.size else 1.0
-    return number, best, margin, views, sigma, int(np.argmax(R[0]))
+    return number, best, margin, views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale]
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
