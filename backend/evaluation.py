@@ -308,6 +308,13 @@ def _pct(v, q) -> float | None:
     return None if v.size == 0 else float(np.percentile(v, q))
 
 
+def _finite_mean(v) -> float | None:
+    """Mean NEES over the poses that have one (a pose without a proper covariance has none)."""
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
+
+
 def _stats(v) -> dict:
     v = np.asarray(v, dtype=float)
     if v.size == 0:
@@ -345,10 +352,13 @@ def score(poses: list[dict], truth: np.ndarray, map_file: dict | None, fixes: li
     err = np.hypot(e_xy[:, 0], e_xy[:, 1])
     e_yaw = np.abs(np.remainder(est[:, 2] - tr[:, 2] + np.pi, 2 * np.pi) - np.pi)
     P = cov[:, :2, :2]
-    try:
-        nees = np.einsum("ni,nij,nj->n", e_xy, np.linalg.inv(P), e_xy)
-    except np.linalg.LinAlgError:
-        nees = np.full(len(t), np.inf)
+    # A pose whose position covariance is not positive definite (singular, say) has no 95 %
+    # ellipse: it counts as outside, alone, and is counted; the others keep their NEES.
+    det = P[:, 0, 0] * P[:, 1, 1] - P[:, 0, 1] * P[:, 1, 0]
+    proper = (P[:, 0, 0] > 0) & (det > 0)
+    nees = np.full(len(t), np.inf)
+    if proper.any():
+        nees[proper] = np.einsum("ni,nij,nj->n", e_xy[proper], np.linalg.inv(P[proper]), e_xy[proper])
     near = np.zeros(len(t), dtype=bool)
     if map_file and map_file.get("tables"):
         signs = np.array([[tb["x"], tb["y"]] for tb in map_file["tables"]], dtype=float)
@@ -391,8 +401,8 @@ def score(poses: list[dict], truth: np.ndarray, map_file: dict | None, fixes: li
         "fix_rate_hz": len(absolute) / localized_s,
         "fixes_by_source": {s: sum(1 for f in absolute if f["source"] == s)
                             for s in sorted({f["source"] for f in absolute})},
-        "consistency": {"inside_95": float(np.mean(nees <= CHI2_2D_95)), "mean_nees": float(np.mean(nees)),
-                        "n": int(len(nees))},
+        "consistency": {"inside_95": float(np.mean(nees <= CHI2_2D_95)), "mean_nees": _finite_mean(nees),
+                        "n": int(len(nees)), "singular": int(np.count_nonzero(~proper))},
         "modes": modes,
     })
     out["_samples"] = {"err": err, "near": near, "at_pantry": at_pantry, "nees": nees}
@@ -437,7 +447,8 @@ def aggregate(runs: list[dict]) -> dict:
                                         if any(r.get("mean_velocity_at_pantry_mps") for r in localized) else None),
         "fix_rate_hz": float(np.mean([r["fix_rate_hz"] for r in localized])) if localized else None,
         "consistency": {"inside_95": float(np.mean(pooled["nees"] <= CHI2_2D_95)) if err.size else None,
-                        "mean_nees": float(np.mean(pooled["nees"])) if err.size else None},
+                        "mean_nees": _finite_mean(pooled["nees"]) if err.size else None,
+                        "singular": int(np.count_nonzero(~np.isfinite(pooled["nees"])))},
     }
 
 

@@ -195,3 +195,20 @@ def test_simulate_refuses_bad_numbers(tmp_path, capsys, args, needle):
     assert main(["simulate", "--out", str(tmp_path / "sim"), *args]) == 2
     _one_line_error(capsys, needle)
     assert not (tmp_path / "sim").exists()
+
+
+def test_one_pose_without_a_proper_covariance_does_not_poison_the_run():
+    truth = np.array([(0.02 * k, 0.01 * k, 0.0, 0.0) for k in range(101)])
+    good = [{"t": float(t), "x": float(x) + 0.05, "y": float(y), "yaw": 0.0,
+             "cov": [0.05 ** 2, 0, 0, 0, 0.05 ** 2, 0, 0, 0, 0.01], "mode": "TRACKING", "sources": ["odometry"]}
+            for t, x, y, _ in truth[::10]]
+    run = score(good, truth, MAP)
+    assert run["consistency"] == {"inside_95": 1.0, "mean_nees": pytest.approx(1.0), "n": 11, "singular": 0}
+    bad = [dict(good[0], t=0.01, cov=[0.0] * 9), dict(good[0], t=0.03, cov=[1e-4, 0, 0, 0, -1e-4, 0, 0, 0, 0.01])]
+    run = score(sorted(good + bad, key=lambda p: p["t"]), truth, MAP)
+    # the two count as outside their (missing) ellipse, and are counted; the others keep their NEES
+    assert run["consistency"] == {"inside_95": pytest.approx(11 / 13), "mean_nees": pytest.approx(1.0),
+                                  "n": 13, "singular": 2}
+    s = aggregate([run])["consistency"]
+    assert s["inside_95"] == pytest.approx(11 / 13) and s["mean_nees"] == pytest.approx(1.0) and s["singular"] == 2
+    json.dumps(aggregate([run]), allow_nan=False)
