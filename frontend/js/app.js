@@ -673,7 +673,7 @@ async function loadRobots() {
 function robotRecord(id, name) {
   let r = state.robots.get(id);
   if (!r) {
-    r = { id, name: name || id, pose: null, receivedAt: 0, card: null, diag: null, devices: null };
+    r = { id, name: name || id, pose: null, receivedAt: 0, card: null, diag: null, devices: null, deviceEvents: new Map() };
     state.robots.set(id, r);
     renderRobotCards();
   }
@@ -814,7 +814,7 @@ async function refreshDiagnostics() {
     const id = encodeURIComponent(r.id);
     try { const { data } = await api.get(`/api/robots/${id}/diagnostics`); r.diag = data; renderDiagnostics($('.diag', r.card), data, r.pose?.stamp); }
     catch (err) { $('.diag', r.card).textContent = err.status === 503 ? 'No fixes yet.' : `Not available: ${err.message}`; }
-    try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data); }
+    try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data, r.deviceEvents); }
     catch (err) { $('.devices', r.card).replaceChildren(Object.assign(document.createElement('li'), { textContent: `Not available: ${err.message}` })); }
     refreshRobot(r.id);
   }
@@ -921,12 +921,30 @@ function renderDiagnostics(box, d, now) {
   }
 }
 
-function renderDevices(ul, devices) {
+// One line per device: its reported health, plus the latest event the stream told of it (a
+// fault, a recovery) with how often it came lately. The stream's events used to be prepended one
+// line each, up to ~70 red lines over the 7 real ones until the next refresh wiped them.
+const DEVICE_EVENT_WINDOW_S = 30;
+const MAX_DEVICE_LINES = 24;
+function renderDevices(ul, devices, events = new Map()) {
   const entries = Array.isArray(devices) ? devices.map((d) => [d.name || d.device, d]) : Object.entries(devices?.devices || devices || {});
-  ul.replaceChildren(...entries.map(([name, d]) => {
-    const s = describeDevice(name, d);
-    const li = Object.assign(document.createElement('li'), { textContent: s.text });
-    li.className = s.ok ? 'ok' : 'bad';
+  const now = performance.now() / 1000;
+  for (const [k, e] of events) if (now - e.at > DEVICE_EVENT_WINDOW_S) events.delete(k);
+  const names = new Set(entries.map(([n]) => String(n)));
+  for (const k of events.keys()) if (!names.has(k)) entries.push([k, null]);
+  ul.replaceChildren(...entries.slice(0, MAX_DEVICE_LINES).map(([name, d]) => {
+    const e = events.get(String(name));
+    const s = d ? describeDevice(name, d) : { ok: true, text: String(name).replaceAll('_', ' ') };
+    let text = s.text, ok = s.ok;
+    if (e) {
+      const seen = Math.round(now - e.at);
+      text += ` · latest event: ${e.status}${e.message ? ' — ' + e.message : ''} (${seen < 2 ? 'just now' : `${seen} s ago`}`
+        + `${e.count > 1 ? `; ${e.count} times in the last ${DEVICE_EVENT_WINDOW_S} s` : ''})`;
+      if (!e.ok) ok = false;
+    }
+    const li = Object.assign(document.createElement('li'), { textContent: text });
+    li.dataset.device = String(name);
+    li.className = ok ? 'ok' : 'bad';
     return li;
   }));
   if (!entries.length) ul.replaceChildren(Object.assign(document.createElement('li'), { textContent: 'No devices reported.' }));
@@ -1000,9 +1018,17 @@ function onLost(id) {
 function onDeviceEvent(msg) {
   const r = state.robots.get(String(msg.robot));
   if (!r?.card) return;
-  const li = Object.assign(document.createElement('li'), { textContent: `${msg.device}: ${msg.status}${msg.message ? ' — ' + msg.message : ''}` });
-  li.className = /ok|connected|recovered/i.test(msg.status) ? 'ok' : 'bad';
-  $('.devices', r.card).prepend(li);
+  const events = r.deviceEvents || (r.deviceEvents = new Map());
+  const key = String(msg.device ?? 'device');
+  const now = performance.now() / 1000;
+  const prev = events.get(key);
+  const ok = /ok|connected|recovered/i.test(String(msg.status)) && !/dis|not/i.test(String(msg.status));
+  const recent = prev && now - prev.at <= DEVICE_EVENT_WINDOW_S;
+  events.delete(key);   // re-inserted: the newest last
+  events.set(key, { status: String(msg.status ?? ''), message: msg.message ? String(msg.message) : '', ok, at: now,
+                    count: recent && !ok ? prev.count + 1 : 1 });
+  while (events.size > MAX_DEVICE_LINES) events.delete(events.keys().next().value);
+  renderDevices($('.devices', r.card), r.devices || {}, events);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -5,6 +5,8 @@ Each test reads the current map over REST first, so the order of the tests does 
 """
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, wait_for_settled_view, wall_bounds, world_to_client
@@ -286,3 +288,27 @@ def test_a_degraded_robot_says_its_wheels_are_silent_in_the_legends_colour(page,
     for s in (out["big"], out["wheels"]):
         assert s["level"] == "lost" and rgb(out["colours"]["lost"]) == legend["lost"]
         assert s["headline"].startswith("Lost: "), s
+
+
+def test_device_faults_from_the_stream_keep_one_line_per_device(page, service):
+    # A tester's device list grew to ~70 red lines, one per stream event, over the 7 real ones.
+    robots = service.get("/api/robots")
+    rid = str((robots if isinstance(robots, list) else list(robots.values()))[0]["id"])
+    open_dashboard(page, service)
+    page.wait_for_selector(f".robot-card[data-robot='{rid}'] .devices li", timeout=30000)
+    out = page.evaluate("""(rid) => {
+        const ws = window.tableside.state.ws;
+        for (let i = 0; i < 60; i++) ws.onmessage({ data: JSON.stringify({ type: 'device', robot: rid, device: 'rfid_middle',
+            status: 'fault', message: 'no ACK for command 0x4A within 100 ms' }) });
+        const card = document.querySelector(`.robot-card[data-robot='${rid}']`);
+        const lis = [...card.querySelectorAll('.devices li')];
+        return { total: lis.length, mine: lis.filter(li => li.dataset.device === 'rfid_middle').map(li => [li.textContent, li.className]),
+                 names: lis.map(li => li.dataset.device) };
+    }""", rid)
+    assert len(out["mine"]) == 1, out
+    text, cls = out["mine"][0]
+    assert cls == "bad" and "no ACK" in text
+    # Counted, not listed (the simulator's own faults of that reader may add to the 60).
+    times = re.search(r"(\d+) times in the last", text)
+    assert times and int(times.group(1)) >= 60, text
+    assert out["total"] == len(set(out["names"])) <= 24, "one line per device"
