@@ -257,12 +257,14 @@ class PN532Codec:
 
 # -- transport -------------------------------------------------------------------------------
 def _ack_of(command: int):
-    """The `match` of a command's first answer: the ACK."""
+    """The `match` of a command's first answer: the ACK. A checksum error before it is line
+    noise that looked like a start code (the codec resyncs past it): skipped and counted, and
+    the ACK that follows is taken; none following is a timeout that names what was skipped."""
     def match(event):
         if isinstance(event, Ack):
             return event
         if isinstance(event, ChecksumError):
-            raise ProtocolError(f"{event.field} mismatch instead of ACK", "checksum_errors")
+            raise MismatchedReply(f"{event.field} mismatch instead of ACK", "checksum_errors")
         if isinstance(event, Frame) and (event.tfi, event.command) == (PN532_TO_HOST, command + 1):
             raise ProtocolError(f"reply to command 0x{command:02X} without its ACK")
         if isinstance(event, Frame):

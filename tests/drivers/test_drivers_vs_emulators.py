@@ -194,6 +194,31 @@ def p_nack_seen(emu) -> bool:
     return emu.nacks_received >= 1
 
 
+def test_pn532_noise_ending_in_a_start_code_before_the_ack_is_read_through(tag_memory):
+    """Noise then 00 FF just ahead of the ACK: the codec reports a checksum error and resyncs on the
+    ACK and the reply behind it; the command succeeds, the error is counted."""
+    import serial
+
+    from drivers.pn532 import PN532Client
+    from drivers.sim.emulators.pn532 import FIRMWARE
+
+    emu = PN532Emulator(lambda: tag_memory, seed=5).start()
+    port = serial.serial_for_url(emu.port, baudrate=115200, timeout=0.01)
+    counts = {}
+    try:
+        client = PN532Client(port, ack_timeout=0.5, reply_timeout=0.5,
+                             count=lambda key, n=1: counts.__setitem__(key, counts.get(key, 0) + n))
+        client.setup()
+        for _ in range(3):
+            emu.inject("ack_noise")
+            assert client.firmware_version() == tuple(FIRMWARE)
+        assert client.list_target().uid == UID
+    finally:
+        port.close()
+        emu.close()
+    assert counts.get("checksum_errors", 0) == 3
+
+
 def test_pn532_without_max_retries_never_answers_a_poll(tag_memory):
     """Why the driver sets RFConfiguration MaxRetries: the power-on chip waits for a tag forever."""
     import serial

@@ -42,6 +42,9 @@ def uid_of(memory: bytes) -> bytes:
 
 class PN532Emulator(PtyEmulator):
     name = "pn532"
+    # `ack_noise`: line noise ending in a false start code (00 FF) just before the next `count`
+    # ACKs, which the common `garbage` fault (data replies only) never produces.
+    extra_faults = ("ack_noise",)
 
     def __init__(self, tag_in_field: Callable[[], bytes | None] = lambda: None, **kw):
         super().__init__(**kw)
@@ -81,7 +84,10 @@ class PN532Emulator(PtyEmulator):
 
     def _shape(self, reply: bytes) -> bytes:
         if reply == p.ACK_FRAME:
-            return reply  # faults hit the replies that carry data
+            if self.take_fault("ack_noise"):
+                noise = bytes(self.rng.randrange(1, 256) for _ in range(self.rng.randint(1, 8)))
+                return noise + b"\x00\xff" + reply
+            return reply  # the other faults hit the replies that carry data
         return super()._shape(reply)
 
     def corrupt_checksum(self, reply: bytes) -> bytes:
