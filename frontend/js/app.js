@@ -28,9 +28,12 @@ const canEdit = () => state.role === 'editor' || state.role === 'admin';
 
 // ---------------------------------------------------------------------------------------------
 // Messages: every failure says what happened and what to do.
-function showBanner(kind, title, text = '', problems = []) {
+// `topic` names what an error is about ('form', 'network'), so that the next success of that kind
+// can take it down again (clearBanner): errors used to stay up after the problem was fixed.
+function showBanner(kind, title, text = '', problems = [], topic = '') {
   const b = $('#banner');
   b.dataset.kind = kind;
+  b.dataset.topic = topic;
   $('#banner-title').textContent = title;
   $('#banner-text').textContent = text;
   const ul = $('#banner-problems');
@@ -41,9 +44,25 @@ function showBanner(kind, title, text = '', problems = []) {
   if (kind === 'ok' || kind === 'info') showBanner.timer = setTimeout(() => { b.hidden = true; }, kind === 'ok' ? 4000 : 9000);
 }
 
+function clearBanner(topic) {
+  const b = $('#banner');
+  if (!b.hidden && b.dataset.kind === 'error' && b.dataset.topic === topic) b.hidden = true;
+}
+
+// A form's own error: the banner says what is wrong and the offending input is marked.
+function formError(form, fieldName, title, text) {
+  const input = fieldName && form?.elements[fieldName];
+  if (input) { input.setAttribute('aria-invalid', 'true'); input.focus(); }
+  showBanner('error', title, text, [], 'form');
+  return false;
+}
+function clearFormErrors(form) {
+  for (const i of form?.elements || []) i.removeAttribute?.('aria-invalid');
+}
+
 function showError(err, what) {
   if (err instanceof ApiError) {
-    showBanner('error', `${what}: ${err.message}`, err.advice, err.problems);
+    showBanner('error', `${what}: ${err.message}`, err.advice, err.problems, err.status === 0 ? 'network' : '');
   } else {
     showBanner('error', `${what}: ${err?.message || err}`, 'Reload the page; if it persists tell the manager.');
   }
@@ -451,12 +470,13 @@ const typedNumber = (v) => (String(v ?? '').trim() === '' ? NaN : Number(v));
 function applySelectionForm(form) {
   const s = state.selected;
   if (!s) return false;
+  clearFormErrors(form);
   const f = Object.fromEntries(new FormData(form));
   if (s.kind === 'table') {
     const number = Number(f.number);
-    if (!Number.isInteger(number) || number < 1 || number > 999) { showBanner('error', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.'); return false; }
-    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) { showBanner('error', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.'); return false; }
-    if (number !== s.id && state.draft.table(number)) { showBanner('error', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.'); return false; }
+    if (!Number.isInteger(number) || number < 1 || number > 999) return formError(form, 'number', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.');
+    if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) return formError(form, 'sign_colour', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.');
+    if (number !== s.id && state.draft.table(number)) return formError(form, 'number', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.');
     const before = state.draft.table(s.id);
     // The sign's direction is shown in whole degrees: an untouched field keeps the stored radians.
     const yawUntouched = form.elements.sign_yaw && f.sign_yaw === form.elements.sign_yaw.defaultValue;
@@ -467,20 +487,21 @@ function applySelectionForm(form) {
       sign_colour: f.sign_colour.trim() === '' ? null : f.sign_colour.trim(),
     };
     for (const k of ['x', 'y', 'radius', 'sign_height', 'sign_yaw']) {
-      if (!Number.isFinite(fields[k])) { showBanner('error', `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).'); return false; }
+      if (!Number.isFinite(fields[k])) return formError(form, k, `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).');
     }
-    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) { showBanner('error', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.'); return false; }
+    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) return formError(form, 'sign_diameter', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.');
     state.draft.updateTable(s.id, fields);
     state.selected = { kind: 'table', id: number };
   } else {
     const uid = String(f.uid).trim().toUpperCase();
-    if (!/^[0-9A-F]{2,32}$/.test(uid)) { showBanner('error', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.'); return false; }
-    if (uid !== s.id && state.draft.tag(uid)) { showBanner('error', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.'); return false; }
+    if (!/^[0-9A-F]{2,32}$/.test(uid)) return formError(form, 'uid', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.');
+    if (uid !== s.id && state.draft.tag(uid)) return formError(form, 'uid', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.');
     const x = typedNumber(f.x), y = typedNumber(f.y);
-    if (!Number.isFinite(x) || !Number.isFinite(y)) { showBanner('error', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.'); return false; }
+    if (!Number.isFinite(x) || !Number.isFinite(y)) return formError(form, Number.isFinite(x) ? 'y' : 'x', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.');
     state.draft.updateTag(s.id, { uid, x, y });
     state.selected = { kind: 'tag', id: uid };
   }
+  clearBanner('form');
   renderDraft();
   scheduleValidate();
   return true;
@@ -503,6 +524,7 @@ async function runValidate() {
   const current = () => state.draft === d && JSON.stringify(d.map) === sent;
   try {
     const res = await d.validate();
+    clearBanner('network');
     if (current()) { state.problems = res.problems; renderDraft(); }
     return res;
   } catch (err) {
@@ -592,14 +614,17 @@ function fillPantryForms() {
 
 $('#pantry-form').addEventListener('submit', (e) => { e.preventDefault(); applyPantryForm(e.target); });
 function applyPantryForm(form) {
+  clearFormErrors(form);
   const f = Object.fromEntries(new FormData(form));
   const p = state.draft.map.pantry;
   const yawUntouched = p && f.yaw === form.yaw.defaultValue;
   const fields = { x: typedNumber(f.x), y: typedNumber(f.y), yaw: yawUntouched ? p.yaw : Math.round((typedNumber(f.yaw) / DEG) * 1e4) / 1e4,
                    width: typedNumber(f.width), depth: typedNumber(f.depth) };
   if (!Object.values(fields).every(Number.isFinite) || fields.width <= 0 || fields.depth <= 0) {
-    showBanner('error', 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.'); return false;
+    const bad = Object.entries(fields).find(([k, v]) => !Number.isFinite(v) || ((k === 'width' || k === 'depth') && v <= 0));
+    return formError(form, bad?.[0], 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.');
   }
+  clearBanner('form');
   state.draft.updatePantry(fields);
   fillPantryForms();   // what is shown is what the draft holds (and counts as untouched again)
   renderDraft();
@@ -960,6 +985,7 @@ function connectWs() {
   ws.onopen = () => {
     state.wsBackoff = 500;
     setConnection('live', 'Live');
+    clearBanner('network');   // "Cannot reach the service" is over
     // Whatever happened while the socket was down (a save, a restart, a restore) was not announced:
     // read the map and the robots again (a tester's page showed a restored-away version for good).
     if (state.wsOpened) resync();
@@ -1158,6 +1184,7 @@ $('#activate').addEventListener('click', async () => {
 async function health() {
   try {
     const { data } = await api.get('/api/health');
+    clearBanner('network');
     // Why the service is degraded, where the staff look: top of the side panel.
     const problems = Array.isArray(data.problems) ? data.problems : [];
     const box = $('#health-problems');

@@ -312,3 +312,36 @@ def test_device_faults_from_the_stream_keep_one_line_per_device(page, service):
     times = re.search(r"(\d+) times in the last", text)
     assert times and int(times.group(1)) >= 60, text
     assert out["total"] == len(set(out["names"])) <= 24, "one line per device"
+
+
+def test_a_form_error_marks_its_field_and_goes_once_fixed(page, service):
+    # A tester's '"x" is not a number' stayed up after a valid Apply, and the field was not marked.
+    t = active_map(service)["tables"][6]
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    form.locator("input[name=x]").fill("")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("() => /not a number/.test(document.querySelector('#banner-title').textContent)")
+    x = page.locator(f"#selection-form form[data-table='{t['number']}'] input[name=x]")
+    assert x.get_attribute("aria-invalid") == "true"
+    assert page.locator(f"#selection-form form[data-table='{t['number']}'] input[name=y]").get_attribute("aria-invalid") is None
+    assert x.evaluate("e => getComputedStyle(e).borderColor") == "rgb(196, 0, 26)"
+    x.fill(str(round(t["x"] + 0.05, 2)))
+    form.locator("button[type=submit]").click()
+    page.wait_for_function(f"() => window.tableside.state.draft.table({t['number']}).x !== {t['x']}")
+    assert page.is_hidden("#banner"), page.text_content("#banner")
+    assert page.locator(f"#selection-form form[data-table='{t['number']}'] input[name=x]").get_attribute("aria-invalid") != "true"
+
+
+def test_cannot_reach_goes_once_the_service_answers_again(page, service):
+    t = active_map(service)["tables"][6]
+    start_editing(page, service)
+    page.route("**/api/map/validate", lambda route: route.abort())
+    form = select_table(page, t["number"])
+    form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.01, 2)))
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("() => /Cannot reach/.test(document.querySelector('#banner-title').textContent)", timeout=30000)
+    page.unroute("**/api/map/validate")
+    # The socket drops and comes back: the service is reachable again.
+    page.evaluate("() => window.tableside.state.ws.close()")
+    page.wait_for_function("() => document.querySelector('#banner').hidden", timeout=30000)
