@@ -791,7 +791,13 @@ function buildRobotCard(r) {
     try {
       await api.post(`/api/robots/${encodeURIComponent(r.id)}/set-pose`, body);
       showBanner('ok', `${r.name}'s position set.`, 'It refines it at the next table sign.');
-    } catch (err) { showError(err, 'Position not set'); }
+    } catch (err) {
+      // The generic 422 advice is about saving the map ("fix the problems listed, then save again").
+      if (err.status === 422) {
+        showBanner('error', `Position not set: ${err.message}`,
+          `${r.name} keeps the position it had. Type where it stands (x and y in metres, inside the walls) and its heading, or use "Pick on map", then press "Set position" again.`);
+      } else showError(err, 'Position not set');
+    }
   });
   for (const [cls, file] of [['camera', 'camera.jpg'], ['depth', 'depth.png']]) {
     const img = $(`img.${cls}`, c);

@@ -345,3 +345,23 @@ def test_cannot_reach_goes_once_the_service_answers_again(page, service):
     # The socket drops and comes back: the service is reachable again.
     page.evaluate("() => window.tableside.state.ws.close()")
     page.wait_for_function("() => document.querySelector('#banner').hidden", timeout=30000)
+
+
+def test_a_refused_set_position_gives_advice_about_the_position(page, service):
+    # A tester set a robot outside the walls: the refusal told him to "fix the problems listed,
+    # then save again", the map editor's advice, with nothing listed and nothing to save.
+    robots = service.get("/api/robots")
+    rid = str((robots if isinstance(robots, list) else list(robots.values()))[0]["id"])
+    open_dashboard(page, service)
+    login(page, "ed", service.tokens["ed"])
+    card = page.locator(f".robot-card[data-robot='{rid}']")
+    card.locator(".set-pose summary").click()
+    form = card.locator(".set-pose form")
+    form.locator("input[name=x]").fill("50")
+    form.locator("input[name=y]").fill("4")
+    form.locator("input[name=yaw]").fill("0")
+    form.locator("button.primary").click()
+    page.wait_for_function("() => /Position not set/.test(document.querySelector('#banner-title').textContent)", timeout=30000)
+    text = page.text_content("#banner-text")
+    assert "save again" not in text and "problems listed" not in text
+    assert "keeps the position it had" in text and "Set position" in text
