@@ -264,7 +264,9 @@ def write_poses(poses: list[dict], path) -> None:
                                 separators=(",", ":"), allow_nan=False) + "\n")
 
 
-def read_poses(path) -> list[dict]:
+def read_poses(path, require_mode: bool = False) -> list[dict]:
+    """The poses of a POSES.jsonl, each line checked (an error names its line). `require_mode`:
+    each must carry its `mode` too, as scoring counts them (DESIGN.md's pose has one)."""
     out = []
     with Path(path).open("r", encoding="utf-8") as fh:
         for n, line in enumerate(fh, start=1):
@@ -280,7 +282,7 @@ def read_poses(path) -> list[dict]:
                 for k, v in [(k, p[k]) for k in ("t", "x", "y", "yaw")] + [("cov", c) for c in cov]:
                     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                         raise ValueError(f"{k} must be a finite number, got {v!r}")
-                if not isinstance(p["mode"], str):
+                if require_mode and not isinstance(p["mode"], str):
                     raise ValueError(f"mode must be a string, got {p['mode']!r}")
             except KeyError as exc:
                 raise EvaluationError(f"{path}:{n}: not a pose line (field {exc} is missing)") from None

@@ -90,7 +90,7 @@ def cmd_evaluate(args) -> int:
         try:
             if args.poses:
                 _, map_file, _ = load_log_files(logdir)
-                poses, truth, fixes = read_poses(args.poses[i]), read_truth(logdir), []
+                poses, truth, fixes = read_poses(args.poses[i], require_mode=True), read_truth(logdir), []
                 start = float(truth[0, 0]) if truth.size else None
             else:
                 res = _replay(logdir, args.no_vision, args.workers)
