@@ -15,6 +15,8 @@ from backend.vision.signs import png_with_physical_size
 def _read_image(path: str, what: str = "image"):
     import cv2
     p = Path(path)
+    if p.is_dir():
+        raise CliError(f"{what} {path} is a directory, not an image file")
     if not p.is_file():
         raise CliError(f"{what} {path} does not exist")
     data = np.fromfile(str(p), dtype=np.uint8)
@@ -39,6 +41,17 @@ def _png_has_end(data: bytes) -> bool:
             return True
         pos += 12 + length
     return False
+
+
+def _check_png_out(path: str) -> None:
+    """The contract's `--out FILE.png`: refused before rendering for another name (PNG bytes under
+    .jpg would mislead every viewer and print shop), or for a directory."""
+    p = Path(path)
+    if p.is_dir():   # a file-system mistake: exit 1, as when the OS refuses the path
+        raise CliError(f"{path} is a directory; give a file name ending in .png", code=1)
+    if p.suffix.lower() != ".png":
+        raise CliError(f"the output is a PNG (it carries the print resolution): give a file name ending in .png, "
+                       f"not {p.name!r}")
 
 
 def _write_png(path: str, img, px_per_metre: float | None = None) -> None:
@@ -88,6 +101,7 @@ def cmd_sign(args) -> int:
     from backend.vision.signs import render_sign
     if not (0.02 <= args.diameter <= 2.0):
         raise CliError(f"--diameter is the printed sign's diameter in metres (0.02-2), got {args.diameter}")
+    _check_png_out(args.out)
     try:
         rgba = render_sign(args.number, args.size)
     except ValueError as exc:
@@ -101,6 +115,7 @@ def cmd_sign(args) -> int:
 def cmd_sheet(args) -> int:
     import cv2
     from backend.vision.signs import render_sheet
+    _check_png_out(args.out)
     try:
         sheet = render_sheet(args.numbers, diameter_m=args.diameter, dpi=args.dpi, columns=args.columns)
     except ValueError as exc:

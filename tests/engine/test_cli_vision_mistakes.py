@@ -28,3 +28,23 @@ def test_sixty_signs_at_600_dpi_are_refused(capsys, tmp_path):
     numbers = [str(n) for n in range(1, 61)]
     assert main(["sheet", *numbers, "--dpi", "600", "--out", str(tmp_path / "s.png")]) == 2
     assert "more than 140 Mpx" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [["sign", "7"], ["sheet", "7"]])
+@pytest.mark.parametrize("name", ["s7.jpg", "s7", "s7.PNG.txt"])
+def test_sign_and_sheet_write_png_only(capsys, tmp_path, command, name):
+    assert main([*command, "--out", str(tmp_path / name)]) == 2
+    err = capsys.readouterr().err
+    assert "give a file name ending in .png" in err and repr(name) in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_sign_out_in_upper_case_png_is_fine(tmp_path):
+    assert main(["sign", "7", "--out", str(tmp_path / "S7.PNG"), "--size", "64"]) == 0
+    assert (tmp_path / "S7.PNG").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_detect_on_a_directory_says_so(capsys, tmp_path):
+    assert main(["detect", str(tmp_path), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "is a directory, not an image file" in err and "does not exist" not in err
