@@ -18,7 +18,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from backend.api import api_router
+from backend.api import api_router, openapi_doc
 from backend.api.bodylimit import BodySizeLimit
 from backend.api.deps import ApiError, api_error_response, jsonable
 from backend.api.throttle import LoginThrottle
@@ -379,6 +379,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                                  for e in errors])}, status_code=422)
 
     app.include_router(api_router)
+    openapi_doc.install(app)
 
     if (FRONTEND_DIR / "index.html").exists():
         app.mount("/", StaticFiles(directory=FRONTEND_DIR, html=True), name="frontend")

@@ -10,6 +10,7 @@ from typing import Annotated, Any, Callable
 from fastapi import Depends, Path, Query, Request, WebSocket
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 
 from backend.bus import Bus
 from backend.settings import Settings
@@ -106,7 +107,16 @@ def _principal_from(db: Database, authorization: str | None, session: str | None
     return None
 
 
-async def get_principal(request: Request, db: DbDep) -> dict | None:
+# Declared for OpenAPI (the "Authorize" button of /docs: a Bearer token, or the session cookie); neither
+# refuses anything by itself (auto_error=False): _principal_from checks what was sent.
+bearer_scheme = HTTPBearer(auto_error=False, description="a user's token (`tableside user add ... --json`)")
+cookie_scheme = APIKeyCookie(name=SESSION_COOKIE, auto_error=False,
+                             description="the dashboard's session, set by POST /api/auth/login")
+
+
+async def get_principal(request: Request, db: DbDep,
+                        _bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)] = None,
+                        _cookie: Annotated[str | None, Depends(cookie_scheme)] = None) -> dict | None:
     # Cheap deps are async (no thread hop per request); only a credential check touches the store.
     authorization, session = request.headers.get("authorization"), request.cookies.get(SESSION_COOKIE)
     if not authorization and not session:
@@ -114,6 +124,7 @@ async def get_principal(request: Request, db: DbDep) -> dict | None:
     return await run_in_threadpool(_principal_from, db, authorization, session)
 
 
+get_principal.reads_credential = True      # read by backend/api/openapi_doc.py (401 documented)
 PrincipalDep = Annotated[dict | None, Depends(get_principal)]
 
 
@@ -127,6 +138,7 @@ def require_role(role: str) -> Callable:
             raise ApiError(403, f"{principal['name']} is a {principal['role']}; this needs {role} or higher")
         return principal
 
+    dependency.required_role = role        # read by backend/api/openapi_doc.py (401/403 documented)
     return dependency
 
 

@@ -134,6 +134,7 @@ class Problem(BaseModel):
     message: str
     table: int | None = None
     tag: str | None = None
+    other: int | str | None = None     # the other table or tag of a pair (an overlap)
 
 
 class ValidationResult(BaseModel):
@@ -284,3 +285,31 @@ class RobotConfig(Strict):
                 if problem:
                     raise ValueError(problem)
         return self
+
+
+# -- errors (what every error answer carries; see backend/api/openapi_doc.py) -----------------------
+class ErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    """Every error: `detail` is a message a person can act on."""
+    detail: str
+
+
+class InvalidBody(ErrorBody):
+    """422: `errors` for a request that does not fit the schema (one per field, with its place), or
+    `problems` for a map the request would leave invalid (one per problem, naming the table or tag)."""
+    errors: list[ErrorItem] | None = None
+    problems: list[Problem] | None = None
+
+
+class ConflictBody(ErrorBody):
+    """409 on a stale If-Match: both versions, so the client can redo its change on the current one.
+    (Other 409s — a user that exists, the last admin — carry `detail` only.)"""
+    your_version: int | None = None
+    current_version: int | None = None
+    yours: dict | None = None
+    current: dict | None = None
