@@ -17,6 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend.api import api_router, openapi_doc
 from backend.api.bodylimit import BodySizeLimit
@@ -369,9 +370,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return JSONResponse({"detail": "internal error: the service could not answer this request; it is logged "
                                        "on the server"}, status_code=500)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 400 and detail == "There was an error parsing the body":
+            # FastAPI's words (a 400) for a body json.loads gave up on: a RecursionError, nesting thousands deep.
+            # It is the same mistake as any body that is not JSON: one code (422, an invalid body) and one wording.
+            cause = exc.__cause__
+            why = "it is nested too deeply" if isinstance(cause, RecursionError) else "it cannot be parsed"
+            return JSONResponse({"detail": f"the request body is not valid JSON: {why}"}, status_code=422)
+        return JSONResponse({"detail": detail}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = exc.errors()
+        bad_json = next((e for e in errors if e.get("type") == "json_invalid"), None)
+        if bad_json is not None:
+            # Said in words: FastAPI's own is "15: JSON decode error" (the 15 a byte offset, unexplained).
+            loc = bad_json.get("loc") or ()
+            at = f" at character {loc[1]}" if len(loc) > 1 and isinstance(loc[1], int) else ""
+            why = (bad_json.get("ctx") or {}).get("error") or "it cannot be parsed"
+            return JSONResponse({"detail": f"the request body is not valid JSON: {why}{at}"}, status_code=422)
         parts = [f"{'.'.join(str(p) for p in e.get('loc', ()) if p != 'body') or 'body'}: {e.get('msg')}"
                  for e in errors[:5]]
         return JSONResponse({"detail": "; ".join(parts) or "invalid request",

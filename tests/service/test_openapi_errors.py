@@ -1,8 +1,11 @@
 """/openapi.json describes what the service sends: its error bodies (not FastAPI's list-shaped 422),
-the codes each operation answers, and its credentials."""
+the codes each operation answers, and its credentials; and a body that is not JSON is one mistake
+with one code and one message."""
 from __future__ import annotations
 
 import json
+
+import pytest
 
 
 def _spec(svc) -> dict:
@@ -68,3 +71,15 @@ def test_real_errors_fit_their_documented_schema_and_code(svc):
         assert set(r.json()) <= set(documented) and isinstance(r.json()["detail"], str), (r.status_code, r.text)
         seen.add(r.status_code)
     assert seen == {400, 401, 403, 404, 409, 422, 503}
+
+
+@pytest.mark.parametrize("body,words", [
+    (b'{"number": 50, ', "not valid JSON: Expecting property name enclosed in double quotes at character 15"),
+    (b'{"walls": ' + b"[" * 100000 + b"]" * 100000 + b"}", "not valid JSON: it is nested too deeply"),
+])
+def test_a_body_that_is_not_json_is_one_422_in_words(svc, body, words):
+    before = svc.snapshot()
+    r = svc.client.post("/api/tables", content=body, headers={**svc.auth("editor"), "content-type": "application/json"})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/json"
+    assert words in r.json()["detail"], r.text
+    assert svc.snapshot() == before
