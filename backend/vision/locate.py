@@ -334,8 +334,12 @@ def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.
     (d/f)·tan θ per pixel along m (0.15 at 1 m and 52°: 7 px across a 49 px sign); whether it
     nears or recedes along m the ellipse cannot tell, so both signs (one for a facing sign)."""
     S = det.shape_matrix()
-    vals, vecs = np.linalg.eigh(S)             # ascending: minor first
-    b, a = max(float(vals[0]), 1e-6), float(vals[1])
+    # S's eigenvalues (semi-axes a ≥ b) and the minor axis' direction, in closed form (2×2 symmetric)
+    s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+    mean, half = 0.5 * (s00 + s11), math.hypot(0.5 * (s00 - s11), s01)
+    a, b = mean + half, max(mean - half, 1e-6)
+    phi = 0.5 * math.atan2(2.0 * s01, s00 - s11) + 0.5 * math.pi   # the minor axis' angle
+    minor = (math.cos(phi), math.sin(phi))
     slope = (disparity / fx) * math.sqrt(max(a * a / (b * b) - 1.0, 0.0))
     cx, cy = det.center_px
     out = []
@@ -346,7 +350,7 @@ def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.
         W[0] -= disparity * np.linalg.inv(H / H[2, 2])[2]
         out.append(W)
     for sign in ((1.0, -1.0) if slope > 1e-3 else (0.0,)):
-        gx, gy = sign * slope * vecs[:, 0]
+        gx, gy = sign * slope * minor[0], sign * slope * minor[1]
         out.append(np.array([[1.0 - gx, -gy, gx * cx + gy * cy - disparity], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     return out
 

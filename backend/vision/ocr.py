@@ -695,11 +695,11 @@ def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first:
     weaker, in the other, which then fits the printed number better. In a hunt of such scenes,
     every one of 17 left-eye misreads was one the right eye read confidently as the truth, a
     one-digit variant. The test is the reader's stage 2 on the other view at the first eye's
-    scale, blur and rotation (±1 step), so it costs a fraction of a read."""
+    scale, blur and rotation, so it costs a fraction of a read."""
     if first.whole is None or first.rotation < 0 or not warps:
         return None
     number = int(first.whole)
-    rots = [k for k in (first.rotation - 1, first.rotation, first.rotation + 1) if 0 <= k < len(_ROTATIONS)]
+    rots = [first.rotation]   # rectified eyes see the sign at one roll
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
     if first.radius_px < PROJECTIVE_MIN_RADIUS_PX:
