@@ -90,6 +90,8 @@ def bench(n_pairs: int, seed: int) -> None:
     steps = [
         ("locate (map's 59 numbers)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers), 1),
         ("locate (all 999 numbers)", lambda l, r: locate(l, r, CALIB), 1),
+        # what the right eye's second look and objection cost: the same locate with the left eye only
+        ("locate, left eye only (59)", lambda l, r: locate(l, r, CALIB, numbers=map_numbers, second_eye=False), 1),
         ("detect only (left image)", lambda l, r: detect(l), 1),
         ("sign disparity (its signs)", disparity_only, 1),
         ("StereoSGBM (64 d)", lambda l, r: sgbm_disparity(l, r, 64), 1),
