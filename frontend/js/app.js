@@ -102,7 +102,18 @@ async function refreshMe() {
   $('#who').textContent = state.user ? `${state.user} (${state.role})` : 'Not logged in';
   $('#login-button').hidden = !!state.user;
   $('#logout-button').hidden = !state.user;
-  if (!canEdit() && state.editing) stopEditing(true);
+  if (!canEdit() && state.editing) {
+    // A viewer (or nobody) cannot save the draft, but it is kept in the page, not thrown away (the
+    // session-ended message promises so): an editor's login brings it back.
+    const kept = hasUnsavedDraft() ? state.draft : null;
+    stopEditing(true);
+    state.keptDraft = kept;
+  } else if (canEdit() && state.keptDraft && !state.editing && state.map) {
+    const kept = state.keptDraft;
+    state.keptDraft = null;
+    startEditing(kept);
+    if (String(kept.version) !== String(state.map.version)) $('#rebase').hidden = false;
+  }
   renderRobotCards();
 }
 
@@ -137,7 +148,13 @@ $('#login-form').addEventListener('submit', async (e) => {
     $('#login-dialog').close();
     e.target.reset();
     await refreshMe();
-    showBanner('ok', `Logged in as ${state.user}.`, canEdit() ? 'You can edit the map.' : 'You can look at everything; editing needs an editor account.');
+    if (state.keptDraft) {
+      showBanner('error', `Logged in as ${state.user}, who cannot save map changes.`,
+        'Your unsaved map changes are kept in this page (not shown while you look). To save them, log out and log in with an editor account.');
+    } else {
+      showBanner('ok', `Logged in as ${state.user}.`, canEdit() ? (state.editing && state.draft?.dirty ? 'Your changes are still here; you can save them now.' : 'You can edit the map.')
+        : 'You can look at everything; editing needs an editor account.');
+    }
     if (!state.map) await loadMap();
   } catch (err) {
     $('#login-error').textContent = err.status === 401 || err.status === 403
@@ -147,6 +164,7 @@ $('#login-form').addEventListener('submit', async (e) => {
 });
 $('#logout-button').addEventListener('click', async () => {
   if (state.editing && state.draft?.dirty && !confirm('Log out and lose your unsaved map changes?')) return;
+  if (state.editing) stopEditing(true);   // confirmed: thrown away (a draft kept over a viewer's login stays)
   try { await api.post('/api/auth/logout', {}); } catch (e) { /* already logged out */ }
   await refreshMe();
 });
@@ -255,10 +273,10 @@ function setTool(tool) {
 }
 for (const b of document.querySelectorAll('.tool')) b.addEventListener('click', () => setTool(b.dataset.tool));
 
-function startEditing() {
+function startEditing(draft = null) {
   if (!canEdit() || !state.map) return;
   state.editing = true;
-  state.draft = new MapDraft(state.map);
+  state.draft = draft || new MapDraft(state.map);
   state.selected = null;
   state.problems = [];
   document.body.classList.add('editing');
@@ -1233,5 +1251,5 @@ window.addEventListener('beforeunload', (e) => {
   e.returnValue = '';   // older Chromium needs it set to show the prompt
 });
 
-window.tableside = { state, mapView }; // for the browser tests and for debugging in the console
+window.tableside = { state, mapView, hasUnsavedDraft }; // for the browser tests and for debugging in the console
 main();

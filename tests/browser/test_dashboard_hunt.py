@@ -365,3 +365,36 @@ def test_a_refused_set_position_gives_advice_about_the_position(page, service):
     text = page.text_content("#banner-text")
     assert "save again" not in text and "problems listed" not in text
     assert "keeps the position it had" in text and "Set position" in text
+
+
+def test_a_viewer_login_after_the_session_ended_keeps_the_draft_for_an_editor(page, service):
+    # "Your changes are kept in this page. Log in again": a tester logged in as a viewer in that
+    # dialog, and the draft was thrown away without a word.
+    t = active_map(service)["tables"][7]
+    new_r = round(t["radius"] + 0.03, 2)
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    form.locator("input[name=radius]").fill(str(new_r))
+    form.locator("button[type=submit]").click()
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    page.evaluate("() => fetch('/api/auth/logout', { method: 'POST' })")       # another tab
+    page.click("#save")
+    page.wait_for_selector("#login-dialog[open]", timeout=30000)
+    page.fill("#login-dialog input[name=name]", "vera")
+    page.fill("#login-dialog input[name=token]", service.tokens["vera"])
+    page.click("#login-dialog button[value=login]")
+    page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
+    page.wait_for_function("() => /cannot save map changes/.test(document.querySelector('#banner-title').textContent)")
+    assert "kept in this page" in page.text_content("#banner-text")
+    assert page.evaluate("() => window.tableside.hasUnsavedDraft()") is True
+    # The viewer logs out (nothing to confirm: the draft stays) and an editor logs in: it is back.
+    dialogs = []
+    page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+    page.click("#logout-button")
+    page.wait_for_selector("#login-button:not([hidden])")
+    login(page, "ed", service.tokens["ed"])
+    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    assert dialogs == []
+    assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
+    saved = next(x for x in active_map(service)["tables"] if x["number"] == t["number"])
+    assert saved["radius"] == pytest.approx(new_r)
