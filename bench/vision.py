@@ -54,12 +54,14 @@ def _pairs(n, seed):
 def _time_interleaved(steps, pairs, rounds: int = 3):
     """Per step: (median wall ms, median thread-CPU ms) per pair. Every pair runs every step back
     to back, round after round, so a shared machine's load falls on all steps alike; thread CPU
-    time (OpenCV held to one thread) is what each step itself costs, whoever else runs."""
+    time (OpenCV held to one thread) is what each step itself costs, whoever else runs. The steps'
+    order turns from pair to pair, so no step always runs on caches the one before it warmed."""
     wall = {name: [] for name, _fn, _sub in steps}
     cpu = {name: [] for name, _fn, _sub in steps}
-    for _ in range(rounds):
+    for k in range(rounds):
         for i, (left, right) in enumerate(pairs):
-            for name, fn, every in steps:
+            j = (i + k) % len(steps)
+            for name, fn, every in steps[j:] + steps[:j]:
                 if i % every:
                     continue
                 t0, c0 = time.perf_counter(), time.thread_time()
