@@ -22,7 +22,9 @@ TagUid = Annotated[str, StringConstraints(pattern=r"^[0-9a-fA-F]{2,32}$")]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    # strict: a JSON number is a number and nothing else is — true is not table 1 and "5.0" is not 5.0
+    # metres (as normalize_walls refuses "12"); an integer is still a valid float (1 metre).
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
 
 # -- tables ------------------------------------------------------------------------------------
@@ -100,7 +102,8 @@ class Pantry(Strict):
 
 # -- the whole map -----------------------------------------------------------------------------
 class MapImport(Strict):
-    name: Annotated[str, StringConstraints(min_length=1, max_length=200)] = "restaurant"
+    # Shown on the dashboard, in file names and logs: printable text, no control characters (NUL, newlines).
+    name: Annotated[str, StringConstraints(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f-\x9f]+$")] = "restaurant"
     sign_diameter: Annotated[float, Field(gt=0, le=2.0)] = 0.30
     tables: list[TableCreate] = []
     tags: list[TagCreate] = []
@@ -235,7 +238,7 @@ class Head(Strict):
 
 class RobotGeometry(BaseModel):
     """DESIGN.md's robot file (metres, base_link); other keys (calibration, map file names) are kept."""
-    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False, strict=True)
     wheel_radius: Annotated[float, Field(gt=0, le=1.0)]
     wheel_base: Annotated[float, Field(gt=0, le=3.0)]
     ticks_per_rev: Annotated[int, Field(gt=0, le=10_000_000)]

@@ -337,3 +337,11 @@ def test_pose_history_limit_keeps_the_newest_and_says_it_cut(svc):
     assert c.get("/api/robots/r1/poses").headers["x-truncated"] == "false"
     spec = c.get("/openapi.json").json()["paths"]["/api/robots/{robot_id}/poses"]["get"]
     assert "X-Truncated" in spec["responses"]["200"]["headers"] and "newest" in spec["description"]
+
+
+def test_robot_geometry_numbers_are_strict(svc):
+    import copy
+    body = {"geometry": copy.deepcopy(GEOMETRY)}
+    body["geometry"]["ticks_per_rev"] = "4096"
+    r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
+    assert r.status_code == 422 and "ticks_per_rev" in r.json()["detail"], r.text

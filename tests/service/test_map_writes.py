@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 
+import pytest
+
 from backend.store import maps as map_repo
 
 
@@ -87,3 +89,41 @@ def test_stacked_tags_are_refused_on_every_write_path_and_flagged_by_validate(sv
     # 30 mm apart is fine: from one tag side (28 mm) on, two tags lie flat side by side
     r = c.post("/api/tags", json={"uid": "ff01", "x": first["x"] - 0.03, "y": first["y"]}, headers=h)
     assert r.status_code == 201, r.text
+
+
+@pytest.mark.parametrize("change", [
+    lambda t: t.update(number=True),
+    lambda t: t.update(number="31"),
+    lambda t: t.update(number=31.0),
+    lambda t: t.update(x="5.0"),
+    lambda t: t.update(radius=False),
+])
+def test_numbers_are_json_numbers_not_strings_or_booleans(svc, change):
+    # Regression: the "Strict" schemas were lax: true became table 1, "5.0" became 5.0 m.
+    table = {"number": 31, "x": 5.0, "y": 7.0, "radius": 0.3, "sign_height": 1.2, "sign_yaw": 0}
+    change(table)
+    before = svc.snapshot()
+    r = svc.client.post("/api/tables", json=table, headers=svc.auth("editor"))
+    assert r.status_code == 422, r.text
+    assert svc.snapshot() == before
+    m = svc.client.get("/api/map").json()
+    m["tables"].append(table)
+    assert svc.client.post("/api/map/validate", json=m).json()["ok"] is False
+
+
+def test_an_integer_is_still_a_number_of_metres(svc):
+    r = svc.client.post("/api/tables", json={"number": 31, "x": 5, "y": 7, "radius": 0.3, "sign_height": 1,
+                                             "sign_yaw": 0}, headers=svc.auth("editor"))
+    assert r.status_code == 201 and r.json()["x"] == 5.0, r.text
+
+
+@pytest.mark.parametrize("name", ["é名🍜\u0000x", "two\nlines", "tab\there", "\u009b[31m"])
+def test_a_map_name_with_control_characters_is_refused(svc, name):
+    m = svc.client.get("/api/map").json()
+    m["name"] = name
+    before = svc.snapshot()
+    r = svc.client.put("/api/map", json=m, headers=svc.auth("editor"))
+    assert r.status_code == 422 and "name" in r.json()["detail"], r.text
+    assert svc.snapshot() == before
+    m["name"] = "é名🍜 Bistro"                       # any printable text is fine
+    assert svc.client.put("/api/map", json=m, headers=svc.auth("editor")).status_code == 200
