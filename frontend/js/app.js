@@ -410,7 +410,7 @@ function field(name, labelText, value, attrs = {}) {
   i.name = name;
   i.value = value ?? '';
   i.defaultValue = i.value;   // what was shown: an untouched field is told apart by it
-  for (const [k, v] of Object.entries({ type: 'number', step: '0.01', ...attrs })) i.setAttribute(k, v);
+  for (const [k, v] of Object.entries({ type: 'text', inputmode: 'decimal', ...attrs })) if (v != null) i.setAttribute(k, v);
   l.appendChild(i);
   return l;
 }
@@ -435,13 +435,13 @@ function renderSelectionForm() {
     form.dataset.table = String(t.number);
     form.append(
       Object.assign(document.createElement('h3'), { textContent: `Table ${t.number}` }),
-      field('number', 'Number', t.number, { step: '1', min: '1', max: '999', required: '' }),
+      field('number', 'Number', t.number, { inputmode: 'numeric', required: '' }),
       field('x', 'x (m)', t.x), field('y', 'y (m)', t.y),
-      field('radius', 'Radius (m)', t.radius, { min: '0.05' }),
-      field('sign_yaw', 'Sign faces (°)', Math.round((t.sign_yaw || 0) * DEG), { step: '1' }),
-      field('sign_height', 'Sign height (m)', t.sign_height, { min: '0' }),
-      field('sign_diameter', 'Sign diameter (m, blank = map default)', t.sign_diameter ?? '', { min: '0.05' }),
-      field('sign_colour', 'Colour on this map (display only; printed signs are always violet)', t.sign_colour ?? '', { type: 'text', step: null, placeholder: '#7a3cc8' }),
+      field('radius', 'Radius (m)', t.radius),
+      field('sign_yaw', 'Sign faces (°)', Math.round((t.sign_yaw || 0) * DEG)),
+      field('sign_height', 'Sign height (m)', t.sign_height),
+      field('sign_diameter', 'Sign diameter (m, blank = map default)', t.sign_diameter ?? ''),
+      field('sign_colour', 'Colour on this map (display only; printed signs are always violet)', t.sign_colour ?? '', { inputmode: null, placeholder: '#7a3cc8' }),
     );
   } else {
     const g = state.draft.tag(s.id);
@@ -449,7 +449,7 @@ function renderSelectionForm() {
     form.dataset.tag = g.uid;
     form.append(
       Object.assign(document.createElement('h3'), { textContent: `Tag ${g.uid}` }),
-      field('uid', 'UID (hex, as printed on the tag)', g.uid, { type: 'text', step: null, pattern: '[0-9A-Fa-f]{2,32}', required: '' }),
+      field('uid', 'UID (hex, as printed on the tag)', g.uid, { inputmode: null, pattern: '[0-9A-Fa-f]{2,32}', required: '' }),
       field('x', 'x (m)', g.x), field('y', 'y (m)', g.y),
     );
   }
@@ -483,7 +483,14 @@ function applyPendingEdits() {
 }
 
 // A blank field is not 0: Number('') is, and a cleared x moved a table to the origin.
-const typedNumber = (v) => (String(v ?? '').trim() === '' ? NaN : Number(v));
+// The fields are text inputs: a number input in Chromium read a typed "5,2" as 52 (a thousands
+// separator). Only a plain decimal number counts; a decimal comma gets its own advice.
+const PLAIN_NUMBER = /^[+-]?(\d+\.?\d*|\.\d+)$/;
+const typedNumber = (v) => { const t = String(v ?? '').trim(); return PLAIN_NUMBER.test(t) ? Number(t) : NaN; };
+const hasDecimalComma = (v) => /^\s*[+-]?\d*,\d+\s*$/.test(String(v ?? ''));
+const numberAdvice = (v, otherwise) => (hasDecimalComma(v) ? `Use a point for decimals: ${String(v).trim().replace(',', '.')}, not ${String(v).trim()}.` : otherwise);
+const FIELD_WORDS = { x: 'x', y: 'y', radius: 'Radius', sign_height: 'Sign height', sign_yaw: 'Sign direction', sign_diameter: 'Sign diameter',
+  sign_colour: 'Map colour', number: 'Number' };
 
 function applySelectionForm(form) {
   const s = state.selected;
@@ -491,7 +498,7 @@ function applySelectionForm(form) {
   clearFormErrors(form);
   const f = Object.fromEntries(new FormData(form));
   if (s.kind === 'table') {
-    const number = Number(f.number);
+    const number = typedNumber(f.number);
     if (!Number.isInteger(number) || number < 1 || number > 999) return formError(form, 'number', 'A table number is a whole number from 1 to 999.', 'Type the number printed on its sign.');
     if (f.sign_colour.trim() !== '' && !/^#[0-9a-fA-F]{6}$/.test(f.sign_colour.trim())) return formError(form, 'sign_colour', 'A map colour is written like #7a3cc8.', 'Leave it blank for the standard colour.');
     if (number !== s.id && state.draft.table(number)) return formError(form, 'number', `Table ${number} already exists.`, 'Pick another number, or renumber the other table first.');
@@ -505,9 +512,14 @@ function applySelectionForm(form) {
       sign_colour: f.sign_colour.trim() === '' ? null : f.sign_colour.trim(),
     };
     for (const k of ['x', 'y', 'radius', 'sign_height', 'sign_yaw']) {
-      if (!Number.isFinite(fields[k])) return formError(form, k, `"${k}" is not a number.`, 'Type a number (metres, or degrees for the sign).');
+      if (!Number.isFinite(fields[k])) return formError(form, k, `"${FIELD_WORDS[k]}" is not a number.`, numberAdvice(f[k], 'Type a number (metres, or degrees for the sign).'));
     }
-    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) return formError(form, 'sign_diameter', '"sign_diameter" is not a number.', 'Type the printed diameter in metres, or leave it blank.');
+    if (fields.sign_diameter !== null && !Number.isFinite(fields.sign_diameter)) return formError(form, 'sign_diameter', '"Sign diameter" is not a number.', numberAdvice(f.sign_diameter, 'Type the printed diameter in metres, or leave it blank.'));
+    // What the service would refuse in developer words ("Input should be greater than 0"), and an
+    // SVG circle cannot have a negative radius.
+    if (fields.radius <= 0) return formError(form, 'radius', 'A table\'s radius is more than 0 m.', 'Type half its width in metres, e.g. 0.45.');
+    if (fields.sign_height < 0) return formError(form, 'sign_height', 'A sign\'s height is 0 m or more.', 'Type the height of the sign\'s centre above the floor, in metres.');
+    if (fields.sign_diameter !== null && fields.sign_diameter <= 0) return formError(form, 'sign_diameter', 'A sign\'s diameter is more than 0 m.', 'Type the printed diameter in metres, or leave it blank.');
     state.draft.updateTable(s.id, fields);
     state.selected = { kind: 'table', id: number };
   } else {
@@ -515,7 +527,7 @@ function applySelectionForm(form) {
     if (!/^[0-9A-F]{2,32}$/.test(uid)) return formError(form, 'uid', 'A tag UID is hexadecimal (0-9, A-F).', 'Copy it from the tag or the reader.');
     if (uid !== s.id && state.draft.tag(uid)) return formError(form, 'uid', `Tag ${uid} is already on the map.`, 'Each tag can be placed only once.');
     const x = typedNumber(f.x), y = typedNumber(f.y);
-    if (!Number.isFinite(x) || !Number.isFinite(y)) return formError(form, Number.isFinite(x) ? 'y' : 'x', 'A tag needs x and y in metres.', 'Type both numbers; a blank field is not 0.');
+    if (!Number.isFinite(x) || !Number.isFinite(y)) return formError(form, Number.isFinite(x) ? 'y' : 'x', 'A tag needs x and y in metres.', numberAdvice(Number.isFinite(x) ? f.y : f.x, 'Type both numbers; a blank field is not 0.'));
     state.draft.updateTag(s.id, { uid, x, y });
     state.selected = { kind: 'tag', id: uid };
   }
@@ -640,7 +652,7 @@ function applyPantryForm(form) {
                    width: typedNumber(f.width), depth: typedNumber(f.depth) };
   if (!Object.values(fields).every(Number.isFinite) || fields.width <= 0 || fields.depth <= 0) {
     const bad = Object.entries(fields).find(([k, v]) => !Number.isFinite(v) || ((k === 'width' || k === 'depth') && v <= 0));
-    return formError(form, bad?.[0], 'The pantry needs a position and a positive width and depth.', 'Type numbers in metres.');
+    return formError(form, bad?.[0], 'The pantry needs a position and a positive width and depth.', numberAdvice(f[bad?.[0]], 'Type numbers in metres.'));
   }
   clearBanner('form');
   state.draft.updatePantry(fields);
@@ -652,14 +664,21 @@ function applyPantryForm(form) {
 
 function gridRequest() {
   const f = Object.fromEntries(new FormData($('#grid-form')));
-  return { x0: Number(f.x0), y0: Number(f.y0), x1: Number(f.x1), y1: Number(f.y1), spacing: Number(f.spacing) / 100 };
+  // A blank corner is not 0 (the preview showed 1540 tags from x = 0).
+  return { x0: typedNumber(f.x0), y0: typedNumber(f.y0), x1: typedNumber(f.x1), y1: typedNumber(f.y1), spacing: typedNumber(f.spacing) / 100 };
 }
 // The limits of POST /api/tags/grid (GridSpec's spacing, tags.MAX_GRID_TAGS): the preview says what
 // the server would refuse instead of showing nothing.
 const GRID_SPACING_M = [0.02, 5.0];
 const GRID_MAX_TAGS = 2000;
 function gridProblem(g) {
-  if (![g.x0, g.y0, g.x1, g.y1].every(Number.isFinite) || !(g.spacing > 0)) return ['The grid needs its corners and a spacing.', 'Type numbers; spacing in centimetres.'];
+  const gf = $('#grid-form');
+  clearFormErrors(gf);
+  const bad = ['x0', 'y0', 'x1', 'y1'].filter((k) => !Number.isFinite(g[k])).concat(g.spacing > 0 ? [] : ['spacing']);
+  if (bad.length) {
+    for (const k of bad) gf.elements[k].setAttribute('aria-invalid', 'true');
+    return ['The grid needs its four corners and a spacing.', numberAdvice(gf.elements[bad[0]].value, 'Type numbers (a blank corner is not 0); spacing in centimetres.')];
+  }
   if (g.spacing < GRID_SPACING_M[0] || g.spacing > GRID_SPACING_M[1]) return [`A spacing of ${(g.spacing * 100).toFixed(1)} cm is not allowed.`, 'Use 2 to 500 cm.'];
   const n = (Math.floor(Math.abs(g.x1 - g.x0) / g.spacing + 1e-9) + 1) * (Math.floor(Math.abs(g.y1 - g.y0) / g.spacing + 1e-9) + 1);
   if (n > GRID_MAX_TAGS) return [`That grid has ${n} tags, more than ${GRID_MAX_TAGS} at once.`, 'Use a larger spacing or a smaller area.'];
@@ -779,9 +798,9 @@ function buildRobotCard(r) {
     <details class="devs" open><summary>Devices</summary><ul class="devices"></ul></details>
     <details class="set-pose"><summary>Set its position by hand</summary>
       <form class="grid-form">
-        <label>x (m) <input name="x" type="number" step="0.01" required></label>
-        <label>y (m) <input name="y" type="number" step="0.01" required></label>
-        <label>heading (°) <input name="yaw" type="number" step="1" required></label>
+        <label>x (m) <input name="x" type="text" inputmode="decimal" required></label>
+        <label>y (m) <input name="y" type="text" inputmode="decimal" required></label>
+        <label>heading (°) <input name="yaw" type="text" inputmode="decimal" required></label>
         <div class="row"><button type="button" class="btn pick">Pick on map</button><button class="btn primary">Set position</button></div>
       </form>
     </details>`;
@@ -805,7 +824,10 @@ function buildRobotCard(r) {
   });
   form.addEventListener('submit', async (e) => {
     e.preventDefault();
-    const body = { x: Number(form.x.value), y: Number(form.y.value), yaw: Number(form.yaw.value) / DEG };
+    const body = { x: typedNumber(form.x.value), y: typedNumber(form.y.value), yaw: typedNumber(form.yaw.value) / DEG };
+    const bad = ['x', 'y', 'yaw'].find((k) => !Number.isFinite(typedNumber(form[k].value)));
+    clearFormErrors(form);
+    if (bad) { formError(form, bad, `Position not set: "${bad === 'yaw' ? 'heading' : bad}" is not a number.`, numberAdvice(form[bad].value, 'Type x and y in metres and the heading in degrees.')); return; }
     try {
       await api.post(`/api/robots/${encodeURIComponent(r.id)}/set-pose`, body);
       showBanner('ok', `${r.name}'s position set.`, 'It refines it at the next table sign.');

@@ -398,3 +398,40 @@ def test_a_viewer_login_after_the_session_ended_keeps_the_draft_for_an_editor(pa
     assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
     saved = next(x for x in active_map(service)["tables"] if x["number"] == t["number"])
     assert saved["radius"] == pytest.approx(new_r)
+
+
+def test_a_decimal_comma_and_a_negative_radius_are_refused_in_words(page, service):
+    # A tester typed "5,2" for x and got 52 (Chromium's number input reads a thousands separator),
+    # and a negative radius went to the map, where the SVG logged errors.
+    t = active_map(service)["tables"][8]
+    console = []
+    page.on("console", lambda msg: console.append(msg.text) if msg.type == "error" else None)
+    start_editing(page, service)
+    form = select_table(page, t["number"])
+    x = form.locator("input[name=x]")
+    x.fill("")
+    x.press_sequentially("5,2")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("() => /is not a number/.test(document.querySelector('#banner-title').textContent)")
+    assert "Use a point for decimals: 5.2, not 5,2." in page.text_content("#banner-text")
+    assert x.get_attribute("aria-invalid") == "true"
+    assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).x") == t["x"]
+    x.fill(str(t["x"]))
+    form.locator("input[name=radius]").fill("-0.3")
+    form.locator("button[type=submit]").click()
+    page.wait_for_function("() => /radius is more than 0/.test(document.querySelector('#banner-title').textContent)")
+    assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).radius") == t["radius"]
+    assert form.locator("input[name=radius]").get_attribute("aria-invalid") == "true"
+    assert not [c for c in console if "negative" in c], console
+
+
+def test_the_grid_preview_refuses_a_blank_corner(page, service):
+    # A tester's Preview took a blank corner as x = 0 and showed 1540 tags.
+    start_editing(page, service)
+    page.click("#pantry-details summary")
+    gf = page.locator("#grid-form")
+    gf.locator("input[name=x0]").fill("")
+    page.click("#grid-preview")
+    page.wait_for_function("() => /needs its four corners/.test(document.querySelector('#banner-title').textContent)")
+    assert gf.locator("input[name=x0]").get_attribute("aria-invalid") == "true"
+    assert page.locator("#map .layer-preview *").count() == 0
