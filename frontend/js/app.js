@@ -1185,9 +1185,15 @@ function showPreview(map, diff) {
   previewView.highlight(nums, uids);
 }
 
+const DIFF_FIELD_WORDS = { x: 'x', y: 'y', radius: 'radius', sign_yaw: 'sign direction', sign_height: 'sign height',
+  sign_diameter: 'sign diameter', sign_colour: 'map colour', number: 'number', uid: 'UID' };
 export function diffLines(d) {
   const out = [];
-  const show = (f, v) => (v == null ? 'none' : f === 'sign_yaw' || f === 'yaw' ? `${Math.round(Number(v) * DEG)}°` : fmt(v));
+  // With units and plain words: "x 6.45 → 6.75" said neither metres nor which way.
+  const METRES = new Set(['x', 'y', 'radius', 'sign_height', 'sign_diameter', 'width', 'depth']);
+  const show = (f, v) => (v == null ? 'none' : f === 'sign_yaw' || f === 'yaw' ? `${Math.round(Number(v) * DEG)}°`
+    : METRES.has(f) && Number.isFinite(Number(v)) ? `${Number(v).toFixed(2)} m` : fmt(v));
+  const name = (f) => DIFF_FIELD_WORDS[f] || f.replaceAll('_', ' ');
   for (const [kind, key, id] of [['table', 'tables', 'number'], ['tag', 'tags', 'uid']]) {
     const part = d?.[key] || {};
     const added = part.added || [], removed = part.removed || [];
@@ -1200,14 +1206,14 @@ export function diffLines(d) {
     }
     for (const x of part.changed || []) {
       const fields = x.fields || {};
-      const what = Object.entries(fields).map(([f, c]) => `${f.replaceAll('_', ' ')} ${show(f, c?.from)} → ${show(f, c?.to)}`).join(', ');
+      const what = Object.entries(fields).map(([f, c]) => `${name(f)} ${show(f, c?.from)} → ${show(f, c?.to)}`).join(', ');
       out.push(`change ${kind} ${x[id]}${what ? ` (${what})` : ''}`);
     }
   }
   if (d?.pantry) out.push(`move the pantry${d.pantry.to ? ` to (${fmt(d.pantry.to.x)}, ${fmt(d.pantry.to.y)}) m` : ''}`);
   if (d?.walls) out.push(`change the walls (${d.walls.from} → ${d.walls.to} segments)`);
   if (d?.name) out.push(`rename the map to "${d.name.to}"`);
-  if (d?.sign_diameter) out.push(`sign diameter ${fmt(d.sign_diameter.from)} → ${fmt(d.sign_diameter.to)} m`);
+  if (d?.sign_diameter) out.push(`sign diameter ${Number(d.sign_diameter.from).toFixed(2)} m → ${Number(d.sign_diameter.to).toFixed(2)} m`);
   return out;
 }
 

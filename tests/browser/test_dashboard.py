@@ -555,7 +555,7 @@ def test_history_shows_the_diff_and_rolls_back(page, service, artifacts_dir):
     row.click()
     page.wait_for_selector("#diff li")
     diff = page.text_content("#diff")
-    assert f"change table {t['number']}" in diff and "sign yaw" in diff
+    assert f"change table {t['number']}" in diff and "sign direction" in diff
     # The old version is drawn beside the diff, with the changed table ringed.
     page.wait_for_selector("#preview-map .change-ring")
     assert page.locator("#preview-map .table").count() == len(before["tables"])
@@ -717,5 +717,5 @@ def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
     assert out["engineSigns"] == "table sign: table 3, table 7 · → (2.50, 1.25) m"
     assert out["rej"] == "table sign: unknown number — read 31, not on the map (4 s ago)"
     assert out["diff"] == ["add table 20 at (1, 2) m", "remove table 3",
-                           "change table 5 (sign yaw 0° → 90°, x 1.50 → 2.25)", "add 9 tags"]
+                           "change table 5 (sign direction 0° → 90°, x 1.50 m → 2.25 m)", "add 9 tags"]
     assert out["words"] == "floor tag|wheels|something new"

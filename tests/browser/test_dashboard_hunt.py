@@ -435,3 +435,14 @@ def test_the_grid_preview_refuses_a_blank_corner(page, service):
     page.wait_for_function("() => /needs its four corners/.test(document.querySelector('#banner-title').textContent)")
     assert gf.locator("input[name=x0]").get_attribute("aria-invalid") == "true"
     assert page.locator("#map .layer-preview *").count() == 0
+
+
+def test_history_diff_lines_have_units(page, service):
+    # A tester read "x 6.45 → 6.75", "radius 0.500 → 0.400": no units, three decimals here, two elsewhere.
+    open_dashboard(page, service)
+    lines = page.evaluate("""async () => { const a = await import('/js/app.js');
+        return a.diffLines({tables: {added: [], removed: [], changed: [{number: 7, fields: {
+            x: {from: 6.45, to: 6.75}, radius: {from: 0.5, to: 0.4}, sign_height: {from: 1.3, to: 1.25}, sign_yaw: {from: 0, to: Math.PI}}}]},
+          tags: {added: [], removed: [], changed: [{uid: '04AB', fields: {y: {from: 2, to: 2.5}}}]}, pantry: null, walls: null}); }""")
+    assert lines == ["change table 7 (x 6.45 m → 6.75 m, radius 0.50 m → 0.40 m, sign height 1.30 m → 1.25 m, sign direction 0° → 180°)",
+                     "change tag 04AB (y 2.00 m → 2.50 m)"]
