@@ -103,8 +103,9 @@ def test_kill_minus_9_mid_burst_keeps_every_acknowledged_edit(db_with_editor, tm
                 for i in range(10_000):
                     if stop.is_set():
                         return
-                    tag = {"uid": f"C0{worker:02X}{i:06X}", "x": round(x0 + 0.01 * (i % 50), 3),
-                           "y": round(y0 + 0.01 * worker, 3)}
+                    # each tag its own spot, 3 cm from the next (closer than a tag's 28 mm they would be stacked)
+                    tag = {"uid": f"C0{worker:02X}{i:06X}", "x": round(x0 + 0.03 * (i % 50), 3),
+                           "y": round(y0 + 0.03 * (worker + 3 * (i // 50)), 3)}
                     try:
                         r = client.post("/api/tags", json=tag)
                     except httpx.HTTPError:
@@ -150,7 +151,9 @@ def test_kill_minus_9_mid_burst_keeps_every_acknowledged_edit(db_with_editor, tm
             got = again.get(f"/api/map/versions/{v['version']}")
             assert got.status_code == 200 and got.json()["tables"]
         # And the restarted service takes new edits on top.
-        r = again.post("/api/tags", json={"uid": "AF7E2000", "x": acked[0]["x"], "y": acked[0]["y"]},
+        # (a spot of its own: 10 cm before the burst's rows, whose tags are 3 cm apart)
+        r = again.post("/api/tags", json={"uid": "AF7E2000", "x": acked[0]["x"],
+                                          "y": round(min(g["y"] for g in acked) - 0.1, 3)},
                        headers=headers)
         assert r.status_code == 201, r.text
     assert integrity(db) == "ok"
@@ -172,7 +175,9 @@ def test_online_backup_while_the_service_writes(db_with_editor, tmp_path):
             with httpx.Client(base_url=server.base, headers={"Authorization": f"Bearer {token}"}, timeout=10) as c:
                 i = 0
                 while not stop.is_set():
-                    r = c.post("/api/tags", json={"uid": f"BA{i:06X}", "x": x0, "y": y0 + 0.001 * i})
+                    # a 3 cm grid: tags closer than their 28 mm would be stacked (refused)
+                    r = c.post("/api/tags", json={"uid": f"BA{i:06X}", "x": round(x0 + 0.03 * (i % 40), 3),
+                                                  "y": round(y0 + 0.03 * (i // 40), 3)})
                     assert r.status_code == 201, r.text
                     acked_before_backup.append(f"BA{i:06X}")
                     i += 1
