@@ -446,3 +446,15 @@ def test_history_diff_lines_have_units(page, service):
           tags: {added: [], removed: [], changed: [{uid: '04AB', fields: {y: {from: 2, to: 2.5}}}]}, pantry: null, walls: null}); }""")
     assert lines == ["change table 7 (x 6.45 m → 6.75 m, radius 0.50 m → 0.40 m, sign height 1.30 m → 1.25 m, sign direction 0° → 180°)",
                      "change tag 04AB (y 2.00 m → 2.50 m)"]
+
+
+def test_keyboard_focus_shows_a_clear_ring(page, service):
+    # A tester tabbed to "Fit": only 68 pixels changed (a 1 px ring on the button's 2 px border).
+    open_dashboard(page, service)
+    page.focus("#fit")
+    page.keyboard.press("Shift+Tab")
+    page.keyboard.press("Tab")   # keyboard focus: :focus-visible applies
+    ring = page.evaluate("""() => { const e = document.activeElement, c = getComputedStyle(e);
+        return { id: e.id, style: c.outlineStyle, width: parseFloat(c.outlineWidth), offset: parseFloat(c.outlineOffset) }; }""")
+    assert ring["id"] == "fit"
+    assert ring["style"] == "solid" and ring["width"] >= 3 and ring["offset"] >= 1, ring
