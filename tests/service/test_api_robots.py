@@ -345,3 +345,12 @@ def test_robot_geometry_numbers_are_strict(svc):
     body["geometry"]["ticks_per_rev"] = "4096"
     r = svc.client.put("/api/robots/w9", json=body, headers=svc.auth("admin"))
     assert r.status_code == 422 and "ticks_per_rev" in r.json()["detail"], r.text
+
+
+def test_a_stored_robot_that_is_not_running_says_so_instead_of_asking_for_a_set_pose(svc):
+    # Its /pose said "not localized yet ... POST set-pose", and that set-pose answered 503 "no running pipeline".
+    r = svc.client.put("/api/robots/w9", json={"geometry": GEOMETRY}, headers=svc.auth("admin"))
+    assert r.status_code == 200 and r.json()["running"] is False and r.json()["stored"]["calibration_stored"] is False
+    r = svc.client.get("/api/robots/w9/pose")
+    assert r.status_code == 503 and "not running" in r.json()["detail"] and "set-pose" not in r.json()["detail"]
+    assert "not localized" in svc.client.get("/api/robots/r1/pose").json()["detail"]    # a running one still asks
