@@ -116,7 +116,8 @@ def _check_calibration(text: str) -> None:
                         "robot (`serve --config`) uses, field by field (geometry, calibration, devices), what is "
                         "stored here — unless the configuration file changed that field since the last start: "
                         "then the file's value is used, and stored. A field the file does not give is always "
-                        "the stored one. `GET /api/robots/{robot_id}` shows what is stored (`geometry`, "
+                        "the stored one. A body without `calibration` keeps the stored calibration (`null` clears it). "
+                        "`GET /api/robots/{robot_id}` shows what is stored (`geometry`, "
                         "`stored.devices`, `stored.calibration_stored`). Simulated robots ignore it.")
 def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: FleetDep, who: Admin) -> dict:
     if not ROBOT_NAME.fullmatch(robot_id):
@@ -125,7 +126,11 @@ def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: F
     if body.calibration is not None:
         _check_calibration(body.calibration)
     with db.write() as conn:
-        robot_repo.upsert_robot(conn, robot_id, body.geometry.model_dump(), body.calibration, body.devices)
+        calibration = body.calibration
+        if "calibration" not in body.model_fields_set:     # left out: the stored one stays (null clears it)
+            stored = robot_repo.get_robot(conn, robot_id)
+            calibration = stored["calibration"] if stored else None
+        robot_repo.upsert_robot(conn, robot_id, body.geometry.model_dump(), calibration, body.devices)
     log.info("%s stored the configuration of robot %s", who["name"], robot_id)
     return get_robot(robot_id, db, bus, fleet, None)
 

@@ -354,3 +354,19 @@ def test_a_stored_robot_that_is_not_running_says_so_instead_of_asking_for_a_set_
     r = svc.client.get("/api/robots/w9/pose")
     assert r.status_code == 503 and "not running" in r.json()["detail"] and "set-pose" not in r.json()["detail"]
     assert "not localized" in svc.client.get("/api/robots/r1/pose").json()["detail"]    # a running one still asks
+
+
+def test_a_robot_put_without_a_calibration_keeps_the_stored_one(svc):
+    from backend.vision.calibration import StereoCalibration
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as tmp:
+        StereoCalibration.ideal().save(Path(tmp) / "c.yaml")
+        text = (Path(tmp) / "c.yaml").read_text()
+    h = svc.auth("admin")
+    assert svc.client.put("/api/robots/w9", json={"geometry": GEOMETRY, "calibration": text}, headers=h).status_code == 200
+    r = svc.client.put("/api/robots/w9", json={"geometry": {**GEOMETRY, "wheel_base": 0.31}}, headers=h)
+    assert r.status_code == 200 and r.json()["stored"]["calibration_stored"] is True
+    assert _robots_rows(svc)[0][2] == text
+    r = svc.client.put("/api/robots/w9", json={"geometry": GEOMETRY, "calibration": None}, headers=h)
+    assert r.json()["stored"]["calibration_stored"] is False
