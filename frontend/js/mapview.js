@@ -72,7 +72,8 @@ export class MapView {
     // The legend sits over the map's bottom edge; on a narrow screen it wraps to several lines,
     // so the map is fitted above it, not under it.
     const legend = this.svg.parentElement?.querySelector('.legend');
-    const bottom = legend && !legend.hidden ? box.bottom - legend.getBoundingClientRect().top + 8 : 30;
+    const shown = legend && !legend.hidden && legend.getClientRects().length > 0;   // CSS may hide it too
+    const bottom = shown ? box.bottom - legend.getBoundingClientRect().top + 8 : 30;
     this.view = fitView(mapBounds(this.map), w, h, 30, Math.max(30, top), Math.max(30, bottom));
     this.userMovedView = false;
     this.applyView();

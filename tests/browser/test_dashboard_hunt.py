@@ -458,3 +458,25 @@ def test_keyboard_focus_shows_a_clear_ring(page, service):
         return { id: e.id, style: c.outlineStyle, width: parseFloat(c.outlineWidth), offset: parseFloat(c.outlineOffset) }; }""")
     assert ring["id"] == "fit"
     assert ring["style"] == "solid" and ring["width"] >= 3 and ring["offset"] >= 1, ring
+
+
+def test_on_a_phone_the_editor_leaves_a_usable_map(browser, service):
+    # A tester edited on a 390 px phone: the tools took three rows, the legend two, and the
+    # restaurant was drawn about 145 px wide with table numbers running together.
+    m = active_map(service)
+    x0, _, x1, _ = wall_bounds(m)
+    ctx = browser.new_context(viewport={"width": 390, "height": 844}, has_touch=True, is_mobile=True)
+    page = ctx.new_page()
+    try:
+        start_editing(page, service)
+        drawn = page.evaluate("() => window.tableside.mapView.view.scale") * (x1 - x0)
+        assert drawn >= 0.75 * 390, f"the restaurant is drawn {drawn:.0f} px wide"
+        assert page.evaluate("() => document.documentElement.scrollWidth") <= 390, "no sideways page scroll"
+        # Every tool is still reachable (the row scrolls sideways) and works.
+        page.locator("#check").scroll_into_view_if_needed()
+        box = page.locator("#check").bounding_box()
+        assert box and box["x"] >= 0 and box["x"] + box["width"] <= 390
+        page.click("#check")
+        page.wait_for_function("() => /map is fine|problem/.test(document.querySelector('#banner-title').textContent)", timeout=30000)
+    finally:
+        ctx.close()
