@@ -279,27 +279,48 @@ def validate_map(map_file: Any) -> list[dict]:
 
 
 def _stacked_tags(tags: list[tuple[str, float, float]]) -> list[dict]:
-    """A problem for each pair of tags closer than MIN_TAG_SPACING (a grid of cells that size: only
-    neighbouring cells can hold such a pair, so 20,000 tags stay cheap)."""
-    cells: dict[tuple[int, int], list[int]] = {}
-    for i, (_, x, y) in enumerate(tags):
-        cells.setdefault((math.floor(x / MIN_TAG_SPACING), math.floor(y / MIN_TAG_SPACING)), []).append(i)
+    """A problem for each pair of tags closer than MIN_TAG_SPACING. Tags are binned in cells of that
+    size, so only a cell and its neighbours can hold such a pair: the candidate pairs come from five
+    neighbour offsets (half the 3 × 3 block, so each pair once) by searchsorted over the sorted cells,
+    all at once (20,000 tags in milliseconds; the point-by-point loop was a tenth of a second)."""
+    if len(tags) < 2:
+        return []
+    P = np.array([(x, y) for _, x, y in tags], float)
+    cells = np.floor(P / MIN_TAG_SPACING).astype(np.int64)
+    cells -= cells.min(axis=0) - 1                      # ≥ 1, so the offsets below stay ≥ 0
+    width = int(cells[:, 1].max()) + 2
+    keys = cells[:, 0] * width + cells[:, 1]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    firsts, seconds = [], []
+    for dx, dy in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):
+        target = keys + dx * width + dy
+        lo = np.searchsorted(sorted_keys, target, "left")
+        counts = np.searchsorted(sorted_keys, target, "right") - lo
+        total = int(counts.sum())
+        if not total:
+            continue
+        i = np.repeat(np.arange(len(P)), counts)
+        starts = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+        j = order[starts + np.arange(total)]
+        keep = j > i if (dx, dy) == (0, 0) else np.ones(total, bool)   # in one cell: each pair once, not itself
+        firsts.append(i[keep])
+        seconds.append(j[keep])
+    if not firsts:
+        return []
+    i, j = np.concatenate(firsts), np.concatenate(seconds)
+    d = np.hypot(P[i, 0] - P[j, 0], P[i, 1] - P[j, 1])
+    close = d < MIN_TAG_SPACING
     out = []
-    for i, (uid, x, y) in enumerate(tags):
-        cx, cy = math.floor(x / MIN_TAG_SPACING), math.floor(y / MIN_TAG_SPACING)
-        for j in (j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for j in cells.get((cx + dx, cy + dy), ())):
-            if j >= i:
-                continue
-            other, ox, oy = tags[j]
-            d = math.hypot(x - ox, y - oy)
-            if d < MIN_TAG_SPACING:
-                # named in uid order, so the same pair is the same problem however the list is ordered
-                first, second = sorted((other, uid), key=str.lower)
-                out.append(_problem("tag_overlap",
-                                    f"tags {first} and {second} are {d * 1000:.0f} mm apart: a tag is "
-                                    f"{TAG_SIZE * 1000:.0f} mm wide, so they would lie on each other; "
-                                    f"move one at least {MIN_TAG_SPACING * 1000:.0f} mm away or remove it",
-                                    tag=second, other=first))
+    for a, b, dist in sorted(zip(i[close].tolist(), j[close].tolist(), d[close].tolist()),
+                             key=lambda t: (max(t[0], t[1]), min(t[0], t[1]))):
+        # named in uid order, so the same pair is the same problem however the list is ordered
+        first, second = sorted((tags[a][0], tags[b][0]), key=str.lower)
+        out.append(_problem("tag_overlap",
+                            f"tags {first} and {second} are {dist * 1000:.0f} mm apart: a tag is "
+                            f"{TAG_SIZE * 1000:.0f} mm wide, so they would lie on each other; "
+                            f"move one at least {MIN_TAG_SPACING * 1000:.0f} mm away or remove it",
+                            tag=second, other=first))
     return out
 
 

@@ -179,3 +179,20 @@ def test_contains_all_is_contains_point_by_point(room_i, pts, on_walls):
     points = [(x, y) for x, y, _ in pts] + list(on_walls)        # points exactly on a wall too
     margins = [m for _, _, m in pts] + [0.0] * len(on_walls)
     assert room.contains_all(points, margins) == [room.contains(p, margin=m) for p, m in zip(points, margins)]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.3), st.floats(0.0, 0.3)), max_size=40),
+       st.sampled_from([0.0, 0.0275, 0.028, 0.0285]))
+def test_stacked_tags_are_exactly_the_pairs_closer_than_a_tag(points, snap):
+    # The vectorised cell search against every pair, on clusters dense enough to have many.
+    import math
+
+    from backend.store.validation import MIN_TAG_SPACING, _stacked_tags
+    if snap:
+        points = [(round(x / snap) * snap, round(y / snap) * snap) for x, y in points]
+    tags = [(f"{i:04x}", x, y) for i, (x, y) in enumerate(points)]
+    want = {tuple(sorted((a[0], b[0]))) for k, a in enumerate(tags) for b in tags[k + 1:]
+            if math.hypot(a[1] - b[1], a[2] - b[2]) < MIN_TAG_SPACING}
+    got = [(p["other"], p["tag"]) for p in _stacked_tags(tags)]
+    assert len(got) == len(set(got)) and set(got) == want
