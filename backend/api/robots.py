@@ -125,12 +125,18 @@ def put_robot(robot_id: str, body: RobotConfig, db: DbDep, bus: BusDep, fleet: F
     _check_devices(body.devices)
     if body.calibration is not None:
         _check_calibration(body.calibration)
+    geometry = body.geometry.model_dump()
+    try:   # what is stored must be servable back: prove it before anything is written
+        RobotDetail(id=robot_id, name=robot_id, mode="offline", pose=None, geometry=geometry,
+                    devices=body.devices, running=False).model_dump_json()
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise ApiError(422, f"this robot configuration could not be served back as JSON: {exc}") from None
     with db.write() as conn:
         calibration = body.calibration
         if "calibration" not in body.model_fields_set:     # left out: the stored one stays (null clears it)
             stored = robot_repo.get_robot(conn, robot_id)
             calibration = stored["calibration"] if stored else None
-        robot_repo.upsert_robot(conn, robot_id, body.geometry.model_dump(), calibration, body.devices)
+        robot_repo.upsert_robot(conn, robot_id, geometry, calibration, body.devices)
     log.info("%s stored the configuration of robot %s", who["name"], robot_id)
     return get_robot(robot_id, db, bus, fleet, None)
 

@@ -370,3 +370,16 @@ def test_a_robot_put_without_a_calibration_keeps_the_stored_one(svc):
     assert _robots_rows(svc)[0][2] == text
     r = svc.client.put("/api/robots/w9", json={"geometry": GEOMETRY, "calibration": None}, headers=h)
     assert r.json()["stored"]["calibration_stored"] is False
+
+
+def test_a_robot_configuration_that_cannot_be_served_back_is_refused_before_the_write(svc, monkeypatch):
+    # The second line of defence behind the depth bound: the answer is built (and serialised) before the write.
+    import json
+
+    from backend.api import schemas
+    monkeypatch.setattr(schemas, "FREE_FORM_MAX_DEPTH", 10_000)
+    body = '{"geometry": ' + json.dumps(GEOMETRY)[:-1] + ', "notes": ' + "[" * 500 + "]" * 500 + "}}"
+    before = _robots_rows(svc)
+    r = svc.client.put("/api/robots/deep", content=body, headers={**svc.auth("admin"), "content-type": "application/json"})
+    assert r.status_code == 422 and "served back" in r.json()["detail"], r.text[:300]
+    assert _robots_rows(svc) == before
