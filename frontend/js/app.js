@@ -157,11 +157,16 @@ $('#login-form').addEventListener('submit', async (e) => {
     }
     if (!state.map) await loadMap();
   } catch (err) {
+    // A 429 from the service already says how long to wait ("wait 4 s"): the generic "wait a
+    // minute" after it contradicted it.
     $('#login-error').textContent = err.status === 401 || err.status === 403
       ? 'That name and token do not match. Check the token you were given (it is case-sensitive).'
+      : err.status === 429 && /\bwait\b/i.test(err.message) ? `${err.message}.`
       : `${err.message}. ${err.advice || ''}`;
   }
 });
+// An old answer does not stay under what the person types next.
+$('#login-form').addEventListener('input', () => { $('#login-error').textContent = ''; });
 $('#logout-button').addEventListener('click', async () => {
   if (state.editing && state.draft?.dirty && !confirm('Log out and lose your unsaved map changes?')) return;
   if (state.editing) stopEditing(true);   // confirmed: thrown away (a draft kept over a viewer's login stays)

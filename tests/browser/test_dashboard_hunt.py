@@ -480,3 +480,19 @@ def test_on_a_phone_the_editor_leaves_a_usable_map(browser, service):
         page.wait_for_function("() => /map is fine|problem/.test(document.querySelector('#banner-title').textContent)", timeout=30000)
     finally:
         ctx.close()
+
+
+def test_the_login_rate_limit_says_one_waiting_time(page, service):
+    # "wait 4 s and try again ... Too many attempts. Wait a minute and try again."
+    open_dashboard(page, service)
+    page.route("**/api/auth/login", lambda route: route.fulfill(
+        status=429, content_type="application/json", body='{"detail": "too many failed logins for ed; wait 4 s and try again"}'))
+    page.click("#login-button")
+    page.fill("#login-dialog input[name=name]", "ed")
+    page.fill("#login-dialog input[name=token]", "wrong")
+    page.click("#login-dialog button[value=login]")
+    page.wait_for_function("() => document.querySelector('#login-error').textContent !== ''")
+    text = page.text_content("#login-error")
+    assert "wait 4 s" in text and "minute" not in text, text
+    page.fill("#login-dialog input[name=token]", "")
+    assert page.text_content("#login-error") == "", "the old answer goes once the person types"
