@@ -890,7 +890,7 @@ async function refreshDiagnostics() {
     const id = encodeURIComponent(r.id);
     try { const { data } = await api.get(`/api/robots/${id}/diagnostics`); r.diag = data; renderDiagnostics($('.diag', r.card), data, r.pose?.stamp); }
     catch (err) { $('.diag', r.card).textContent = err.status === 503 ? 'No fixes yet.' : `Not available: ${err.message}`; }
-    try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data, r.deviceEvents); }
+    try { const { data } = await api.get(`/api/robots/${id}/devices`); r.devices = data; renderDevices($('.devices', r.card), data, r.deviceEvents); renderHealth(); }
     catch (err) { $('.devices', r.card).replaceChildren(Object.assign(document.createElement('li'), { textContent: `Not available: ${err.message}` })); }
     refreshRobot(r.id);
   }
@@ -1238,16 +1238,37 @@ $('#activate').addEventListener('click', async () => {
 });
 
 // ---------------------------------------------------------------------------------------------
+// Why the service is degraded, where the staff look: top of the side panel. The service may say
+// "degraded" with no problems listed (a device not connected, say): then the devices the robot
+// cards know of that are not well are the reason shown (the badge's tooltip was empty).
+function renderHealth() {
+  const data = state.health;
+  if (!data) return;
+  let problems = Array.isArray(data.problems) ? data.problems.map(String) : [];
+  if (data.status !== 'ok' && problems.length === 0) {
+    for (const r of state.robots.values()) {
+      const devs = r.devices?.devices ?? r.devices;
+      if (!devs || typeof devs !== 'object' || Array.isArray(devs)) continue;
+      for (const [name, d] of Object.entries(devs)) {
+        if (d && typeof d === 'object' && !describeDevice(name, d).ok) {
+          problems.push(`${r.name}: ${String(name).replaceAll('_', ' ')} ${d.connected === false ? 'not connected' : 'not reporting'}`);
+        }
+      }
+    }
+    if (problems.length === 0) problems = ['The service reports a problem without naming it; the robot cards below list each device.'];
+  }
+  const box = $('#health-problems');
+  box.hidden = data.status === 'ok' && problems.length === 0;
+  $('ul', box).replaceChildren(...problems.map((p) => Object.assign(document.createElement('li'), { textContent: p })));
+  $('#connection').title = problems.join('\n');
+}
+
 async function health() {
   try {
     const { data } = await api.get('/api/health');
     clearBanner('network');
-    // Why the service is degraded, where the staff look: top of the side panel.
-    const problems = Array.isArray(data.problems) ? data.problems : [];
-    const box = $('#health-problems');
-    box.hidden = problems.length === 0;
-    $('ul', box).replaceChildren(...problems.map((p) => Object.assign(document.createElement('li'), { textContent: String(p) })));
-    $('#connection').title = problems.join('\n');
+    state.health = data;
+    renderHealth();
     if (state.ws?.readyState !== 1) setConnection(data.status === 'ok' ? 'polling' : 'degraded', data.status === 'ok' ? 'Connected' : 'Degraded');
     else if (data.status !== 'ok') setConnection('degraded', 'Live · degraded');
     else setConnection('live', 'Live');

@@ -496,3 +496,22 @@ def test_the_login_rate_limit_says_one_waiting_time(page, service):
     assert "wait 4 s" in text and "minute" not in text, text
     page.fill("#login-dialog input[name=token]", "")
     assert page.text_content("#login-error") == "", "the old answer goes once the person types"
+
+
+def test_a_degraded_service_without_a_stated_problem_names_the_device(page, service):
+    # The badge said "Live · degraded" with an empty tooltip and the attention box stayed hidden:
+    # /api/health said degraded with problems [], the cause (a gyro not connected) was in a card.
+    robots = service.get("/api/robots")
+    name = str((robots if isinstance(robots, list) else list(robots.values()))[0].get("name")
+               or (robots if isinstance(robots, list) else list(robots.values()))[0]["id"])
+    page.route("**/api/health", lambda route: route.fulfill(
+        status=200, content_type="application/json", body='{"status": "degraded", "problems": []}'))
+    page.route("**/api/robots/*/devices", lambda route: route.fulfill(
+        status=200, content_type="application/json",
+        body='{"devices": {"gyro": {"connected": false}, "wheels": {"connected": true, "last_seen": null}}, "running": true}'))
+    open_dashboard(page, service)
+    page.wait_for_selector("#health-problems:not([hidden]) li", timeout=30000)
+    page.wait_for_function("() => /gyro not connected/.test(document.querySelector('#health-problems').textContent)", timeout=30000)
+    assert f"{name}: gyro not connected" in page.text_content("#health-problems")
+    assert "wheels" not in page.text_content("#health-problems")
+    assert "gyro not connected" in page.get_attribute("#connection", "title")
