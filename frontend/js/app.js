@@ -689,12 +689,27 @@ function gridProblem(g) {
   if (n > GRID_MAX_TAGS) return [`That grid has ${n} tags, more than ${GRID_MAX_TAGS} at once.`, 'Use a larger spacing or a smaller area.'];
   return null;
 }
+// Grid points that land on a tag already on the map: two 2.8 cm tags cannot share a spot (the
+// default corners lay over the seeded pantry grid, and Generate stacked 266 tags on it).
+const TAG_SIZE_M = 0.028;
+function gridClashes(pts) {
+  const tags = state.draft?.map.tags || [];
+  const out = new Set();
+  pts.forEach(([x, y], i) => { if (tags.some((t) => Math.hypot(t.x - x, t.y - y) < TAG_SIZE_M)) out.add(i); });
+  return out;
+}
 $('#grid-preview').addEventListener('click', () => {
   const g = gridRequest();
   const problem = gridProblem(g);
   if (problem) { mapView.showPreviewPoints([]); showBanner('error', ...problem); return; }
   const pts = gridPoints(g.x0, g.y0, g.x1, g.y1, g.spacing);
-  mapView.showPreviewPoints(pts);
+  const clash = gridClashes(pts);
+  mapView.showPreviewPoints(pts, clash);
+  if (clash.size) {
+    showBanner('error', `${clash.size} of the ${pts.length} tags would land on tags already on the map (ringed in red).`,
+      'Move the corners off the existing grid; "Generate tags" refuses a grid that stacks tags.');
+    return;
+  }
   showBanner('info', `${pts.length} tags would be added.`, 'They are shown as hollow dots. Press "Generate tags" to add them as a new version.');
 });
 $('#grid-form').addEventListener('submit', async (e) => {
@@ -703,6 +718,14 @@ $('#grid-form').addEventListener('submit', async (e) => {
   const g = gridRequest();
   const problem = gridProblem(g);
   if (problem) { showBanner('error', ...problem); return; }
+  const pts = gridPoints(g.x0, g.y0, g.x1, g.y1, g.spacing);
+  const clash = gridClashes(pts);
+  if (clash.size) {
+    mapView.showPreviewPoints(pts, clash);
+    showBanner('error', `Not added: ${clash.size} of the ${pts.length} tags would land on tags already on the map (ringed in red).`,
+      'Move the corners off the existing grid, then generate again.');
+    return;
+  }
   try {
     const { data } = await api.post('/api/tags/grid', g, { ifMatch: state.draft.version });
     mapView.showPreviewPoints([]);

@@ -168,9 +168,13 @@ export class MapView {
     }
   }
 
-  showPreviewPoints(points) {
+  // `clashing`: indexes of points that land on a tag already on the map (drawn red and larger).
+  showPreviewPoints(points, clashing = new Set()) {
     this.layers.preview.replaceChildren();
-    for (const [x, y] of points || []) el('circle', { class: 'preview-tag', cx: x, cy: y, r: 0.05 }, this.layers.preview);
+    (points || []).forEach(([x, y], i) => {
+      const clash = clashing.has(i);
+      el('circle', { class: clash ? 'preview-tag clash' : 'preview-tag', cx: x, cy: y, r: clash ? 0.07 : 0.05 }, this.layers.preview);
+    });
   }
 
   // ---- robots -------------------------------------------------------------------------------

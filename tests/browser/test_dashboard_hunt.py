@@ -515,3 +515,23 @@ def test_a_degraded_service_without_a_stated_problem_names_the_device(page, serv
     assert f"{name}: gyro not connected" in page.text_content("#health-problems")
     assert "wheels" not in page.text_content("#health-problems")
     assert "gyro not connected" in page.get_attribute("#connection", "title")
+
+
+def test_a_tag_grid_over_existing_tags_is_shown_and_refused(page, service):
+    # The default grid corners lay over the seeded pantry grid: Generate stacked 266 tags on the
+    # 105 there, 49 spots holding two tags; the preview showed nothing of it.
+    m = active_map(service)
+    tag = m["tags"][len(m["tags"]) // 2]
+    start_editing(page, service)
+    page.click("#pantry-details summary")
+    gf = page.locator("#grid-form")
+    for name, value in (("x0", tag["x"] - 0.05), ("y0", tag["y"] - 0.05), ("x1", tag["x"] + 0.05), ("y1", tag["y"] + 0.05)):
+        gf.locator(f"input[name={name}]").fill(f"{value:.3f}")
+    gf.locator("input[name=spacing]").fill("5")
+    page.click("#grid-preview")
+    page.wait_for_function("() => /would land on tags already on the map/.test(document.querySelector('#banner-title').textContent)")
+    assert page.locator("#map .layer-preview .preview-tag.clash").count() >= 1
+    gf.locator("button.primary").click()
+    page.wait_for_function("() => /^Not added/.test(document.querySelector('#banner-title').textContent)")
+    assert active_map(service)["version"] == m["version"]
+    assert len(active_map(service)["tags"]) == len(m["tags"])
