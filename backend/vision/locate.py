@@ -19,7 +19,7 @@ blocks are independent, so this reads about 3 % more of the signs at 2–4 m
 (bench/reports/vision.md) for the cost of reading only the signs the left eye refused.
 
 The other eye's objection: a sign the left eye read is dropped when the right eye's view of it
-fits a one-digit variant better by the reader's margin (`ocr.other_eye_objects`); glare is
+fits a one-digit variant better (`ocr.other_eye_objects`); glare is
 view-dependent, and a stroke whitened to the paper's level in one eye is not in the other.
 """
 from __future__ import annotations

@@ -678,14 +678,18 @@ def second_look(first: "ReadDetails", second: "ReadDetails | None") -> int | Non
     return number if number is not None and number == first.whole else None
 
 
-OTHER_EYE_MARGIN = READ_MARGIN  # by how much the other eye must prefer a one-digit variant to overrule a reading
+# How much better the other eye's view must fit a one-digit variant than the number read for the
+# reading to be dropped (the relative margin t of `_whole_sign`, variant over number): 0, the eyes
+# disagree on which fits better. Calibration (seeds 7101, 0.5–6 m, 290 nominal and 211 harsh
+# correct left-eye reads): the highest t was −0.085; of 28 left-eye misreads under glare stronger
+# in the left eye than in the right (a hunt, seeds 500000–500699), 22 had t > 0 (20 of them ≥ 0.3).
+OTHER_EYE_MARGIN = 0.0
 
 
 def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first: "ReadDetails",
                       ellipse_center=None, warps=()) -> int | None:
     """A one-digit variant of the number `first` read that the other eye's view of the sign fits
-    better than that number by the reader's own relative margin (OTHER_EYE_MARGIN), or None when
-    the other eye does not object. The sign (`center`, `shape_matrix`, `ellipse_center`) is where
+    better than that number (by OTHER_EYE_MARGIN), or None when the other eye does not object. The sign (`center`, `shape_matrix`, `ellipse_center`) is where
     the first eye found it; `warps` are the hypotheses (3×3 affine) of how the other eye's image is
     related to it there (the disparity and its gradient over the sign's plane); the one that fits
     the number read best is judged.
@@ -715,6 +719,9 @@ def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first:
         if best is None or S[0] > best[0]:
             best = S
     t = (best[1:] - best[0]) / np.maximum(1.0 - T[1:] @ T[0], MARGIN_SIMILARITY_FLOOR)
+    # Only a view that reads as some sign may object: one the variant fits with the score a
+    # reading needs (λ). A view that fits nothing (the sign hidden from that eye, S 0.52) has no say.
+    t[best[1:] < required_score(first.radius_px)] = -np.inf
     k = int(np.argmax(t))
     return candidates[k + 1] if float(t[k]) >= OTHER_EYE_MARGIN else None
 

@@ -1,5 +1,5 @@
 """The other eye's objection: a sign the left eye read is not reported when the right eye's view of
-it fits a one-digit variant better by the reader's own margin (`ocr.other_eye_objects`).
+it fits a one-digit variant better (`ocr.other_eye_objects`): the eyes disagree.
 
 Glare is view-dependent. A highlight that whitens part of a stroke to the paper's level is
 invisible to the glare check (nothing is brighter than the paper) and turns 808 into a sure 803 in
