@@ -358,6 +358,30 @@ $('#discard').addEventListener('click', () => {
   if (state.draft?.dirty && !confirm('Throw away all unsaved changes?')) return;
   state.draft.reset(state.map); state.selected = null; state.problems = []; renderDraft();
 });
+// The map from the keyboard: tables (and tags while editing) take focus with Tab; Enter or Space
+// selects the focused one (its form opens, or its details are shown); arrow keys move the selected
+// item 5 cm (1 cm with Shift), Delete removes it. The map could only be used with a pointer.
+svg.addEventListener('keydown', (e) => {
+  const g = e.target.closest?.('.item');
+  if (!g) return;
+  const item = { kind: g.dataset.kind, id: g.dataset.kind === 'tag' ? g.dataset.uid : Number(g.dataset.number) };
+  state.keysToMap = true;
+  if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); mapView.hooks.onSelect(item); return; }
+  const step = e.shiftKey ? 0.01 : 0.05;
+  const arrows = { ArrowLeft: [-step, 0], ArrowRight: [step, 0], ArrowUp: [0, step], ArrowDown: [0, -step] };
+  const s = state.selected;
+  if (!state.editing || !arrows[e.key] || !s || s.kind !== item.kind || String(s.id) !== String(item.id)) return;
+  e.preventDefault();
+  const obj = s.kind === 'tag' ? state.draft.tag(s.id) : state.draft.table(s.id);
+  if (!obj) return;
+  const [dx, dy] = arrows[e.key];
+  const [x, y] = [obj.x + dx, obj.y + dy];
+  state.draft.change(() => (s.kind === 'tag' ? state.draft.moveTag(s.id, x, y) : state.draft.moveTable(s.id, x, y)), `move ${s.kind} ${s.id}`);
+  renderDraft();
+  scheduleValidate();
+});
+svg.addEventListener('focusin', () => { state.keysToMap = true; });
+
 document.addEventListener('keydown', (e) => {
   if (!state.editing || e.target.closest('input, textarea, select')) return;
   if ((e.ctrlKey || e.metaKey) && e.key.toLowerCase() === 'z') { e.preventDefault(); undoRedo(e.shiftKey ? 'redo' : 'undo'); }

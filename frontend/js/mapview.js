@@ -95,6 +95,9 @@ export class MapView {
   setMap(map, { selected = null, problems = [], editing = false } = {}) {
     const first = !this.map;
     this.map = map;
+    // Items are redrawn: keyboard focus on one of them moves to its new element afterwards.
+    const focused = this.svg.contains(document.activeElement) ? document.activeElement.closest?.('.item') : null;
+    const refocus = focused && { kind: focused.dataset.kind, id: focused.dataset.kind === 'tag' ? focused.dataset.uid : focused.dataset.number };
     for (const name of ['walls', 'pantry', 'tags', 'tables', 'problems']) this.layers[name].replaceChildren();
     for (const line of parseWalls(map.walls)) {
       el('polyline', { class: 'wall', points: line.map((p) => p.join(',')).join(' ') }, this.layers.walls);
@@ -106,7 +109,9 @@ export class MapView {
       label(g, map.pantry.x, map.pantry.y, 'Pantry', 'pantry-label');
     }
     for (const tag of map.tags || []) {
-      const g = el('g', { class: 'tag item', 'data-kind': 'tag', 'data-uid': tag.uid, transform: `translate(${tag.x} ${tag.y})` }, this.layers.tags);
+      // Keyboard: tags take focus while editing (105 of them in the tab order would bury the rest).
+      const g = el('g', { class: 'tag item', 'data-kind': 'tag', 'data-uid': tag.uid, transform: `translate(${tag.x} ${tag.y})`,
+                          tabindex: editing ? 0 : null, role: editing ? 'button' : null, 'aria-label': `Tag ${tag.uid}` }, this.layers.tags);
       if (selected?.kind === 'tag' && selected.id === tag.uid) g.classList.add('selected');
       el('circle', { class: 'hit', r: 0.05 }, g); // a finger-sized target around a 2.8 cm tag (CSS grows it)
       el('rect', { x: -0.014, y: -0.014, width: 0.028, height: 0.028 }, g); // 2.8 cm tags
@@ -117,7 +122,8 @@ export class MapView {
     const isSel = (t) => selected?.kind === 'table' && selected.id === t.number;
     const tables = [...(map.tables || [])].sort((a, b) => isSel(a) - isSel(b));
     for (const t of tables) {
-      const g = el('g', { class: 'table item', 'data-kind': 'table', 'data-number': t.number, transform: `translate(${t.x} ${t.y})` }, this.layers.tables);
+      const g = el('g', { class: 'table item', 'data-kind': 'table', 'data-number': t.number, transform: `translate(${t.x} ${t.y})`,
+                          tabindex: 0, role: 'button', 'aria-label': `Table ${t.number}` }, this.layers.tables);
       if (selected?.kind === 'table' && selected.id === t.number) g.classList.add('selected');
       el('circle', { class: 'table-top', r: t.radius || 0.4 }, g);
       // The double-sided sign faces along sign_yaw and its opposite: a wedge on the rim for each
@@ -137,6 +143,10 @@ export class MapView {
       el('title', {}, g).textContent = `Table ${t.number}: (${t.x.toFixed(2)}, ${t.y.toFixed(2)}) m, sign facing ${Math.round(yaw * DEG)}°`;
     }
     this.showProblems(problems);
+    if (refocus) {
+      const sel = refocus.kind === 'tag' ? `.tag[data-uid="${CSS.escape(refocus.id)}"]` : `.table[data-number="${CSS.escape(refocus.id)}"]`;
+      this.layers[refocus.kind === 'tag' ? 'tags' : 'tables'].querySelector(sel)?.focus({ preventScroll: true });
+    }
     // Never under a person's finger or during an edit: the table would run away from the cursor.
     if (first || (!this.userMovedView && !editing && !this.gesture)) this.fit();
   }

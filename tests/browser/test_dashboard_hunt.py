@@ -535,3 +535,25 @@ def test_a_tag_grid_over_existing_tags_is_shown_and_refused(page, service):
     page.wait_for_function("() => /^Not added/.test(document.querySelector('#banner-title').textContent)")
     assert active_map(service)["version"] == m["version"]
     assert len(active_map(service)["tags"]) == len(m["tags"])
+
+
+def test_tables_can_be_selected_moved_and_deleted_from_the_keyboard(page, service):
+    # A tester found no map item reachable with Tab: with the keyboard one could not select, move
+    # or delete a table.
+    t = active_map(service)["tables"][9]
+    start_editing(page, service)
+    sel = f"#map .table[data-number='{t['number']}']"
+    assert page.get_attribute(sel, "tabindex") == "0"
+    page.focus(sel)
+    page.keyboard.press("Enter")
+    page.locator(f"#selection-form form[data-table='{t['number']}']").wait_for()
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("Shift+ArrowUp")
+    moved = page.evaluate(f"() => window.tableside.state.draft.table({t['number']})")
+    assert moved["x"] == pytest.approx(t["x"] + 0.10) and moved["y"] == pytest.approx(t["y"] + 0.01)
+    assert page.evaluate("() => document.activeElement.dataset.number") == str(t["number"]), "focus stays on the table"
+    page.keyboard.press("Delete")
+    assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']})") is None
+    page.keyboard.press("Control+z")
+    assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).x") == pytest.approx(t["x"] + 0.10)
