@@ -425,11 +425,12 @@ function renderDraft() {
   $('#draft-status').textContent = changes.length ? `Unsaved: ${changes.join('; ')}.` : 'No changes yet. Drag a table to move it, use its round handle to turn it, or pick a tool above.';
   $('#undo').disabled = d.undoStack.length === 0;
   $('#redo').disabled = d.redoStack.length === 0;
-  $('#save').disabled = !d.dirty;
   $('#draft-problems').replaceChildren(...state.problems.map((p) => {
     const li = document.createElement('li'); li.textContent = problemText(p); return li;
   }));
   renderSelectionForm();
+  // A value typed but not applied counts: a check's answer re-rendering the draft disabled Save under it.
+  $('#save').disabled = !d.dirty && !formHasPendingEdits($('#selection-form form')) && !formHasPendingEdits($('#pantry-form'));
 }
 
 function field(name, labelText, value, attrs = {}) {

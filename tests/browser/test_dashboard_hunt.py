@@ -6,10 +6,12 @@ Each test reads the current map over REST first, so the order of the tests does 
 from __future__ import annotations
 
 import re
+import time
 
 import pytest
 
-from dashboard_helpers import drag, element_centre, free_spot, login, open_dashboard, wait_for_settled_view, wall_bounds, world_to_client
+from dashboard_helpers import (count_check_answers, element_centre, free_spot, hold_first_check, login, open_dashboard,
+                               wait_for_settled_view, wall_bounds, world_to_client)
 
 pytestmark = pytest.mark.browser
 
@@ -87,9 +89,17 @@ def test_a_typed_value_not_applied_is_saved_not_dropped(page, service):
     m = active_map(service)
     t = m["tables"][1]
     new_r = round(t["radius"] - 0.03, 2)
+    count_check_answers(page)
+    held = hold_first_check(page)
     start_editing(page, service)
-    form = select_table(page, t["number"])
+    form = select_table(page, t["number"])       # a map check goes out: held until the value is typed
     form.locator("input[name=radius]").fill(str(new_r))
+    deadline = time.monotonic() + 30
+    while not held:
+        assert time.monotonic() < deadline, "the map check never went out"
+        page.wait_for_timeout(50)
+    held[0].continue_()
+    page.wait_for_function("() => window.__validated >= 1", timeout=30000)   # its answer re-rendered the draft
     assert page.is_enabled("#save"), "a typed value is an edit that can be saved"
     assert save_and_wait(page).startswith("Saved"), page.text_content("#banner")
     saved = next(x for x in active_map(service)["tables"] if x["number"] == t["number"])
