@@ -193,8 +193,8 @@ export class MapDraft {
           next.set(n, { ...m, number: n });
         } else {
           // One physical tag has one place: both placed it; mine is kept and named.
-          next.set(m[id], mergeFields(`${label} ${m[id]}`, {}, m, t));
-          conflicts.push(`${label} ${m[id]}: you both added it, at different places (yours is kept)`);
+          next.set(m[id], m);
+          conflicts.push(`${label} ${m[id]}: you both added it, at different places (yours is kept; theirs was at (${round(t.x, 2)}, ${round(t.y, 2)}) m)`);
         }
       }
       theirs[key] = [...next.values()];

@@ -567,3 +567,12 @@ def test_tables_can_be_selected_moved_and_deleted_from_the_keyboard(page, servic
     assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']})") is None
     page.keyboard.press("Control+z")
     assert page.evaluate(f"() => window.tableside.state.draft.table({t['number']}).x") == pytest.approx(t["x"] + 0.10)
+
+
+def test_carrying_changes_over_names_a_tag_both_placed_once(page, service):
+    open_dashboard(page, service)
+    base = {"version": 1, "tables": [], "tags": [], "pantry": None}
+    theirs = {**base, "version": 2, "tags": [{"uid": "04AB", "x": 1.0, "y": 1.0}]}
+    out = page.evaluate(REBASE_JS, [base, [["addTag", 2.0, 2.0, "04AB"]], theirs])
+    assert out["map"]["tags"] == [{"uid": "04AB", "x": 2.0, "y": 2.0}]
+    assert out["conflicts"] == ["tag 04AB: you both added it, at different places (yours is kept; theirs was at (1, 1) m)"]
