@@ -329,7 +329,7 @@ def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.
 
     A sign large enough to be read through its projective view (`ocr.sign_homography`, which knows
     which side of the sign is nearer) has one exact map: the homography's third coordinate is the
-    depth, so d = d₀·w(centre)/w(x), i.e. H_right = H − d₀·H₂₂·e_x·e₃ᵀ. Affine ones always: a sign
+    depth, so d = d₀·w(centre)/w(x), i.e. H_right = H − d₀·H₂₂·e_x·e₃ᵀ. Affine ones otherwise: a sign
     turned by θ has its depth change along the ellipse's minor axis m, and d = f·b/Z by
     (d/f)·tan θ per pixel along m (0.15 at 1 m and 52°: 7 px across a 49 px sign); whether it
     nears or recedes along m the ellipse cannot tell, so both signs (one for a facing sign)."""
@@ -342,14 +342,15 @@ def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.
     minor = (math.cos(phi), math.sin(phi))
     slope = (disparity / fx) * math.sqrt(max(a * a / (b * b) - 1.0, 0.0))
     cx, cy = det.center_px
-    out = []
     ec = getattr(det, "ellipse_center_px", None)
     if ec is not None and det.radius_px >= PROJECTIVE_MIN_RADIUS_PX:
         H = sign_homography(det.center_px, S, ec)
         W = np.eye(3)
         W[0] -= disparity * np.linalg.inv(H / H[2, 2])[2]
-        out.append(W)
-    for sign in ((1.0, -1.0) if slope > 1e-3 else (0.0,)):
+        return [W]
+    out = []
+    # one hypothesis when the gradient moves the sign's edge by under a third of a pixel
+    for sign in ((1.0, -1.0) if slope * det.radius_px > 0.3 else (0.0,)):
         gx, gy = sign * slope * minor[0], sign * slope * minor[1]
         out.append(np.array([[1.0 - gx, -gy, gx * cx + gy * cy - disparity], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     return out
