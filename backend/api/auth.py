@@ -23,7 +23,7 @@ def login(body: Login, request: Request, db: DbDep, settings: SettingsDep, respo
     if wait:   # checked before the token, so a guesser learns nothing while throttled
         log.warning("throttled a login for %r from %s", body.name, address)
         raise ApiError(429, f"too many failed logins for this name or from this address; wait {wait} s and try "
-                            f"again with the right token (an admin can issue a new one: tableside user add)",
+                            f"again with the right token (if you lost yours, ask a manager for a new one)",
                        headers={"Retry-After": str(wait)}, retry_after_s=wait)
     with db.read() as conn:
         user = user_repo.user_for_token(conn, body.token, name=body.name)
