@@ -55,13 +55,15 @@ def _time_interleaved(steps, pairs, rounds: int = 3):
     """Per step: (median wall ms, median thread-CPU ms) per pair. Every pair runs every step back
     to back, round after round, so a shared machine's load falls on all steps alike; thread CPU
     time (OpenCV held to one thread) is what each step itself costs, whoever else runs. The steps'
-    order turns from pair to pair, so no step always runs on caches the one before it warmed."""
+    order is shuffled for every pair (seeded), so no step always runs on caches a similar step
+    before it warmed (turning the order would keep each step's neighbours)."""
     wall = {name: [] for name, _fn, _sub in steps}
     cpu = {name: [] for name, _fn, _sub in steps}
-    for k in range(rounds):
+    order_rng = np.random.default_rng(0)
+    for _k in range(rounds):
         for i, (left, right) in enumerate(pairs):
-            j = (i + k) % len(steps)
-            for name, fn, every in steps[j:] + steps[:j]:
+            for s in order_rng.permutation(len(steps)):
+                name, fn, every = steps[s]
                 if i % every:
                     continue
                 t0, c0 = time.perf_counter(), time.thread_time()
