@@ -39,14 +39,19 @@ def banner_title(page) -> str:
     return page.text_content("#banner-title") or ""
 
 
-def test_reloading_with_an_unsaved_draft_asks_first(page, service):
-    # A tester applied a change and reloaded: no prompt, and the draft was gone.
+def apply_a_radius_change(page, service) -> None:
+    """Start editing and apply a 2 cm larger radius to the first table: an unsaved draft."""
     t = active_map(service)["tables"][0]
     start_editing(page, service)
     form = select_table(page, t["number"])
     form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.02, 2)))
     form.locator("button[type=submit]").click()
     page.wait_for_selector("#draft-status:has-text('Unsaved')")
+
+
+def test_reloading_with_an_unsaved_draft_asks_first(page, service):
+    # A tester applied a change and reloaded: no prompt, and the draft was gone.
+    apply_a_radius_change(page, service)
     dialogs = []
 
     def on_dialog(d):
@@ -60,12 +65,7 @@ def test_reloading_with_an_unsaved_draft_asks_first(page, service):
 
 
 def test_no_prompt_once_the_draft_is_back_to_the_saved_map(page, service):
-    t = active_map(service)["tables"][0]
-    start_editing(page, service)
-    form = select_table(page, t["number"])
-    form.locator("input[name=radius]").fill(str(round(t["radius"] + 0.02, 2)))
-    form.locator("button[type=submit]").click()
-    page.wait_for_selector("#draft-status:has-text('Unsaved')")
+    apply_a_radius_change(page, service)
     page.click("#undo")
     page.wait_for_selector("#draft-status:has-text('No changes')")
     dialogs = []
