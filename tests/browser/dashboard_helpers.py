@@ -95,12 +95,17 @@ def open_dashboard(page, service) -> None:
         raise AssertionError(f"the dashboard did not start; errors in the page: {getattr(page, 'js_errors', '?')}") from exc
 
 
-def login(page, name: str, token: str) -> None:
-    page.click("#login-button")
+def answer_login_dialog(page, name: str, token: str, timeout_ms: int = 30000) -> None:
+    """Fill the open login dialog, log in, and wait until the page says who is logged in."""
     page.fill("#login-dialog input[name=name]", name)
     page.fill("#login-dialog input[name=token]", token)
     page.click("#login-dialog button[value=login]")
-    page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
+    page.wait_for_selector("#logout-button:not([hidden])", timeout=timeout_ms)
+
+
+def login(page, name: str, token: str) -> None:
+    page.click("#login-button")
+    answer_login_dialog(page, name, token)
     # The welcome message would cover part of the panel for a few seconds (it may have gone already).
     page.evaluate("() => { document.querySelector('#banner').hidden = true; }")
 

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from dashboard_helpers import (count_check_answers, element_centre, free_spot, hold_first_check, login, open_dashboard,
-                               wait_for_settled_view, wall_bounds, world_to_client)
+from dashboard_helpers import (answer_login_dialog, count_check_answers, element_centre, free_spot, hold_first_check,
+                               login, open_dashboard, wait_for_settled_view, wall_bounds, world_to_client)
 
 pytestmark = pytest.mark.browser
 
@@ -390,10 +390,7 @@ def test_a_viewer_login_after_the_session_ended_keeps_the_draft_for_an_editor(pa
     page.evaluate("() => fetch('/api/auth/logout', { method: 'POST' })")       # another tab
     page.click("#save")
     page.wait_for_selector("#login-dialog[open]", timeout=30000)
-    page.fill("#login-dialog input[name=name]", "vera")
-    page.fill("#login-dialog input[name=token]", service.tokens["vera"])
-    page.click("#login-dialog button[value=login]")
-    page.wait_for_selector("#logout-button:not([hidden])", timeout=30000)
+    answer_login_dialog(page, "vera", service.tokens["vera"])
     page.wait_for_function("() => /cannot save map changes/.test(document.querySelector('#banner-title').textContent)")
     assert "kept in this page" in page.text_content("#banner-text")
     assert page.evaluate("() => window.tableside.hasUnsavedDraft()") is True

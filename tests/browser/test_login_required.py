@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dashboard_helpers import count_check_answers, hold_first_check
+from dashboard_helpers import answer_login_dialog, count_check_answers, hold_first_check
 from dashboard_service import running_service
 
 pytestmark = pytest.mark.browser
@@ -54,10 +54,7 @@ def test_a_late_refusal_from_before_a_new_login_does_not_log_the_page_out_again(
     try:
         page.goto(closed_service.base + "/")
         page.wait_for_selector("#login-dialog[open]", timeout=20000)
-        page.fill("#login-dialog input[name=name]", "ed")
-        page.fill("#login-dialog input[name=token]", closed_service.tokens["ed"])
-        page.click("#login-dialog button[value=login]")
-        page.wait_for_selector("#logout-button:not([hidden])", timeout=20000)
+        answer_login_dialog(page, "ed", closed_service.tokens["ed"], timeout_ms=20000)
         page.click("#edit-toggle")
         page.wait_for_selector("#edit-tools:not([hidden])")
         held = hold_first_check(page)
