@@ -86,7 +86,9 @@ class TagGrid(Strict):
     y0: Metres
     x1: Metres
     y1: Metres
-    spacing: Annotated[float, Field(ge=0.02, le=5.0)]
+    # no closer than one tag's side (rfid.TAG_SIZE, 28 mm): closer tags would lie on each other,
+    # which map validation refuses (tag_overlap)
+    spacing: Annotated[float, Field(ge=0.028, le=5.0)]
     relative_to_pantry: bool = False
     uid_prefix: Annotated[str, StringConstraints(pattern=r"^[0-9a-fA-F]{0,24}$")] = "7a"
 

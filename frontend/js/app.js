@@ -699,7 +699,7 @@ function gridRequest() {
 }
 // The limits of POST /api/tags/grid (GridSpec's spacing, tags.MAX_GRID_TAGS): the preview says what
 // the server would refuse instead of showing nothing.
-const GRID_SPACING_M = [0.02, 5.0];
+const GRID_SPACING_M = [0.028, 5.0];
 const GRID_MAX_TAGS = 2000;
 function gridProblem(g) {
   const gf = $('#grid-form');
@@ -709,7 +709,7 @@ function gridProblem(g) {
     for (const k of bad) gf.elements[k].setAttribute('aria-invalid', 'true');
     return ['The grid needs its four corners and a spacing.', numberAdvice(gf.elements[bad[0]].value, 'Type numbers (a blank corner is not 0); spacing in centimetres.')];
   }
-  if (g.spacing < GRID_SPACING_M[0] || g.spacing > GRID_SPACING_M[1]) return [`A spacing of ${(g.spacing * 100).toFixed(1)} cm is not allowed.`, 'Use 2 to 500 cm.'];
+  if (g.spacing < GRID_SPACING_M[0] || g.spacing > GRID_SPACING_M[1]) return [`A spacing of ${(g.spacing * 100).toFixed(1)} cm is not allowed.`, 'Use 2.8 to 500 cm (no closer than one tag).'];
   const n = (Math.floor(Math.abs(g.x1 - g.x0) / g.spacing + 1e-9) + 1) * (Math.floor(Math.abs(g.y1 - g.y0) / g.spacing + 1e-9) + 1);
   if (n > GRID_MAX_TAGS) return [`That grid has ${n} tags, more than ${GRID_MAX_TAGS} at once.`, 'Use a larger spacing or a smaller area.'];
   return null;

@@ -525,7 +525,10 @@ def test_tags_one_by_one_and_the_pantry_grid(page, service):
     # Too dense first: the preview says what the server would refuse, rather than "0 tags".
     grid.locator("input[name=x1]").fill(f"{gx + 2.0:.3f}")
     grid.locator("input[name=y1]").fill(f"{gy + 2.0:.3f}")
-    grid.locator("input[name=spacing]").fill("2")
+    grid.locator("input[name=spacing]").fill("2")   # closer than a tag's side (2.8 cm): refused as such
+    page.click("#grid-preview")
+    assert "2.0 cm is not allowed" in page.text_content("#banner-title"), page.text_content("#banner")
+    grid.locator("input[name=spacing]").fill("3")
     page.click("#grid-preview")
     assert "more than 2000" in page.text_content("#banner-title"), page.text_content("#banner")
     assert page.locator("#map .preview-tag").count() == 0

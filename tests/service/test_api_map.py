@@ -244,6 +244,11 @@ def test_tags_crud_grid_and_validation(svc):
     assert svc.snapshot() == before
     r = c.post("/api/tags/grid", json={"x0": 0, "y0": 0, "x1": 11, "y1": 7, "spacing": 0.02}, headers=h)
     assert r.status_code == 422 and "spacing" in r.json()["detail"]
+    # closer than one tag's side: the tags would lie on each other, refused by the schema, not by a
+    # map problem after the grid was made
+    r = c.post("/api/tags/grid", json={"x0": 1, "y0": 1, "x1": 1.1, "y1": 1.1, "spacing": 0.025}, headers=h)
+    assert r.status_code == 422 and "spacing" in r.json()["detail"] and "0.028" in r.json()["detail"]
+    assert svc.snapshot() == before
 
 
 def test_pantry_get_put(svc):
