@@ -87,13 +87,19 @@ def test_a_configured_map_file_is_imported_into_an_empty_database(tmp_path):
         assert c.get("/api/map/versions").json()[0]["author"] == "import"
 
 
-def test_hardware_robot_with_a_dead_device_is_a_warning_not_a_crash(tmp_path):
+def _hardware_robot(tmp_path, **wheels) -> dict:
+    """A robot geometry (the paper's reader layout, a 1.1 m head) with these wheel values, and an
+    ideal stereo calibration saved beside it as calib.yaml."""
     pytest.importorskip("backend.pipeline")
     calibration = pytest.importorskip("backend.vision.calibration")
     calibration.StereoCalibration.ideal().save(tmp_path / "calib.yaml")
-    geometry = {"wheel_radius": 0.05, "wheel_base": 0.3, "ticks_per_rev": 4096,
-                "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
-                "head": {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}, "calibration": "calib.yaml"}
+    return {**wheels, "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
+            "head": {"base_to_pan": [0, 0, 1.1], "pan_to_camera": [0.05, 0.06, 0.05]}}
+
+
+def test_hardware_robot_with_a_dead_device_is_a_warning_not_a_crash(tmp_path):
+    geometry = {**_hardware_robot(tmp_path, wheel_radius=0.05, wheel_base=0.3, ticks_per_rev=4096),
+                "calibration": "calib.yaml"}
     robots = [{"name": "w1", "geometry": geometry, "calibration": "calib.yaml", "_base": str(tmp_path),
                "devices": {"gyro": {"url": str(tmp_path / "no-such-tty")}}},
               {"name": "w2", "geometry": geometry, "calibration": "missing.yaml", "_base": str(tmp_path),
@@ -184,15 +190,10 @@ def _robot_row(db_path, name):
 def test_a_robot_configuration_stored_over_the_api_survives_a_restart_and_is_used(tmp_path):
     # Regression: PUT /api/robots/{id} promised "used at the next start", but the next start overwrote the row
     # from the configuration file (calibration NULL, devices replaced) and nothing read what was stored.
-    pytest.importorskip("backend.pipeline")
-    calibration = pytest.importorskip("backend.vision.calibration")
     from backend.store import users as user_repo
     from backend.store.db import Database
 
-    calibration.StereoCalibration.ideal().save(tmp_path / "calib.yaml")
-    geometry = {"wheel_radius": 0.0635, "wheel_base": 0.392, "ticks_per_rev": 2048,
-                "rfid_readers": {"left": [0.11951, 0.045], "middle": [0.14951, 0.0], "right": [0.11951, -0.045]},
-                "head": {"base_to_pan": [0, 0, 1.12], "pan_to_camera": [0.05, 0.06, 0.05]}}
+    geometry = _hardware_robot(tmp_path, wheel_radius=0.0635, wheel_base=0.392, ticks_per_rev=2048)
     robot = {"name": "hw1", "geometry": geometry, "calibration": "calib.yaml", "devices": {}}
     db = Database(tmp_path / "hw.db")
     db.migrate()
@@ -200,7 +201,7 @@ def test_a_robot_configuration_stored_over_the_api_survives_a_restart_and_is_use
         token = user_repo.add_user(conn, "boss", "admin")
     db.close()
     admin = {"Authorization": f"Bearer {token}"}
-    stored_calib = calibration.StereoCalibration.ideal(fx=500.0)
+    stored_calib = pytest.importorskip("backend.vision.calibration").StereoCalibration.ideal(fx=500.0)
     stored_calib.save(tmp_path / "other.yaml")
     mine = {**geometry, "wheel_radius": 0.07}
     gyro = {"gyro": {"url": str(tmp_path / "no-such-tty")}}
