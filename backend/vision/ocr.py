@@ -363,18 +363,46 @@ _SHIFTED_MASK_IDX = np.stack([(np.nonzero(_MASK)[0] + dy) * (2 * (_HALF + _PAD))
                               for dy in SHIFTS for dx in SHIFTS])
 
 
-# Stage 1's masked pixels in a blurred (52×52) view, and the permutation of them that is the same
-# view flipped left-right (the mask is a disk centred on the view: symmetric).
-_STAGE1_MASK_IDX = ((np.nonzero(_MASK)[0] + _PAD) * (2 * (_HALF + _PAD)) + np.nonzero(_MASK)[1] + _PAD)[None, :]
-_MASK_POS = {(int(y), int(x)): k for k, (y, x) in enumerate(zip(*np.nonzero(_MASK)))}
-_MIRROR_PERM = np.array([_MASK_POS[(int(y), 2 * _HALF - 1 - int(x))] for y, x in zip(*np.nonzero(_MASK))])
-# … and the view turned by 90°, 180° and 270° (the disk is symmetric under those too).
-_LAST = 2 * _HALF - 1
-_TURN_PERMS = [np.array([_MASK_POS[f(int(y), int(x))] for y, x in zip(*np.nonzero(_MASK))])
-               for f in (lambda y, x: (x, _LAST - y), lambda y, x: (_LAST - y, _LAST - x), lambda y, x: (_LAST - x, y))]
-_TRANSFORM_PERMS = [_MIRROR_PERM] + _TURN_PERMS
-# Stage 1's gather of the view as it is, flipped and turned, in one index array (transform, px).
-_STAGE1_TRANSFORM_IDX = np.vstack([_STAGE1_MASK_IDX] + [_STAGE1_MASK_IDX[:, p] for p in _TRANSFORM_PERMS])
+def _disk_transform_idx(size: int, radius: float) -> np.ndarray:
+    """Flat indices (5, P) of a centred disk in a size×size window: the window as it is, flipped
+    left-right, and turned by 90°, 180° and 270° (the disk is symmetric under all of them)."""
+    yy, xx = np.mgrid[0:size, 0:size]
+    mask = np.hypot(xx - (size / 2 - 0.5), yy - (size / 2 - 0.5)) <= radius
+    idx = np.flatnonzero(mask.ravel())
+    pos = {(int(y), int(x)): k for k, (y, x) in enumerate(zip(*np.nonzero(mask)))}
+    last = size - 1
+    maps = (lambda y, x: (y, x), lambda y, x: (y, last - x), lambda y, x: (x, last - y),
+            lambda y, x: (last - y, last - x), lambda y, x: (last - x, y))
+    return np.stack([idx[np.array([pos[f(int(y), int(x))] for y, x in zip(*np.nonzero(mask))])] for f in maps])
+
+
+# Stage 1's gather of the read disk in a blurred (52×52) view as it is, flipped left-right and
+# turned, in one index array (transform, px): each transform is a permutation of the same pixels.
+_idx48 = _disk_transform_idx(2 * _HALF, READ_RADIUS)
+_STAGE1_TRANSFORM_IDX = (_idx48 // (2 * _HALF) + _PAD) * (2 * (_HALF + _PAD)) + _idx48 % (2 * _HALF) + _PAD
+_STAGE1_MASK_IDX = _STAGE1_TRANSFORM_IDX[:1]
+
+
+# Stage 1 over a large bank (all 999 numbers) is one product of the bank with the views' 15 rows
+# (3 rotations × as seen, mirrored, turned three ways): most of a read's cost. A coarse tier first,
+# at half resolution (2×2 sums, a quarter of the pixels: stage 1's blur σ 1.4 leaves little above
+# that Nyquist frequency), picks the candidates stage 1 then scores at full resolution. Its answers
+# are the exhaustive stage 1's (tests/vision/test_vision_read_tiers.py; over 489 signs, 0.5–6 m,
+# half harsh, the exhaustive top 12 ranked at most 17th in the coarse tier and each transform's
+# best at most 4th), at a third of the cost. (A quarter resolution for the transforms put their
+# best as low as 34th: those fits are all poor and close.)
+COARSE_MIN_BANK = 150       # smaller banks (a restaurant's tables) are scored in full directly
+COARSE_TOP = 48             # candidates kept from the coarse tier for the view as it is …
+COARSE_TOP_TRANSFORMED = 8  # … and for each mirrored or turned version
+
+
+_HALF_IDX = _disk_transform_idx(_HALF, READ_RADIUS / 2.0)  # (5, P) in a 24×24 half-resolution window
+
+
+def _halve(windows: np.ndarray) -> np.ndarray:
+    """(N, 2h, 2h) windows as (N, h, h) sums of 2×2 blocks (centred like the windows; the NCC
+    does not see the factor 4 of a mean)."""
+    return windows[:, 0::2, 0::2] + windows[:, 1::2, 0::2] + windows[:, 0::2, 1::2] + windows[:, 1::2, 1::2]
 
 
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
@@ -398,6 +426,12 @@ class TemplateBank:
         self.crops = np.stack(crops)  # (N, 36, 36), sign centre at (17.5, 17.5)
         s1 = np.stack([cv2.GaussianBlur(c, (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD] for c in self.crops])
         self.stage1 = np.ascontiguousarray(_normalise_rows(s1.reshape(len(s1), -1)[:, _MASK_IDX]), np.float32)
+        # The coarse tier (`_stage1_candidates`) for a large bank: the same blurred crops at half
+        # resolution, (pixels, N) so that the views' rows multiply it in one product.
+        self.half_t = None
+        if len(self.numbers) > COARSE_MIN_BANK:
+            half = _halve(s1).reshape(len(s1), -1)[:, _HALF_IDX[0]]
+            self.half_t = np.ascontiguousarray(_normalise_rows(half).T, np.float32)
 
     def stage2(self, idx: np.ndarray, sigma: float) -> np.ndarray:
         t = np.stack([cv2.GaussianBlur(self.crops[i], (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for i in idx])
@@ -838,6 +872,23 @@ def _ncc(T: np.ndarray, G: np.ndarray, norms: np.ndarray) -> np.ndarray:
     return _mm(T, G) / np.maximum(norms, 1e-6).astype(np.float32)
 
 
+def _stage1_candidates(bank: TemplateBank, blurred: np.ndarray) -> np.ndarray | None:
+    """The bank rows stage 1 scores in full for these blurred views (V, 52, 52), or None for all of
+    them (a small bank): the coarse tier's best COARSE_TOP for the view as it is, and its best
+    COARSE_TOP_TRANSFORMED for each of the mirrored and turned views (each over all V views)."""
+    if bank.half_t is None:
+        return None
+    G, norms = _gather(_halve(blurred[:, _PAD:-_PAD, _PAD:-_PAD]), _HALF_IDX)
+    # One product of the views' rows (view, transform) with the bank (not `_mm`'s blocks: at a
+    # quarter of the pixels it is small, and blocks cost more here); NCC is each row's product over
+    # its centred norm; then the best over the views, per transform.
+    C = (G @ bank.half_t) / np.maximum(norms, 1e-6).astype(np.float32)[:, None]
+    C = C.reshape(len(blurred), len(_HALF_IDX), -1).max(axis=0)
+    keep = [np.argpartition(-C[0], COARSE_TOP)[:COARSE_TOP]]
+    keep += [np.argpartition(-row, COARSE_TOP_TRANSFORMED)[:COARSE_TOP_TRANSFORMED] for row in C[1:]]
+    return np.unique(np.concatenate(keep))
+
+
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
@@ -861,7 +912,11 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
-    S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
+    cand = _stage1_candidates(bank, blurred)
+    if cand is None:
+        S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
+    else:
+        S1 = _ncc(bank.stage1[cand], O1, norms1).reshape(len(cand), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
         return None, 0.0, 0.0, None, None, None, 1.0
@@ -869,6 +924,8 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
         return None, 0.0, 0.0, None, None, None, 1.0
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
+    if cand is not None:
+        top = cand[top]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
     top_numbers = [int(bank.numbers[i]) for i in top]
