@@ -79,8 +79,9 @@ def bench(n_pairs: int, seed: int) -> None:
     map_numbers = list(range(1, 60))  # a restaurant's tables: the pipeline passes the map's numbers
     ocr.template_bank(map_numbers)
     ocr.template_bank(None)
-    for left, right in pairs:  # warm caches (templates of the numbers seen)
+    for left, right in pairs:  # warm caches (templates of the numbers seen, against either bank)
         locate(left, right, CALIB, numbers=map_numbers)
+        locate(left, right, CALIB)
     # The sign disparity step alone, on the signs the detector found (images converted beforehand).
     prepared = {id(l): (cv2.cvtColor(l, cv2.COLOR_BGR2GRAY), cv2.cvtColor(r, cv2.COLOR_BGR2GRAY), detect(l))
                 for l, r in pairs}
