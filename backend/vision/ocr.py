@@ -383,26 +383,30 @@ _STAGE1_TRANSFORM_IDX = (_idx48 // (2 * _HALF) + _PAD) * (2 * (_HALF + _PAD)) + 
 _STAGE1_MASK_IDX = _STAGE1_TRANSFORM_IDX[:1]
 
 
-# Stage 1 over a large bank (all 999 numbers) is one product of the bank with the views' 15 rows
-# (3 rotations × as seen, mirrored, turned three ways): most of a read's cost. A coarse tier first,
-# at half resolution (2×2 sums, a quarter of the pixels: stage 1's blur σ 1.4 leaves little above
-# that Nyquist frequency), picks the candidates stage 1 then scores at full resolution. Its answers
-# are the exhaustive stage 1's (tests/vision/test_vision_read_tiers.py; over 489 signs, 0.5–6 m,
-# half harsh, the exhaustive top 12 ranked at most 17th in the coarse tier and each transform's
-# best at most 4th), at a third of the cost. (A quarter resolution for the transforms put their
-# best as low as 34th: those fits are all poor and close.)
-COARSE_MIN_BANK = 150       # smaller banks (a restaurant's tables) are scored in full directly
-COARSE_TOP = 48             # candidates kept from the coarse tier for the view as it is …
-COARSE_TOP_TRANSFORMED = 8  # … and for each mirrored or turned version
+# Stage 1 over a large bank (all 999 numbers) was one product of the bank with the views' 15 rows
+# (3 rotations × as seen, mirrored, turned three ways): 27 M multiply-adds, most of a read's cost.
+# But a sign's template is its digits' glyphs in fixed slots, so the 999 templates span only 55
+# dimensions: the bank is stored as (N, k) coefficients on a (k, P) orthonormal basis and the
+# product is taken through the basis, exactly (`low_rank_factors`), with a twentieth of the work.
+FACTOR_MIN_BANK = 150     # smaller banks (a restaurant's tables) are multiplied directly
+FACTOR_TOLERANCE = 1e-4   # the largest error of a unit-norm template rebuilt from its factors
 
 
-_HALF_IDX = _disk_transform_idx(_HALF, READ_RADIUS / 2.0)  # (5, P) in a 24×24 half-resolution window
-
-
-def _halve(windows: np.ndarray) -> np.ndarray:
-    """(N, 2h, 2h) windows as (N, h, h) sums of 2×2 blocks (centred like the windows; the NCC
-    does not see the factor 4 of a mean)."""
-    return windows[:, 0::2, 0::2] + windows[:, 1::2, 0::2] + windows[:, 0::2, 1::2] + windows[:, 1::2, 1::2]
+def low_rank_factors(T: np.ndarray, tolerance: float = FACTOR_TOLERANCE) -> tuple[np.ndarray, np.ndarray] | None:
+    """(C, B) with T ≈ C·B, B's k rows orthonormal and every row of T − C·B of norm ≤ `tolerance`,
+    or None when that takes more than half of T's rows (then the direct product is cheaper).
+    From the eigenvectors of the rows' Gram matrix (N×N, N ≤ 1000: a quarter of a second)."""
+    T64 = np.asarray(T, np.float64)
+    w, U = np.linalg.eigh(T64 @ T64.T)
+    k = int(np.count_nonzero(w > w[-1] * 1e-12))
+    if k > len(T) // 2:
+        return None
+    U, w = U[:, -k:], w[-k:]
+    B = (U.T @ T64) / np.sqrt(w)[:, None]  # orthonormal rows spanning T's
+    C = T64 @ B.T
+    if float(np.linalg.norm(T64 - C @ B, axis=1).max()) > tolerance:
+        return None
+    return np.ascontiguousarray(C, np.float32), np.ascontiguousarray(B, np.float32)
 
 
 def _normalise_rows(X: np.ndarray) -> np.ndarray:
@@ -426,12 +430,8 @@ class TemplateBank:
         self.crops = np.stack(crops)  # (N, 36, 36), sign centre at (17.5, 17.5)
         s1 = np.stack([cv2.GaussianBlur(c, (0, 0), STAGE1_SIGMA)[_PAD:-_PAD, _PAD:-_PAD] for c in self.crops])
         self.stage1 = np.ascontiguousarray(_normalise_rows(s1.reshape(len(s1), -1)[:, _MASK_IDX]), np.float32)
-        # The coarse tier (`_stage1_candidates`) for a large bank: the same blurred crops at half
-        # resolution, (pixels, N) so that the views' rows multiply it in one product.
-        self.half_t = None
-        if len(self.numbers) > COARSE_MIN_BANK:
-            half = _halve(s1).reshape(len(s1), -1)[:, _HALF_IDX[0]]
-            self.half_t = np.ascontiguousarray(_normalise_rows(half).T, np.float32)
+        # A large bank's stage-1 templates as factors (`low_rank_factors`), or None: multiplied directly.
+        self.stage1_factors = low_rank_factors(self.stage1) if len(self.numbers) > FACTOR_MIN_BANK else None
 
     def stage2(self, idx: np.ndarray, sigma: float) -> np.ndarray:
         t = np.stack([cv2.GaussianBlur(self.crops[i], (0, 0), sigma)[_PAD:-_PAD, _PAD:-_PAD] for i in idx])
@@ -872,21 +872,13 @@ def _ncc(T: np.ndarray, G: np.ndarray, norms: np.ndarray) -> np.ndarray:
     return _mm(T, G) / np.maximum(norms, 1e-6).astype(np.float32)
 
 
-def _stage1_candidates(bank: TemplateBank, blurred: np.ndarray) -> np.ndarray | None:
-    """The bank rows stage 1 scores in full for these blurred views (V, 52, 52), or None for all of
-    them (a small bank): the coarse tier's best COARSE_TOP for the view as it is, and its best
-    COARSE_TOP_TRANSFORMED for each of the mirrored and turned views (each over all V views)."""
-    if bank.half_t is None:
-        return None
-    G, norms = _gather(_halve(blurred[:, _PAD:-_PAD, _PAD:-_PAD]), _HALF_IDX)
-    # One product of the views' rows (view, transform) with the bank (not `_mm`'s blocks: at a
-    # quarter of the pixels it is small, and blocks cost more here); NCC is each row's product over
-    # its centred norm; then the best over the views, per transform.
-    C = (G @ bank.half_t) / np.maximum(norms, 1e-6).astype(np.float32)[:, None]
-    C = C.reshape(len(blurred), len(_HALF_IDX), -1).max(axis=0)
-    keep = [np.argpartition(-C[0], COARSE_TOP)[:COARSE_TOP]]
-    keep += [np.argpartition(-row, COARSE_TOP_TRANSFORMED)[:COARSE_TOP_TRANSFORMED] for row in C[1:]]
-    return np.unique(np.concatenate(keep))
+def _stage1_scores(bank: TemplateBank, G: np.ndarray, norms: np.ndarray) -> np.ndarray:
+    """Stage 1's NCC of every bank template with the gathered rows G: (N, len(G)); through the
+    bank's factors when it has them (C·(B·Gᵀ), the same numbers to within FACTOR_TOLERANCE)."""
+    if bank.stage1_factors is None:
+        return _ncc(bank.stage1, G, norms)
+    C, B = bank.stage1_factors
+    return (C @ (B @ G.T)) / np.maximum(norms, 1e-6).astype(np.float32)
 
 
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
@@ -912,11 +904,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
-    cand = _stage1_candidates(bank, blurred)
-    if cand is None:
-        S1 = _ncc(bank.stage1, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
-    else:
-        S1 = _ncc(bank.stage1[cand], O1, norms1).reshape(len(cand), -1, n_tf)
+    S1 = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
         return None, 0.0, 0.0, None, None, None, 1.0
@@ -924,8 +912,6 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
         return None, 0.0, 0.0, None, None, None, 1.0
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
-    if cand is not None:
-        top = cand[top]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
     top_numbers = [int(bank.numbers[i]) for i in top]
