@@ -24,7 +24,9 @@ class Collector:
     def __call__(self, event) -> None:
         self.q.put(event)
 
-    def wait_for(self, predicate, timeout: float = 3.0):
+    # A generous default: it only bounds a wait that fails anyway, and a shared CI machine under a
+    # load average of 13 starved the emulator threads past 3 s (the head-servo tests, twice).
+    def wait_for(self, predicate, timeout: float = 10.0):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
@@ -57,7 +59,7 @@ def tag_memory() -> bytes:
     return ntag213_memory(UID, tag_format.encode_record(MAP_ID, 4.25, 3.5))
 
 
-def _wait_until(predicate, timeout: float = 3.0, interval: float = 0.02) -> bool:
+def _wait_until(predicate, timeout: float = 10.0, interval: float = 0.02) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
