@@ -140,6 +140,54 @@ def _render_text_sign(text: str, size_px: int) -> np.ndarray:
         raise ValueError("a sign needs at least 16 pixels")
     if size > MAX_SIGN_PX:   # 20,000 px is 1.7 m at 300 dpi; larger is a typo, and gigabytes of memory
         raise ValueError(f"a sign of {size} px is more than anyone prints (at most {MAX_SIGN_PX} px)")
+    ss, rgb_blank, alpha, a, a_small = _blank_sign(size)
+    big = size * ss
+    c = (big - 1) / 2.0
+    radius = big / 2.0
+    ink = _text_canvas(text)
+    tw, th = text_box(len(text), radius)
+    tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))
+    ink_small = cv2.resize(ink, (tw_i, th_i), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x0 = int(round(c - tw_i / 2.0 + 0.5))
+    y0 = int(round(c - th_i / 2.0 + 0.5))
+    rgb = rgb_blank.copy()
+    region = rgb[y0:y0 + th_i, x0:x0 + tw_i].astype(np.float32)
+    region *= (1.0 - ink_small)[..., None]
+    rgb[y0:y0 + th_i, x0:x0 + tw_i] = np.clip(region + 0.5, 0, 255).astype(np.uint8)
+    if ss == 1:
+        return np.dstack([rgb, alpha])
+    # Resize premultiplied colour so the transparent outside does not bleed into the edge. An
+    # output pixel is the mean of its ss×ss block, so only the blocks under the text are resized:
+    # the rest is the blank sign's (the same numbers).
+    out = _blank_small(size).copy()
+    bx0, by0 = x0 // ss, y0 // ss
+    bx1, by1 = -(-(x0 + tw_i) // ss), -(-(y0 + th_i) // ss)
+    block = (slice(by0 * ss, by1 * ss), slice(bx0 * ss, bx1 * ss))
+    pm = cv2.resize(rgb[block].astype(np.float32) * a[block], (bx1 - bx0, by1 - by0), interpolation=cv2.INTER_AREA)
+    colour = pm / np.maximum(a_small[by0:by1, bx0:bx1, None], 1e-6)
+    out[by0:by1, bx0:bx1, :3] = np.clip(colour + 0.5, 0, 255)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _blank_small(size: int) -> np.ndarray:
+    """The sign of this size without text (RGBA uint8, read-only): what every sign's pixels are
+    outside the blocks its text touches."""
+    ss, rgb, alpha, a, a_small = _blank_sign(size)
+    pm = cv2.resize(rgb.astype(np.float32) * a, (size, size), interpolation=cv2.INTER_AREA)
+    colour = pm / np.maximum(a_small[..., None], 1e-6)
+    out = np.empty((size, size, 4), np.uint8)
+    out[..., :3] = np.clip(colour + 0.5, 0, 255)
+    out[..., 3] = np.clip(a_small * 255.0 + 0.5, 0, 255)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=16)
+def _blank_sign(size: int):
+    """What every sign of this size shares (the reader's template bank renders 999 of them): the
+    supersampling factor, the ring and white disk (RGB uint8, read-only) and the alpha, at the
+    supersampled size as uint8 and as float (H, W, 1), and downsampled (float)."""
     ss = int(max(1, min(4, 2048 // size)))  # supersample small signs for clean anti-aliased edges
     big = size * ss
     c = (big - 1) / 2.0
@@ -152,27 +200,11 @@ def _render_text_sign(text: str, size_px: int) -> np.ndarray:
     cv2.circle(rgb, centre, int(round(radius * (1 << shift))), RING_RGB, -1, cv2.LINE_AA, shift)
     cv2.circle(rgb, centre, int(round(RING_INNER_RATIO * radius * (1 << shift))), (255, 255, 255), -1,
                cv2.LINE_AA, shift)
-
-    ink = _text_canvas(text)
-    tw, th = text_box(len(text), radius)
-    tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))
-    ink_small = cv2.resize(ink, (tw_i, th_i), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    x0 = int(round(c - tw_i / 2.0 + 0.5))
-    y0 = int(round(c - th_i / 2.0 + 0.5))
-    region = rgb[y0:y0 + th_i, x0:x0 + tw_i].astype(np.float32)
-    region *= (1.0 - ink_small)[..., None]
-    rgb[y0:y0 + th_i, x0:x0 + tw_i] = np.clip(region + 0.5, 0, 255).astype(np.uint8)
-
-    rgba = np.dstack([rgb, alpha])
-    if ss > 1:
-        # Resize premultiplied colour so the transparent outside does not bleed into the edge.
-        a = rgba[..., 3:4].astype(np.float32) / 255.0
-        pm = rgba[..., :3].astype(np.float32) * a
-        pm = cv2.resize(pm, (size, size), interpolation=cv2.INTER_AREA)
-        a_small = cv2.resize(a[..., 0], (size, size), interpolation=cv2.INTER_AREA)
-        colour = pm / np.maximum(a_small[..., None], 1e-6)
-        rgba = np.dstack([np.clip(colour + 0.5, 0, 255), np.clip(a_small * 255.0 + 0.5, 0, 255)]).astype(np.uint8)
-    return rgba
+    a = alpha[..., None].astype(np.float32) / 255.0
+    a_small = cv2.resize(a[..., 0], (size, size), interpolation=cv2.INTER_AREA) if ss > 1 else None
+    for arr in (rgb, alpha, a) + ((a_small,) if a_small is not None else ()):
+        arr.flags.writeable = False
+    return ss, rgb, alpha, a, a_small
 
 
 def render_sheet(numbers, diameter_m: float = DEFAULT_DIAMETER_M, dpi: int = 300,
