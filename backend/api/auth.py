@@ -6,7 +6,7 @@ import logging
 from fastapi import APIRouter, Request, Response
 
 from backend.api.deps import SESSION_COOKIE, Admin, ApiError, DbDep, PrincipalDep, SettingsDep
-from backend.api.schemas import Login, Me, UserCreate, UserCreated, UserPublic
+from backend.api.schemas import Login, Me, Session, UserCreate, UserCreated, UserPublic
 from backend.store import users as user_repo
 
 log = logging.getLogger(__name__)
@@ -54,6 +54,14 @@ def me(principal: PrincipalDep) -> dict:
     if principal is None:
         raise ApiError(401, "not logged in")
     return principal
+
+
+@router.get("/auth/session", response_model=Session,
+            summary="Who is logged in, if anyone: 200 either way (the dashboard asks on every load)")
+def session(principal: PrincipalDep) -> dict:
+    # /auth/me's 401 is right for a script, but a browser logs every 4xx as a console error, and
+    # an anonymous visitor of the dashboard is not an error.
+    return {"user": principal}
 
 
 @router.get("/users", response_model=list[UserPublic], tags=["users"])

@@ -161,6 +161,11 @@ class Me(BaseModel):
     role: Role
 
 
+class Session(BaseModel):
+    """Who is logged in: `user` is null for an anonymous caller."""
+    user: Me | None
+
+
 class UserCreate(Strict):
     name: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9._-]{1,64}$")]
     role: Role

@@ -91,9 +91,9 @@ for (const b of document.querySelectorAll('.tabs [role=tab]')) b.addEventListene
 // Login
 async function refreshMe() {
   try {
-    const { data } = await api.get('/api/auth/me');
-    state.user = data?.name || null;
-    state.role = data?.role || 'viewer';
+    const { data } = await api.get('/api/auth/session');
+    state.user = data?.user?.name || null;
+    state.role = data?.user?.role || 'none';
   } catch (e) {
     state.user = null;
     state.role = 'none';

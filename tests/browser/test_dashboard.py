@@ -19,6 +19,27 @@ def active_map(service) -> dict:
     return service.get("/api/map")
 
 
+# -- the page itself ------------------------------------------------------------------------------
+def test_an_anonymous_visit_a_login_and_a_logout_log_no_console_error(page, service):
+    """A staff member opening the browser's console sees no red: an anonymous visitor is not an
+    error (the page once asked /api/auth/me, whose 401 Chromium logs as a failed resource)."""
+    errors = []
+    page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+    failed = []
+    page.on("response", lambda r: failed.append((r.status, r.url)) if r.status >= 400 else None)
+    open_dashboard(page, service)
+    page.wait_for_function("() => document.querySelector('#who').textContent === 'Not logged in'")
+    for tab in ("history", "map"):
+        page.click(f".tabs [data-tab={tab}]")
+    login(page, "ed", service.tokens["ed"])
+    page.wait_for_function("() => /^ed /.test(document.querySelector('#who').textContent)")
+    page.click("#logout-button")
+    page.wait_for_function("() => document.querySelector('#who').textContent === 'Not logged in'")
+    page.wait_for_timeout(500)  # answers still in flight would log their errors now
+    assert failed == [] and errors == [], (failed, errors)
+    assert page.js_errors == []
+
+
 # -- the map ---------------------------------------------------------------------------------------
 def test_seeded_tables_walls_and_tags_are_drawn_with_y_up(page, service, artifacts_dir):
     m = active_map(service)

@@ -25,6 +25,19 @@ def test_login_sets_httponly_strict_cookie_and_me_works(svc):
     assert c.get("/api/auth/me").status_code == 401
 
 
+def test_the_session_endpoint_answers_200_for_anyone_and_still_refuses_a_bad_token(svc):
+    c = svc.client
+    r = c.get("/api/auth/session")
+    assert r.status_code == 200 and r.json() == {"user": None}
+    c.post("/api/auth/login", json={"name": "editor1", "token": svc.tokens["editor"]})
+    assert c.get("/api/auth/session").json() == {"user": {"name": "editor1", "role": "editor"}}
+    c.post("/api/auth/logout")
+    c.cookies.clear()
+    assert c.get("/api/auth/session").json() == {"user": None}
+    # A credential that is wrong is the caller's mistake, said as such, not an anonymous visit.
+    assert c.get("/api/auth/session", headers={"Authorization": "Bearer nope"}).status_code == 401
+
+
 def test_session_ends_on_logout_even_if_the_cookie_is_replayed(svc):
     c = svc.client
     c.post("/api/auth/login", json={"name": "admin1", "token": svc.tokens["admin"]})
