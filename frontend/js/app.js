@@ -919,13 +919,22 @@ function refreshImages() {
     if (!r.card) continue;
     for (const img of r.card.querySelectorAll('img[data-src]')) {
       if (img.dataset.pending === '1') continue;
+      // After a failure, wait longer before each new try (2, 4, 8, then every 10 s): a camera that
+      // is down is not asked every second, and each failure is a line in the browser's console.
+      if (Date.now() < Number(img.dataset.retryAt || 0)) continue;
       // The depth view is computed per request on the server: refresh it less often than the camera.
       if (img.classList.contains('depth') && tick % 3 !== 0) continue;
       // Load off-screen first so the picture never flashes blank between frames.
       const next = new Image();
       img.dataset.pending = '1';
-      next.onload = () => { img.src = next.src; img.dataset.pending = '0'; };
-      next.onerror = () => { img.dataset.pending = '0'; img.dispatchEvent(new Event('error')); };
+      next.onload = () => { img.src = next.src; img.dataset.pending = '0'; img.dataset.failures = '0'; img.dataset.retryAt = '0'; };
+      next.onerror = () => {
+        const failures = Number(img.dataset.failures || 0) + 1;
+        img.dataset.failures = String(failures);
+        img.dataset.retryAt = String(Date.now() + Math.min(10000, 1000 * 2 ** failures));
+        img.dataset.pending = '0';
+        img.dispatchEvent(new Event('error'));
+      };
       next.src = `${img.dataset.src}?t=${Date.now()}`;
     }
   }

@@ -702,6 +702,33 @@ def test_robot_markers_move_and_panels_explain(page, service, artifacts_dir):
     page.screenshot(path=str(artifacts_dir / "dashboard-robots.png"))
 
 
+def test_a_camera_that_is_down_is_asked_less_and_less_often_and_its_picture_comes_back(page, service):
+    rid = service.get("/api/robots")[0]["id"]
+    asked = []
+    down = {"on": True}
+
+    def camera(route):
+        asked.append(time.monotonic())
+        if down["on"]:
+            route.fulfill(status=503, content_type="application/json", body='{"detail": "camera not connected"}')
+        else:
+            route.continue_()
+
+    page.route("**/camera.jpg*", camera)
+    open_dashboard(page, service)
+    card = f".robot-card[data-robot='{rid}']"
+    page.wait_for_function("sel => document.querySelector(sel + ' img.camera') !== null", arg=card)
+    page.wait_for_timeout(9000)
+    # Polled every second that would be 9 tries; backing off (2, 4, 8 s) it is at most 5, counting
+    # the page's one question for the reason ("No picture: …").
+    assert 2 <= len(asked) <= 5, [round(t - asked[0], 1) for t in asked]
+    assert "No picture" in page.text_content(f"{card} .img-msg")
+    down["on"] = False
+    page.wait_for_function("sel => Number(document.querySelector(sel + ' img.camera').dataset.loaded || 0) > 0",
+                           arg=card, timeout=15000)
+    assert page.get_attribute(f"{card} img.camera", "data-failures") == "0"
+
+
 def test_the_3d_view_loads_in_its_tab(page, service, artifacts_dir):
     status, _, viz = service.request("GET", "/api/viz")
     if status != 200:
