@@ -975,9 +975,12 @@ export function describeFix(f) {
   if (Array.isArray(f.residuals) && f.residuals.length) parts.push('residuals ' + f.residuals.map((x) => `${(Number(x) * 100).toFixed(1)} cm`).join(', '));
   const reason = f.reason || f.why;
   if (reason) parts.push(`because ${reason}`);
+  // d2 is the squared Mahalanobis distance of the fix from the prediction: said as how many times
+  // its expected error it was off, which is what a waiter or a manager can weigh.
+  if (Number.isFinite(Number(f.d2)) && f.d2 !== null) parts.push(`off by ${timesError(f.d2)} its expected error`);
   if (Number.isFinite(f.x) && Number.isFinite(f.y)) parts.push(`→ (${f.x.toFixed(2)}, ${f.y.toFixed(2)}) m`);
   const shown = new Set(['kind', 'source', 'type', 'signs', 'numbers', 'landmarks', 'tables', 'tags', 'uids', 'uid', 'reader', 'residuals',
-    'reason', 'why', 't', 'stamp', 'cov', 'x', 'y']);
+    'reason', 'why', 't', 'stamp', 'cov', 'x', 'y', 'd2']);
   for (const [k, v] of Object.entries(f)) if (!shown.has(k) && v != null && typeof v !== 'object') parts.push(`${k.replaceAll('_', ' ')} ${fmt(v)}`);
   return `${kind ? kind + ': ' : ''}${parts.join(' · ') || fmt(f)}`;
 }
@@ -997,9 +1000,20 @@ const SOURCE_WORDS = { landmark: 'table sign', landmarks: 'table signs', multi_l
   rfid: 'floor tag', tag: 'floor tag', odometry: 'wheels', wheels: 'wheels', gyro: 'gyro', bearing: 'sign bearings', set_pose: 'set by hand' };
 export function sourceWords(k) { return SOURCE_WORDS[String(k).toLowerCase()] || words(k); }
 
+const timesError = (d2) => `${Math.sqrt(Math.max(0, Number(d2))).toFixed(1)}×`;
+const REASON_WORDS = { gate: 'did not agree with the estimate' };
+
+// The estimator's details say "d2=12.3" or "d2=12.3 > 9.2" (squared Mahalanobis distance and the
+// gate): in words, how many times its expected error the measurement was off, and the limit.
+function detailWords(detail) {
+  return String(detail).replace(/d2=([\d.]+)(?:\s*>\s*([\d.]+))?/, (_, d2, limit) =>
+    `off by ${timesError(d2)} its expected error${limit ? ` (at most ${timesError(limit)} is taken)` : ''}`);
+}
+
 export function describeRejection(r, now) {
   const what = sourceWords(r.kind || 'measurement');
-  return `${what}: ${words(r.reason || 'refused')}${r.detail ? ` — ${r.detail}` : ''}${r.t != null ? ` (${ago(r.t, now)})` : ''}`;
+  const why = REASON_WORDS[r.reason] || words(r.reason || 'refused');
+  return `${what}: ${why}${r.detail ? ` — ${detailWords(r.detail)}` : ''}${r.t != null ? ` (${ago(r.t, now)})` : ''}`;
 }
 
 function renderDiagnostics(box, d, now) {

@@ -756,6 +756,9 @@ def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
           engineTag: a.describeFix({t: 11, source: 'rfid', uid: '04AB12', reader: 'left', x: 5.0, y: 7.05}),
           engineSigns: a.describeFix({t: 12, source: 'landmark', signs: [3, 7], x: 2.5, y: 1.25}),
           rej: a.describeRejection({t: 8, kind: 'landmark', reason: 'unknown_number', detail: 'read 31, not on the map'}, 12),
+          gated: a.describeRejection({t: 8, kind: 'landmark', reason: 'gate', detail: 'signs [4, 8] d2=36.0 > 9.2'}, 10),
+          gatedGyro: a.describeRejection({t: 8, kind: 'gyro', reason: 'gate', detail: 'd2=16.0'}, 10),
+          fitted: a.describeFix({t: 12, source: 'landmark', signs: [3], d2: 2.25, x: 2.5, y: 1.25}),
           diff: a.diffLines({tables: {added: [{number: 20, x: 1, y: 2}], removed: [{number: 3}],
                                       changed: [{number: 5, fields: {sign_yaw: {from: 0, to: Math.PI / 2}, x: {from: 1.5, to: 2.25}}}]},
                              tags: {added: Array.from({length: 9}, (_, i) => ({uid: 'a' + i, x: 0, y: 0})), removed: [], changed: []},
@@ -767,6 +770,11 @@ def test_fixes_refusals_and_diffs_are_put_in_words(page, service):
     assert out["engineTag"] == "floor tag: tag 04AB12 under the left reader · → (5.00, 7.05) m"
     assert out["engineSigns"] == "table sign: table 3, table 7 · → (2.50, 1.25) m"
     assert out["rej"] == "table sign: unknown number — read 31, not on the map (4 s ago)"
+    # No "d2" jargon: the gate's distance is said as times the expected error.
+    assert out["gated"] == ("table sign: did not agree with the estimate — signs [4, 8] off by 6.0× its "
+                            "expected error (at most 3.0× is taken) (2 s ago)")
+    assert "off by 4.0× its expected error" in out["gatedGyro"] and "d2" not in out["gatedGyro"]
+    assert out["fitted"] == "table sign: table 3 · off by 1.5× its expected error · → (2.50, 1.25) m"
     assert out["diff"] == ["add table 20 at (1, 2) m", "remove table 3",
                            "change table 5 (sign direction 0° → 90°, x 1.50 m → 2.25 m)", "add 9 tags"]
     assert out["words"] == "floor tag|wheels|something new"
