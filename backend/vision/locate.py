@@ -55,6 +55,16 @@ DISPARITY_SIGMA_PER_NCC = 0.5   # … plus this per unit the NCC peak falls shor
 DISPARITY_SIGMA_PER_PX = 0.0025 # … plus this per px of radius beyond DISPARITY_CLOSE_RADIUS_PX
 DISPARITY_CLOSE_RADIUS_PX = 30.0
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
+# A close sign whose NCC match fails (its two views differ in foreshortening: at 0.55 m turned 60°
+# the disparity changes by ±20 px across it) takes its disparity from where the right image's
+# detector finds it: the difference of the two centres, both the image of the sign's centre
+# (`centre_disparity`). Measured (seeds 4101–4102, 0.45–1.5 m, turned ≤ 65°, nominal light): on the
+# 70 signs the NCC lost, rms 0.4 px, none beyond 1.4 px; a right view cut by the image's border is
+# off by up to 23 px, and is not used.
+CENTRE_DISPARITY_MIN_RADIUS_PX = 30.0
+CENTRE_DISPARITY_SIGMA_PX = 0.6
+CENTRE_DISPARITY_ROW_PX = 2.0      # how far apart the two centres' rows may be (rectified: the same row) …
+CENTRE_DISPARITY_ROW_PER_PX = 0.02  # … plus this per px of radius
 SECOND_LOOK_SEARCH_PX = 2.0      # how far from where its disparity puts it the sign may be found in the right image
 SECOND_LOOK_SEARCH_PER_PX = 0.1  # … plus this per px of radius (the centres' fit noise grows with the sign)
 
@@ -238,8 +248,15 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     R1t = calib.R1.T  # rectified-left → raw-left frame
     centres = [d.center_px for d in dets] if rectified else _rectified_to_raw_left(calib, [d.center_px for d in dets])
     out = []
-    matches = one_sign_per_right_image(dets, [sign_disparity(lg, rg, det, max_disp) for det in dets])
-    for det, centre, (disp, peak) in zip(dets, centres, matches):
+    matches = [sign_disparity(lg, rg, det, max_disp) for det in dets]
+    by_centre = [False] * len(dets)
+    for i, (det, (disp, peak)) in enumerate(zip(dets, matches)):
+        if disp is None and det.radius_px >= CENTRE_DISPARITY_MIN_RADIUS_PX:
+            d_centre = centre_disparity(right_bgr, det, max_disp)
+            if d_centre is not None:
+                matches[i], by_centre[i] = (d_centre, peak), True
+    matches = one_sign_per_right_image(dets, matches)
+    for det, centre, (disp, peak), from_centres in zip(dets, centres, matches, by_centre):
         number, score, margin = det.number, det.read_score, det.read_margin
         objected = (number is not None and second_eye and disp is not None
                     and right_eye_objects(right_bgr, det, disp, fx) is not None)
@@ -255,6 +272,8 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
         pos = cov = None
         if disp is not None and disp > 0.5:
             sigma_px, sigma_d = measurement_sigmas(det.radius_px, peak)
+            if from_centres:
+                sigma_d = CENTRE_DISPARITY_SIGMA_PX
             p, C = backproject(det.center_px[0], det.center_px[1], disp, fx, fy, cx, cy, b,
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
@@ -289,6 +308,21 @@ def one_sign_per_right_image(dets, matches):
                 out[i] = (None, pi)
                 break
     return out
+
+
+def centre_disparity(right_bgr: np.ndarray, det: Detection, max_disparity: float) -> float | None:
+    """The disparity of a sign (left rectified image) from where the right image's detector finds
+    it along the same row, within `max_disparity`: the left centre's column minus the right one's.
+    None unless exactly one sign of about its size is found there, wholly visible (a view cut by
+    the border has its centre fitted to part of the ring)."""
+    u, v = det.center_px
+    r = det.radius_px
+    rows = CENTRE_DISPARITY_ROW_PX + CENTRE_DISPARITY_ROW_PER_PX * r
+    found = [f for f in detect_near(right_bgr, (u - max_disparity / 2.0, v), r, max_disparity / 2.0 + rows)
+             if abs(f.center_px[1] - v) <= rows and 0.0 < u - f.center_px[0] <= max_disparity]
+    if len(found) != 1 or not wholly_visible(found[0]):
+        return None   # none, or two signs alike on the row: which is this one cannot be told
+    return float(u - found[0].center_px[0])
 
 
 def read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbers):
