@@ -119,6 +119,9 @@ def test_reads_can_be_closed_by_setting(tmp_path):
             if path == "/api/health":
                 assert r.status_code == 200  # monitoring stays open; it shows no map data
                 continue
+            if path == "/api/auth/session":
+                assert r.json() == {"user": None}  # who is logged in (nobody): the login page needs it
+                continue
             assert r.status_code == 401, (path, r.status_code)
         assert client.get("/api/map", headers={"Authorization": f"Bearer {tokens['viewer']}"}).status_code == 200
         with pytest.raises(Exception):
