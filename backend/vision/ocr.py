@@ -321,8 +321,14 @@ def _stray_zones(number: int, sigma_q: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 STAGE1_SIGMA = 1.4
-STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
-STAGE2_ROTATIONS = np.deg2rad([-8.0, -4.0, 0.0, 4.0, 8.0])
+# In-plane rotations searched (±12°). A sign turned and seen from above or below has its view
+# rotated even when it stands upright: the ellipse fixes the sign's plane only up to a rotation, and
+# the symmetric map taken for it is off by ≈ atan(sin(yaw)·sin(pitch)/(cos(yaw) + cos(pitch))),
+# 11° at yaw 40°, pitch 30°; add a sign standing a little crooked. On a tester's own renderer (tilt
+# ≤ 55° split between yaw and pitch, roll ±10°, 2–3.5 m) ±8° read 0.947 and 0.953 of 150 signs,
+# ±12° 0.973 and 0.967. Past ~25° digits turn into other digits (tests/vision/test_vision_crooked_signs.py).
+STAGE1_ROTATIONS = np.deg2rad([-10.0, 0.0, 10.0])
+STAGE2_ROTATIONS = np.deg2rad([-12.0, -8.0, -4.0, 0.0, 4.0, 8.0, 12.0])
 STAGE2_TOP = 12
 SIGMA_TRIAL_TOP = 3                # the template blur is chosen on stage 1's best 3 (the rival search then covers all)
 IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px

@@ -1,7 +1,7 @@
 """A sign hung crooked or upside down, a mirror image of a sign, or a ring around letters is never
 read as a table number.
 
-The reader searches in-plane rotations of only ±8°; past ~25° a sign's digits, turned, look like
+The reader searches in-plane rotations of only ±12°; past ~25° a sign's digits, turned, look like
 other digits (an adversarial sweep on 2026-12-14 read 838 as 639, 880 as 689, 909 as 607, 65 as
 69 with whole-sign scores 0.61–0.84). Each digit must then also look like the digit it is read as
 (ocr.DIGIT_LAMBDA), which such views fail; a view that fits better turned by a quarter or half turn
