@@ -17,7 +17,8 @@ Steps:
    errors are searched.
 2. Stage 1: every candidate number, 3 rotations, blurred templates → the 12 best numbers.
 3. Stage 2: those 12 and every one-digit variant of the best (the hardest confusers: the digit
-   segmentation is the known layout), 5 rotations × 3×3 shifts, 3 template blurs → S_i.
+   segmentation is the known layout), the 5 rotations (4° apart, within ±12°) around stage 1's best
+   × 3×3 shifts, 3 template blurs → S_i.
 4. Decide: the best number if S_best ≥ λ(r) (`required_score`) and its relative margin t over every
    rival, t_c = (S_best − S_c)/(1 − NCC(T_best, T_c)), is ≥ μ(radius) (`required_margin`),
    else None (a rejection only waits for the next frame; a misread sends a robot to a wrong table).
@@ -321,14 +322,18 @@ def _stray_zones(number: int, sigma_q: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 STAGE1_SIGMA = 1.4
-# In-plane rotations searched (±12°). A sign turned and seen from above or below has its view
-# rotated even when it stands upright: the ellipse fixes the sign's plane only up to a rotation, and
-# the symmetric map taken for it is off by ≈ atan(sin(yaw)·sin(pitch)/(cos(yaw) + cos(pitch))),
-# 11° at yaw 40°, pitch 30°; add a sign standing a little crooked. On a tester's own renderer (tilt
-# ≤ 55° split between yaw and pitch, roll ±10°, 2–3.5 m) ±8° read 0.947 and 0.953 of 150 signs,
-# ±12° 0.973 and 0.967. Past ~25° digits turn into other digits (tests/vision/test_vision_crooked_signs.py).
-STAGE1_ROTATIONS = np.deg2rad([-10.0, 0.0, 10.0])
+# In-plane rotations searched: stage 1 at −8°, 0°, 8°; stage 2 every 4° over the five nearest
+# stage 1's best, so ±12° is reached at the cost of ±8°. A sign turned and seen from above or below
+# has its view rotated even when it stands upright: the ellipse fixes the sign's plane only up to a
+# rotation, and the symmetric map taken for it is off by ≈ atan(sin(yaw)·sin(pitch)/(cos(yaw) +
+# cos(pitch))), 11° at yaw 40°, pitch 30°; add a sign standing a little crooked. On a tester's own
+# renderer (tilt ≤ 55° split between yaw and pitch, roll ±10°, 2–3.5 m) ±8° read 0.947 and 0.953
+# of 150 signs, ±12° 0.973 and 0.967 (6° steps over ±12° read as well there, but 0.894 instead of
+# 0.903 on the held-out seeds). Past ~25° digits turn into other digits
+# (tests/vision/test_vision_crooked_signs.py).
+STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-12.0, -8.0, -4.0, 0.0, 4.0, 8.0, 12.0])
+STAGE2_WINDOW = 5
 STAGE2_TOP = 12
 SIGMA_TRIAL_TOP = 3                # the template blur is chosen on stage 1's best 3 (the rival search then covers all)
 IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px
@@ -346,9 +351,13 @@ SCALE_TRIAL_SIGMA = 0.8            # image px: the template blur the scale is ju
 SHIFTS = (_PAD - 1, _PAD, _PAD + 1)  # ±1 canonical px of registration search
 _STAGE1_VIEWS = [int(np.argmin(np.abs(STAGE2_ROTATIONS - r))) for r in STAGE1_ROTATIONS]
 _CENTRE_VIEW = int(np.argmin(np.abs(STAGE2_ROTATIONS)))
+# Stage 2's views for each stage-1 best view: the STAGE2_WINDOW rotations nearest it, in order.
+_STAGE2_WINDOWS = {k: sorted(np.argsort(np.abs(STAGE2_ROTATIONS - STAGE2_ROTATIONS[k]), kind="stable")[:STAGE2_WINDOW].tolist())
+                   for k in _STAGE1_VIEWS}
 _ROTATION_CS = [(float(np.cos(r)), float(np.sin(r))) for r in STAGE2_ROTATIONS]
 # `_whole_sign` reuses stage 1's unrotated view as the fitted scale's: both must hold.
 assert READ_SCALES[0] == 1.0 and _CENTRE_VIEW in _STAGE1_VIEWS
+assert all(_CENTRE_VIEW in w for w in _STAGE2_WINDOWS.values())  # the read's centred view is among them
 
 
 def _mm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -777,7 +786,7 @@ def reported_margin(d: "ReadDetails", number: int | None) -> float:
 def best_candidate(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: float,
                    numbers=None, ellipse_center=None) -> tuple[int | None, float, float]:
     """The top-1 number with its S_best and relative margin, before the λ/μ decision."""
-    number, best, margin, _views, _sigma, _row, _scale = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, *_rest = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
     return number, best, margin
 
 
@@ -848,12 +857,13 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    number, best, margin, views, sigma, row, scale = _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center)
+    number, best, margin, views, sigma, row, scale, window = _whole_sign(grey, center, shape_matrix, radius_px, numbers,
+                                                                         ellipse_center)
     (s00, s01), (_s10, s11) = np.asarray(shape_matrix, float)  # S = R·diag(a, b)·Rᵀ: its smaller eigenvalue
     minor = max(0.5 * (s00 + s11) - float(np.hypot(0.5 * (s00 - s11), s01)), 0.0)
     if views is None:
         return ReadDetails(radius_px, None, 0.0, 0.0, None, 0.0, [], 0.0, minor)
-    centred = views[len(views) // 2]  # rotation 0
+    centred = views[window.index(_CENTRE_VIEW)]  # rotation 0
     seg, width = _digits.segment(centred)
     k = seg if seg is not None else (len(str(number)) if number is not None else None)
     to_canon = CANON_RADIUS / max(radius_px, 1.0)
@@ -861,7 +871,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
     stray = stray_ink_fraction(views, number, sigma, row) if number is not None else 0.0
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred), stray,
-                       scale, row // len(SHIFTS) ** 2)
+                       scale, window[row // len(SHIFTS) ** 2])
 
 
 def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -905,7 +915,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     n_tf = len(_STAGE1_TRANSFORM_IDX)
     O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
     if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
-        return None, 0.0, 0.0, None, None, None, 1.0  # a blank disk (grey-level σ < 2): nothing printed to read
+        return None, 0.0, 0.0, None, None, None, 1.0, None  # a blank disk (grey-level σ < 2): nothing printed to read
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
@@ -913,11 +923,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     S1 = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
-        return None, 0.0, 0.0, None, None, None, 1.0
+        return None, 0.0, 0.0, None, None, None, 1.0, None
     # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
-        return None, 0.0, 0.0, None, None, None, 1.0
+        return None, 0.0, 0.0, None, None, None, 1.0, None
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
+    # Stage 2 looks at the rotations around stage 1's best one.
+    window = _STAGE2_WINDOWS[_STAGE1_VIEWS[int(np.argmax(S1[:, :, 0].max(axis=0)))]]
 
     # Stage 2: sharper templates matched to the observation's resolution, rotations × shifts.
     top_numbers = [int(bank.numbers[i]) for i in top]
@@ -933,11 +945,12 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     per_scale = _ncc(T_scale, O0, norms0).reshape(len(T_scale), len(READ_SCALES), -1).max(axis=(0, 2))
     b_scale = int(np.argmax(per_scale))  # the first of equals, in READ_SCALES' order
     if b_scale == 0:
-        rest = [k for k in range(n_views) if k not in _STAGE1_VIEWS]
+        rest = [k for k in window if k not in _STAGE1_VIEWS]
     else:
-        rest = [k for k in range(n_views) if k != _CENTRE_VIEW]
+        rest = [k for k in window if k != _CENTRE_VIEW]
         views[_CENTRE_VIEW] = at_scale[b_scale]
     rectify_views(grey, center, shape_matrix * READ_SCALES[b_scale], rest, ellipse_center, out=views)
+    views = views[window]   # from here on, the window's views only (the rows: window view, shift)
     O2, norms2 = _gather(views, _SHIFTED_MASK_IDX)
     # The template blur that best matches the observation (the camera's blur in canonical pixels),
     # judged on stage 1's best few; the rival search below then runs at that blur over all of them.
@@ -948,7 +961,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
         # ink fits the blurred "8" best. Nothing sure can be read from it.
-        return None, 0.0, 0.0, None, None, None, 1.0
+        return None, 0.0, 0.0, None, None, None, 1.0, None
     sc = sc[:-1]
     b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
     sigma, s2 = sigmas[b], sc[b]
@@ -970,13 +983,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
             return (number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), MARGIN_SIMILARITY_FLOOR)),
-                    views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale])
+                    views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window)
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
     t = (S[0] - S[1:]) / np.maximum(1.0 - sim, MARGIN_SIMILARITY_FLOOR)
     margin = float(np.min(t)) if t.size else 1.0
-    return number, best, margin, views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale]
+    return number, best, margin, views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
