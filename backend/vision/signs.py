@@ -141,19 +141,8 @@ def _render_text_sign(text: str, size_px: int) -> np.ndarray:
     if size > MAX_SIGN_PX:   # 20,000 px is 1.7 m at 300 dpi; larger is a typo, and gigabytes of memory
         raise ValueError(f"a sign of {size} px is more than anyone prints (at most {MAX_SIGN_PX} px)")
     ss, rgb_blank, alpha, a, a_small = _blank_sign(size)
-    big = size * ss
-    c = (big - 1) / 2.0
-    radius = big / 2.0
-    ink = _text_canvas(text)
-    tw, th = text_box(len(text), radius)
-    tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))
-    ink_small = cv2.resize(ink, (tw_i, th_i), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    x0 = int(round(c - tw_i / 2.0 + 0.5))
-    y0 = int(round(c - th_i / 2.0 + 0.5))
     rgb = rgb_blank.copy()
-    region = rgb[y0:y0 + th_i, x0:x0 + tw_i].astype(np.float32)
-    region *= (1.0 - ink_small)[..., None]
-    rgb[y0:y0 + th_i, x0:x0 + tw_i] = np.clip(region + 0.5, 0, 255).astype(np.uint8)
+    x0, y0, tw_i, th_i = _print_text(rgb, text)
     if ss == 1:
         return np.dstack([rgb, alpha])
     # Resize premultiplied colour so the transparent outside does not bleed into the edge. An
@@ -183,11 +172,9 @@ def _blank_small(size: int) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=16)
-def _blank_sign(size: int):
-    """What every sign of this size shares (the reader's template bank renders 999 of them): the
-    supersampling factor, the ring and white disk (RGB uint8, read-only) and the alpha, at the
-    supersampled size as uint8 and as float (H, W, 1), and downsampled (float)."""
+def _draw_blank_sign(size: int) -> tuple[int, np.ndarray, np.ndarray]:
+    """(supersampling factor, RGB uint8, alpha uint8) of a sign of this size without its number,
+    drawn at the supersampled size: the violet ring around the white disk."""
     ss = int(max(1, min(4, 2048 // size)))  # supersample small signs for clean anti-aliased edges
     big = size * ss
     c = (big - 1) / 2.0
@@ -200,6 +187,32 @@ def _blank_sign(size: int):
     cv2.circle(rgb, centre, int(round(radius * (1 << shift))), RING_RGB, -1, cv2.LINE_AA, shift)
     cv2.circle(rgb, centre, int(round(RING_INNER_RATIO * radius * (1 << shift))), (255, 255, 255), -1,
                cv2.LINE_AA, shift)
+    return ss, rgb, alpha
+
+
+def _print_text(rgb: np.ndarray, text: str) -> tuple[int, int, int, int]:
+    """Prints `text` in black on the white disk of a (supersampled) blank sign `rgb`, in place;
+    returns the text box (x0, y0, width, height) in its pixels."""
+    big = rgb.shape[0]
+    c = (big - 1) / 2.0
+    ink = _text_canvas(text)
+    tw, th = text_box(len(text), big / 2.0)
+    tw_i, th_i = max(1, int(round(tw))), max(1, int(round(th)))
+    ink_small = cv2.resize(ink, (tw_i, th_i), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x0 = int(round(c - tw_i / 2.0 + 0.5))
+    y0 = int(round(c - th_i / 2.0 + 0.5))
+    region = rgb[y0:y0 + th_i, x0:x0 + tw_i].astype(np.float32)
+    region *= (1.0 - ink_small)[..., None]
+    rgb[y0:y0 + th_i, x0:x0 + tw_i] = np.clip(region + 0.5, 0, 255).astype(np.uint8)
+    return x0, y0, tw_i, th_i
+
+
+@lru_cache(maxsize=16)
+def _blank_sign(size: int):
+    """What every sign of this size shares (the reader's template bank renders 999 of them): the
+    supersampling factor, the ring and white disk (RGB uint8, read-only) and the alpha, at the
+    supersampled size as uint8 and as float (H, W, 1), and downsampled (float)."""
+    ss, rgb, alpha = _draw_blank_sign(size)
     a = alpha[..., None].astype(np.float32) / 255.0
     a_small = cv2.resize(a[..., 0], (size, size), interpolation=cv2.INTER_AREA) if ss > 1 else None
     for arr in (rgb, alpha, a) + ((a_small,) if a_small is not None else ()):
