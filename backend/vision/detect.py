@@ -46,6 +46,16 @@ MIN_AXIS_RATIO = 0.33  # a sign turned 60° still shows b/a ≈ 0.5; perspective
 # rejecting it before the ellipse fits saves 0.2–0.4 ms a blob (most of a textured frame's).
 SOLID_BLOB_SOLIDITY = 0.6
 SOLID_BLOB_MAX_HOLE = 0.2
+# The white disk's boundary (a hole of the ring's mask) as evidence of where the ring's outer edge
+# is (`outer_from_hole`): a hole fitted cleanly (these inlier and coverage shares, as a sign found
+# from its hole alone needs), of about the area the outer fit implies, and ignored when it agrees
+# with the outer fit to within HOLE_AGREES_PX plus a few per cent.
+HOLE_MIN_INLIERS = 0.85
+HOLE_MIN_COVERAGE = 0.8
+HOLE_AREA_RANGE = (0.4, 1.3)
+HOLE_AGREES_PX = 1.0
+MENDED_MIN_COVERAGE = 0.75   # … and the mended outer edge must be seen most of the way round,
+MENDED_MIN_SUPPORT = 0.5     # by contour points along at least half its length
 
 
 @dataclass
@@ -466,8 +476,10 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
         if det is None:
             # The ring may have merged with violet clutter around it; its inner edge (a hole of the
             # mask around the white disk) is still intact.
+            pts = cnt.reshape(-1, 2).astype(np.float64)
             for hole in holes:
-                det = _candidate_from_hole(hsv, mask, hole.reshape(-1, 2), min_radius_px, max_radius_px, why, width)
+                det = _candidate_from_white_disk(hsv, mask, pts, hole.reshape(-1, 2), min_radius_px, max_radius_px,
+                                                 why, width)
                 if det is not None:
                     out.append(det)
         else:
@@ -529,6 +541,25 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None, image_width=None) 
     coverage = _coverage(coords.angles(inl))
     if coverage < 0.45:
         return reject(f"fit quality inliers={inl_frac:.2f} coverage={coverage:.2f}")
+    if holes:
+        hole = max(holes, key=cv2.contourArea)
+        if HOLE_AREA_RANGE[0] <= cv2.contourArea(hole) / (np.pi * a * b * RING_INNER_RATIO ** 2) <= HOLE_AREA_RANGE[1]:
+            mended = mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width, outer=(c, a, b, th))
+            if mended is not None:
+                return mended
+    return _candidate_from_outer(hsv, mask, pts, holes, (c, a, b, th), res, coverage, why, image_width)
+
+
+def _candidate_from_outer(hsv, mask, pts, holes, outer, res, coverage, why=None, image_width=None) -> Detection | None:
+    """The checks of `_candidate` after the outer fit `outer` (`res`: the residuals, px, of the points it
+    was judged on; `coverage`: the share of its perimeter they cover): ring structure, inner edge."""
+    def reject(reason):
+        if why is not None:
+            why.append(reason)
+        return None
+
+    c, a, b, th = outer
+    tol = max(1.5, 0.04 * a)
     struct = _structure(hsv, mask, c, a, b, th, why)
     if struct is None:
         return reject("structure")
@@ -566,14 +597,141 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None, image_width=None) 
                    image_width)
 
 
-def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None, image_width=None) -> Detection | None:
-    min_inner = min_r * RING_INNER_RATIO
-    if hole.shape[0] < 10 or cv2.contourArea(hole) < 0.8 * np.pi * min_inner ** 2 * MIN_AXIS_RATIO:
+def _perimeter(a: float, b: float) -> float:
+    """An ellipse's perimeter, px (Ramanujan's approximation)."""
+    return math.pi * (3.0 * (a + b) - math.sqrt((3.0 * a + b) * (a + 3.0 * b)))
+
+
+def _hole_too_small(hole: np.ndarray, min_r: float) -> bool:
+    """Whether a hole of the mask is too small to be the white disk of a sign of radius ≥ min_r."""
+    return hole.shape[0] < 10 or cv2.contourArea(hole) < 0.8 * np.pi * (min_r * RING_INNER_RATIO) ** 2 * MIN_AXIS_RATIO
+
+
+def _hole_fit(hole: np.ndarray):
+    """The robust ellipse fit (c, a, b, theta, coords) of a hole of the ring mask, or None."""
+    return _fit_robust(hole.astype(np.float64), tol_px=1.2)
+
+
+def _hole_fit_quality(fit) -> tuple[float, float, np.ndarray]:
+    """(inlier share, coverage, residuals px) of a hole's fit: a clean closed curve has most of its
+    points on the fit all the way round (HOLE_MIN_INLIERS, HOLE_MIN_COVERAGE) — the white disk's
+    boundary does, unless something covers the disk's rim."""
+    ci, ai, bi, thi, coords = fit
+    res = np.abs(coords.rho - 1.0) * bi
+    inl = res <= max(1.2, 0.04 * ai)
+    return float(np.count_nonzero(inl) / inl.size), _coverage(coords.angles(inl)), res
+
+
+def _outer_agrees(outer, c_pred, a_pred: float, b_pred: float) -> bool:
+    """Whether an outer fit is where a hole predicts the outer edge (centre, semi-axes), within
+    HOLE_AGREES_PX plus a few per cent of its size."""
+    c, a, b, _th = outer
+    return (math.hypot(c_pred[0] - c[0], c_pred[1] - c[1]) <= HOLE_AGREES_PX + 0.02 * a
+            and abs(a_pred - a) <= HOLE_AGREES_PX + 0.03 * a and abs(b_pred - b) <= HOLE_AGREES_PX + 0.03 * b)
+
+
+def _hole_agrees(hole: np.ndarray, outer) -> bool:
+    """`_outer_agrees` for the ellipse of the hole's area moments: a few microseconds, where the
+    robust fit of the hole costs a tenth of a millisecond. (A hole bitten by an occluder has its
+    moments moved; it then gets the robust fit, which decides.)"""
+    m = cv2.moments(hole)
+    if m["m00"] <= 0.0:
+        return False
+    cx, cy = m["m10"] / m["m00"], m["m01"] / m["m00"]
+    p, q, r = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+    half_gap = math.sqrt(max(0.25 * (p - q) ** 2 + r * r, 0.0))
+    l1, l2 = 0.5 * (p + q) + half_gap, 0.5 * (p + q) - half_gap
+    if l2 <= 0.0:
+        return False
+    ai, bi = 2.0 * math.sqrt(l1), 2.0 * math.sqrt(l2)   # an ellipse's variance along an axis is (semi-axis)²/4
+    k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
+    return _outer_agrees(outer, (cx, cy), ai * k, bi * k)
+
+
+def _candidate_from_white_disk(hsv, mask, pts, hole, min_r, max_r, why=None, image_width=None) -> Detection | None:
+    """A sign found from one hole of a blob that is not a sign as a whole (`_candidate` refused it):
+    its outer edge mended from the hole (`mended_candidate`), else the hole alone
+    (`_candidate_from_hole`). The hole is fitted once for both."""
+    if _hole_too_small(hole, min_r):
         return None
-    pts = hole.astype(np.float64)
-    fit = _fit_robust(pts, tol_px=1.2)
+    fit = _hole_fit(hole)
     if fit is None:
         return None
+    return (mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width, fit_in=fit)
+            or _candidate_from_hole(hsv, mask, hole, min_r, max_r, why, image_width, fit=fit))
+
+
+def mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width=None, outer=None, fit_in=None) -> Detection | None:
+    """The Detection of a closed ring whose outer edge is found from where its inner edge (`hole`,
+    a hole of the ring's mask in the blob of contour `pts`) puts it, or None. With `outer` (the
+    blob's own outer fit), only when that fit is not where the hole says and the mended one
+    explains more of the contour.
+
+    Violet clutter touching the ring (a wall, a napkin, a sign behind) joins its blob and becomes
+    part of the outer contour and its hull, and the outer fit follows it: a 58-px sign was fitted
+    70 px with its centre 9 px off, a quarter of its ring then counted as hidden and it went
+    unread; a large one fitted 221 px failed the size check and was found from its hole alone,
+    without the perspective centre (12 px off for a sign 0.5 m away, turned 40°) it is read from.
+    The white disk's boundary is untouched by what lies outside the ring. The outer edge it
+    predicts (RING_INNER_RATIO, the mask's half-pixel blur bias) selects the contour points near it
+    and the outer ellipse is refitted on those; every later check is `_candidate`'s. Where the
+    blob's own fit was right (a clean ring, or a hole bitten by an occluder) more of the contour's
+    points lie on it than on the mended one (same tolerance), and it is kept. Perspective moves
+    concentric circles' ellipses apart (a few px for a close turned sign), hence the wider band the
+    points are selected in; the refit settles on the edge itself. `fit_in`: the hole's fit
+    (`_hole_fit`), when the caller has it."""
+    if outer is not None and _hole_agrees(hole, outer):
+        return None   # the outer fit is where the hole says: nothing to mend (the common case, cheaply)
+    if fit_in is None:
+        if _hole_too_small(hole, min_r):
+            return None
+        fit_in = _hole_fit(hole)
+        if fit_in is None:
+            return None
+    inl_frac, coverage, _res = _hole_fit_quality(fit_in)
+    if inl_frac < HOLE_MIN_INLIERS or coverage < HOLE_MIN_COVERAGE:
+        return None
+    ci, ai, bi, thi, _ = fit_in
+    k = max(ai - 0.5, 1.0) / ai / RING_INNER_RATIO
+    pa, pb = ai * k, bi * k
+    if not (min_r * 0.8 <= pa <= max_r) or pb / pa < MIN_AXIS_RATIO:
+        return None
+    if outer is not None:
+        c, a, b, th = outer
+        if _outer_agrees(outer, ci, pa, pb):
+            return None
+    near = np.abs(_EllipseCoords(pts, ci, pa, pb, thi).rho - 1.0) * pb <= max(2.0, 0.06 * pa)
+    if np.count_nonzero(near) < 12:
+        return None
+    fit = _fit_robust(pts[near], tol_px=1.5)
+    if fit is None:
+        return None
+    c2, a2, b2, th2, coords_near = fit
+    if not (min_r * 0.8 <= a2 <= max_r) or b2 / a2 < MIN_AXIS_RATIO:
+        return None
+    tol = max(1.5, 0.04 * a2)
+    coords = _EllipseCoords(pts, c2, a2, b2, th2)
+    inl = np.abs(coords.rho - 1.0) * b2 <= tol
+    if outer is not None:
+        on_outer = np.abs(_EllipseCoords(pts, c, a, b, th).rho - 1.0) * b <= max(1.5, 0.04 * a)
+        if np.count_nonzero(inl) <= np.count_nonzero(on_outer):
+            return None
+    coverage = _coverage(coords.angles(inl))
+    support = np.count_nonzero(inl) / _perimeter(a2, b2)
+    if coverage < MENDED_MIN_COVERAGE or support < MENDED_MIN_SUPPORT:
+        return None   # too little of the outer edge is seen (a ring on a violet wall): the hole alone tells more
+    res = np.abs(coords_near.rho - 1.0) * b2
+    return _candidate_from_outer(hsv, mask, pts, [hole], (c2, a2, b2, th2), res, coverage, None, image_width)
+
+
+def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None, image_width=None, fit=None) -> Detection | None:
+    """A sign found from its white disk alone (`hole`; `fit`: its `_hole_fit`, when known)."""
+    if fit is None:
+        if _hole_too_small(hole, min_r):
+            return None
+        fit = _hole_fit(hole)
+        if fit is None:
+            return None
     ci, ai, bi, thi, coords = fit
     if ai / RING_INNER_RATIO > max_r or bi / ai < MIN_AXIS_RATIO:
         return None

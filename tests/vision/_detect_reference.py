@@ -5,8 +5,9 @@ coverage, inner ratio). What the speed work left alone (the constants, `Detectio
 pass, the image checks, medians, coverage, hull distance, duplicate suppression) is imported, not
 copied. Two rules are taken from the current detector on purpose: which concentric-conic centre is
 plausible (`_centre_plausible`, changed in 740fa89 to keep a close oblique sign's perspective centre),
-and how much of the inner edge is seen (`inner_edge_coverage`, changed on 2026-12-15 to count the
-edge's points outside the fitting band).
+how much of the inner edge is seen (`inner_edge_coverage`, changed on 2026-12-15 to count the
+edge's points outside the fitting band), and where a closed ring's outer edge is when violet
+clutter joins its blob (`mended_candidate`, added on 2026-12-15: the white disk's boundary mends it).
 See backend/vision/detect.py for what the algorithm does and why.
 """
 from __future__ import annotations
@@ -19,7 +20,7 @@ from backend.vision.detect import (HUE_HALF_WIDTH, MAX_RADIUS_PX, MIN_AXIS_RATIO
                                    MIN_SATURATION, MIN_VALUE,
                                    STRUCTURE_SAMPLES_ACROSS, Detection, _centre_plausible,
                                    _coverage, _ellipse_in_image, _hull_distance, _median, _percentile,
-                                   inner_edge_coverage,
+                                   inner_edge_coverage, mended_candidate, HOLE_AREA_RANGE,
                                    _suppress_duplicates, detect_at_scales)
 from backend.vision.signs import RING_HUE_OPENCV, RING_INNER_RATIO
 
@@ -133,7 +134,9 @@ def _detect_at_scale(img: np.ndarray, min_radius_px: float, max_radius_px: float
             # The ring may have merged with violet clutter around it; its inner edge (a hole of the
             # mask around the white disk) is still intact.
             for hole in holes:
-                det = _candidate_from_hole(hsv, mask, hole, min_radius_px, max_radius_px, why)
+                det = (mended_candidate(hsv, mask, cnt.reshape(-1, 2).astype(np.float64), hole, min_radius_px,
+                                        max_radius_px)
+                       or _candidate_from_hole(hsv, mask, hole, min_radius_px, max_radius_px, why))
                 if det is not None:
                     out.append(det)
         else:
@@ -165,6 +168,12 @@ def _candidate(hsv, mask, pts, holes, min_r, max_r, why=None) -> Detection | Non
     coverage = _coverage(_param_angles(outer_pts[inl], c, a, b, th))
     if inl.mean() < 0.6 or coverage < 0.45:
         return reject(f"fit quality inliers={inl.mean():.2f} coverage={coverage:.2f}")
+    if holes:  # the outer edge mended from the ring's inner edge: the current detector's rule
+        hole = max(holes, key=cv2.contourArea)
+        if HOLE_AREA_RANGE[0] <= cv2.contourArea(hole) / (np.pi * a * b * RING_INNER_RATIO ** 2) <= HOLE_AREA_RANGE[1]:
+            mended = mended_candidate(hsv, mask, pts, hole, min_r, max_r, outer=(c, a, b, th))
+            if mended is not None:
+                return mended
 
     # Inner edge of the ring: hole contours (closed ring) or the concave part of a C-shaped blob.
     cand = [pts] + holes
