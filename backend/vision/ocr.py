@@ -334,6 +334,7 @@ STAGE1_SIGMA = 1.4
 STAGE1_ROTATIONS = np.deg2rad([-8.0, 0.0, 8.0])
 STAGE2_ROTATIONS = np.deg2rad([-12.0, -8.0, -4.0, 0.0, 4.0, 8.0, 12.0])
 STAGE2_WINDOW = 5
+UPRIGHT_BASE_MIN = np.deg2rad(6.0)  # base rotations of the search (`upright_bases`) closer than this to 0 are not searched
 STAGE2_TOP = 12
 SIGMA_TRIAL_TOP = 3                # the template blur is chosen on stage 1's best 3 (the rival search then covers all)
 IMAGE_SIGMAS = (0.45, 0.8, 1.2)    # candidate camera blurs, image px
@@ -757,7 +758,7 @@ def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first:
         grey = grey.astype(np.float32)
     if first.radius_px < PROJECTIVE_MIN_RADIUS_PX:
         ellipse_center = None   # as the first eye read it (`_whole_sign`)
-    S_matrix = np.asarray(shape_matrix, float) * first.scale
+    S_matrix = np.asarray(shape_matrix, float) @ _rotation(first.base_rotation) * first.scale
     candidates = [number] + one_digit_variants(number)
     T = _templates(candidates, first.sigma)
     best = None
@@ -805,7 +806,8 @@ class ReadDetails:
     glare: float = 0.0          # `glare_fraction` of the centred view
     stray_ink: float = 0.0      # `stray_ink_fraction` of the best-fitting view of the number read
     scale: float = 1.0          # the READ_SCALES correction of the fitted size the number was read at
-    rotation: int = -1          # … and the STAGE2_ROTATIONS view it fitted best (-1: none)
+    rotation: int = -1          # … and the STAGE2_ROTATIONS view it fitted best (-1: none),
+    base_rotation: float = 0.0  # … about this base rotation, radians (`upright_bases`)
 
     @property
     def effective_radius_px(self) -> float:
@@ -857,8 +859,8 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     """Both readers on one detected sign: the whole-sign matcher and the digit-level reader."""
     if grey.dtype != np.float32:
         grey = grey.astype(np.float32)
-    number, best, margin, views, sigma, row, scale, window = _whole_sign(grey, center, shape_matrix, radius_px, numbers,
-                                                                         ellipse_center)
+    number, best, margin, views, sigma, row, scale, window, base = _whole_sign(grey, center, shape_matrix, radius_px,
+                                                                               numbers, ellipse_center)
     (s00, s01), (_s10, s11) = np.asarray(shape_matrix, float)  # S = R·diag(a, b)·Rᵀ: its smaller eigenvalue
     minor = max(0.5 * (s00 + s11) - float(np.hypot(0.5 * (s00 - s11), s01)), 0.0)
     if views is None:
@@ -871,7 +873,7 @@ def read_details(grey: np.ndarray, center, shape_matrix: np.ndarray, radius_px: 
     reads = _digits.read_digits(views, k, sigmas) if k is not None else []
     stray = stray_ink_fraction(views, number, sigma, row) if number is not None else 0.0
     return ReadDetails(radius_px, number, best, margin, seg, width, reads, sigma, minor, glare_fraction(centred), stray,
-                       scale, window[row // len(SHIFTS) ** 2])
+                       scale, window[row // len(SHIFTS) ** 2], base)
 
 
 def _gather(views: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -897,6 +899,36 @@ def _stage1_scores(bank: TemplateBank, G: np.ndarray, norms: np.ndarray) -> np.n
     return (C @ (B @ G.T)) / np.maximum(norms, 1e-6).astype(np.float32)
 
 
+def _rotation(angle: float) -> np.ndarray:
+    c, s_ = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s_], [s_, c]])
+
+
+def upright_bases(shape_matrix: np.ndarray) -> list[float]:
+    """The base rotations (radians) the reader's rotation search is centred on, for a sign whose
+    outer edge's ellipse has the symmetric shape matrix S (image = centre + S·q).
+
+    An ellipse fixes the sign's plane only up to a rotation about its centre: the view S⁻¹ gives
+    is the sign turned in its plane by the rotation of A = S·R in the sign's true affine map. For
+    a sign turned about two axes that is far from none: 20° at yaw 46°, pitch 25° (≈ atan(sin ψ·
+    sin θ / (cos ψ + cos θ))), more than the ±12° search reaches; a 163 read as 162 at S 0.82 fits
+    the view turned 20° at S 0.997. A sign that stands or leans upright keeps one axis in the image's
+    axis: its horizontal one when it leans back before a level camera (A's first column
+    horizontal), its vertical one when it stands and the camera looks down at it (A's second
+    column vertical). Those two rotations, besides 0, are the bases searched when they differ from
+    0 by UPRIGHT_BASE_MIN (a nearly round ellipse needs none); a sign rolled on top of them is still
+    searched ±12° about each."""
+    S = np.asarray(shape_matrix, float)
+    phi_h = math.atan2(-S[1, 0], S[1, 1])   # S·R(φ)·e1 horizontal
+    phi_v = math.atan2(S[0, 1], S[0, 0])    # S·R(φ)·e2 vertical
+    out = [0.0]
+    for phi in (phi_h, phi_v):
+        phi = (phi + math.pi / 2) % math.pi - math.pi / 2   # the sign's axis either way along the image's
+        if abs(phi) >= UPRIGHT_BASE_MIN and all(abs(phi - o) >= UPRIGHT_BASE_MIN for o in out):
+            out.append(phi)
+    return out
+
+
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
@@ -906,27 +938,37 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     # The views are made as they are needed: stage 1's three rotations now, the other two once the
     # sign's scale is known (at that scale), so a scale other than the fitted one costs no extra views.
     n_views = len(_ROTATIONS)
-    views = np.empty((n_views, 2 * (_HALF + _PAD), 2 * (_HALF + _PAD)), np.float32)
-    rectify_views(grey, center, shape_matrix, _STAGE1_VIEWS, ellipse_center, out=views)
-    # Stage 1: blurred, centred, three rotations (one multi-channel blur).
-    blurred = np.empty((len(_STAGE1_VIEWS),) + views.shape[1:], np.float32)
-    for i, k in enumerate(_STAGE1_VIEWS):
-        cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
     n_tf = len(_STAGE1_TRANSFORM_IDX)
-    O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
-    if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
-        return None, 0.0, 0.0, None, None, None, 1.0, None  # a blank disk (grey-level σ < 2): nothing printed to read
+    S1 = views = None
+    base = 0.0
+    for b_rot in upright_bases(shape_matrix):
+        # Stage 1 at each base rotation the sign may be seen at (`upright_bases`); the rest of the
+        # read goes on from the one whose views fit some candidate best, its shape matrix turned.
+        S_b = shape_matrix if b_rot == 0.0 else np.asarray(shape_matrix, float) @ _rotation(b_rot)
+        v = np.empty((n_views, 2 * (_HALF + _PAD), 2 * (_HALF + _PAD)), np.float32)
+        rectify_views(grey, center, S_b, _STAGE1_VIEWS, ellipse_center, out=v)
+        # Stage 1: blurred, centred, three rotations (one multi-channel blur).
+        blurred = np.empty((len(_STAGE1_VIEWS),) + v.shape[1:], np.float32)
+        for i, k in enumerate(_STAGE1_VIEWS):
+            cv2.GaussianBlur(v[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
+        O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
+        if b_rot == 0.0 and float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
+            return None, 0.0, 0.0, None, None, None, 1.0, None, 0.0  # a blank disk (grey-level σ < 2): nothing printed to read
+        S1_b = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
+        if S1 is None or float(S1_b[:, :, 0].max()) > float(S1[:, :, 0].max()):
+            S1, views, base = S1_b, v, b_rot
+    if base != 0.0:
+        shape_matrix = np.asarray(shape_matrix, float) @ _rotation(base)
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
     # symmetric, so the flipped view is a permutation of the same normalised pixels.
-    S1 = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
     s1 = S1[:, :, 0].max(axis=1)
     if float(S1[:, :, 1].max()) > float(s1.max()) + MIRROR_MARGIN:
-        return None, 0.0, 0.0, None, None, None, 1.0, None
+        return None, 0.0, 0.0, None, None, None, 1.0, None, base
     # A sign turned a quarter or half turn fits better turned back (the same permutation trick).
     if float(S1[:, :, 2:].max()) > float(s1.max()) + UPRIGHT_MARGIN:
-        return None, 0.0, 0.0, None, None, None, 1.0, None
+        return None, 0.0, 0.0, None, None, None, 1.0, None, base
     top = np.argsort(-s1)[:min(STAGE2_TOP, len(s1))]
     # Stage 2 looks at the rotations around stage 1's best one.
     window = _STAGE2_WINDOWS[_STAGE1_VIEWS[int(np.argmax(S1[:, :, 0].max(axis=0)))]]
@@ -961,7 +1003,7 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
     if float(sc[-1].max()) > float(sc[:-1].max()):
         # Blurrier than any camera blur the rules were calibrated for (motion, defocus): a blob of
         # ink fits the blurred "8" best. Nothing sure can be read from it.
-        return None, 0.0, 0.0, None, None, None, 1.0, None
+        return None, 0.0, 0.0, None, None, None, 1.0, None, base
     sc = sc[:-1]
     b = int(np.argmax(sc.max(axis=1)))  # the first of equals, in IMAGE_SIGMAS' order
     sigma, s2 = sigmas[b], sc[b]
@@ -983,13 +1025,13 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         if rivals[k - 1] not in allowed:
             # a number outside the candidates fits better: this is not confidently any candidate
             return (number, float(S[0]), float((S[0] - S[k]) / max(1.0 - float(T[k] @ T[0]), MARGIN_SIMILARITY_FLOOR)),
-                    views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window)
+                    views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window, base)
         number = rivals[k - 1]
     best = float(S[0])
     sim = T[1:] @ T[0]
     t = (S[0] - S[1:]) / np.maximum(1.0 - sim, MARGIN_SIMILARITY_FLOOR)
     margin = float(np.min(t)) if t.size else 1.0
-    return number, best, margin, views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window
+    return number, best, margin, views, sigma, int(np.argmax(R[0])), READ_SCALES[b_scale], window, base
 
 
 def read_detections(image_bgr: np.ndarray, detections, numbers=None, grey: np.ndarray | None = None):
