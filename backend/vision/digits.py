@@ -37,11 +37,12 @@ SEG_MAX_X = 20.0        # and columns within ±20 px: the widest number's ink re
 SEG_MIN_SPECK = 4       # ink components smaller than this (px) are noise
 SEG_MIN_CONTRAST = 0.2  # ink at least 20 % darker than the paper (gain-invariant); noise on blank paper is not ink
 SEG_TOLERANCE_PX = 4.0  # ink width this far outside every layout's range: no count
-# Glyphs that are not digits, matched in each cell beside the ten digits: a letter in the ring
-# ("S", "B", "T", "J" look like 5, 8, 7, 3) or a mirror-image digit (a single-sided print seen
-# from behind, a wall mirror) is no table number. All of A–Z and a–z in the sign's font, and each
-# digit mirrored where a mirrored number puts it (cell j shows the mirror of cell k−1−j).
-NON_DIGIT_LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz"
+# Glyphs that are not digits, matched in each cell beside the ten digits: a letter or a symbol in
+# the ring ("S", "B", "T", "J" look like 5, 8, 7, 3; far away "#" looks like 8 and "<" like 4) or a
+# mirror-image digit (a single-sided print seen from behind, a wall mirror) is no table number.
+# All of A–Z, a–z and the font's symbols that are not specks or lines, and each digit mirrored
+# where a mirrored number puts it (cell j shows the mirror of cell k−1−j).
+NON_DIGIT_LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz" + "#$%&?!@+=<>*/\\()[]{}^~"
 
 
 def _grey(rgba: np.ndarray) -> np.ndarray:

@@ -33,8 +33,8 @@ from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
 from backend.vision.detect import Detection, detect as _detect_signs, detect_near
-from backend.vision.ocr import PROJECTIVE_MIN_RADIUS_PX, other_eye_objects, read_detections, read_details, \
-    reported_margin, second_look, sign_homography, wholly_visible, worth_a_second_look
+from backend.vision.ocr import PROJECTIVE_MIN_RADIUS_PX, confirmation_needed, other_eye_objects, read_detections, \
+    read_details, reported_margin, second_look, sign_homography, wholly_visible, worth_a_second_look
 
 try:  # the GEOMETRY engineer's back-projection (paper eq. 2–4 with first-order covariance)
     from backend.localization.stereo import backproject
@@ -259,7 +259,7 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     for det, centre, (disp, peak), from_centres in zip(dets, centres, matches, by_centre):
         number, score, margin = det.number, det.read_score, det.read_margin
         objected = (number is not None and second_eye and disp is not None
-                    and right_eye_objects(right_bgr, det, disp, fx) is not None)
+                    and right_eye_objects(right_bgr, det, disp, fx, confirmation_needed(det.read)) is not None)
         if objected:
             number = None   # the eyes disagree: glare or something in front of one eye (ocr.other_eye_objects)
         eye = None if number is None else "left"
@@ -267,6 +267,8 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
                 and worth_a_second_look(det.read):
             right = read_in_right(right_bgr, det, disp, numbers)
             number = second_look(det.read, right)
+            if number is not None and det.read.whole_margin < confirmation_needed(right):
+                number = None   # a marginal reading of the right eye that the left did not lean to
             if number is not None:
                 score, margin, eye = right.whole_score, reported_margin(right, number), "right"
         pos = cov = None
@@ -339,10 +341,11 @@ def read_in_right(right_bgr: np.ndarray, det: Detection, disparity: float, numbe
     return read_details(grey, at(d.center_px), d.shape_matrix(), d.radius_px, numbers, at(d.ellipse_center_px))
 
 
-def right_eye_objects(right_bgr: np.ndarray, det: Detection, disparity: float, fx: float) -> int | None:
+def right_eye_objects(right_bgr: np.ndarray, det: Detection, disparity: float, fx: float,
+                      confirm: float = 0.0) -> int | None:
     """The number the right eye's view of a sign the left eye read fits better than the left's
-    reading (`ocr.other_eye_objects`), or None. A sign not wholly inside the right image, where its
-    disparity puts it, is not judged."""
+    reading (or, with `confirm`, not worse by that relative margin: `ocr.other_eye_objects`), or
+    None. A sign not wholly inside the right image, where its disparity puts it, is not judged."""
     if det.read is None or det.number is None:
         return None
     u, v = det.center_px
@@ -354,7 +357,7 @@ def right_eye_objects(right_bgr: np.ndarray, det: Detection, disparity: float, f
     crop = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
     warps = [crop @ W for W in left_to_right_warps(det, disparity, fx)]
     return other_eye_objects(grey, det.center_px, det.shape_matrix(), det.read,
-                             getattr(det, "ellipse_center_px", None), warps)
+                             getattr(det, "ellipse_center_px", None), warps, confirm)
 
 
 def left_to_right_warps(det: Detection, disparity: float, fx: float) -> list[np.ndarray]:

@@ -734,12 +734,33 @@ def second_look(first: "ReadDetails", second: "ReadDetails | None") -> int | Non
 # correct left-eye reads): the highest t was −0.085; of 28 left-eye misreads under glare stronger
 # in the left eye than in the right (a hunt, seeds 500000–500699), 22 had t > 0 (20 of them ≥ 0.3).
 OTHER_EYE_MARGIN = 0.0
+# A reading the digit rule does not accept (the whole-sign rule alone took it: the digits' own
+# margins, each cell against the nine other digits, stay under μ_d) is the weaker kind — a blurred
+# 5 is an 8 to the whole-sign templates before it is to its cell's. For it the other eye must do
+# more than not object: its view must prefer the number over every one-digit variant by
+# OTHER_EYE_CONFIRM·μ(r), half the margin a reading needs. Calibration (an independent renderer's
+# nominal, harsh, blur, glare and crowd families, 1000 scenes, 809 reads): of 686 left-eye reads the
+# right eye judged, a 5 read as 8 under low light and defocus (digits refusing, left margin 0.31,
+# μ 0.30) had the right eye's margin 0.14 (0.45 μ); every correct reading under 0.5 μ (8, from
+# glare in one eye or a sign 0.5 m away whose right view the warp renders imperfectly) was one the
+# digits accepted too. A second look (`second_look`) of that kind needs the eye that refused to
+# have leant the same way by 0.5 μ: a 57 the left eye could not tell from 87 (margin 0.045) was read
+# 87 by the right eye's whole-sign rule alone (margin 0.35, digits 0.20).
+OTHER_EYE_CONFIRM = 0.5
+
+
+def confirmation_needed(d: "ReadDetails") -> float:
+    """The margin the other eye's view must prefer a reading by (`other_eye_objects`): 0 (only not
+    to object) when the digit rule accepts it, OTHER_EYE_CONFIRM·μ(r) when it does not."""
+    return 0.0 if decide_digits(d) is not None else OTHER_EYE_CONFIRM * required_margin(d.radius_px)
 
 
 def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first: "ReadDetails",
-                      ellipse_center=None, warps=()) -> int | None:
+                      ellipse_center=None, warps=(), confirm: float = 0.0) -> int | None:
     """A one-digit variant of the number `first` read that the other eye's view of the sign fits
-    better than that number (by OTHER_EYE_MARGIN), or None when the other eye does not object. The sign (`center`, `shape_matrix`, `ellipse_center`) is where
+    better than that number (by OTHER_EYE_MARGIN), or None when the other eye does not object.
+    With `confirm` > 0 (`confirmation_needed`), the other eye also objects unless its view prefers
+    the number over every variant by more than that relative margin. The sign (`center`, `shape_matrix`, `ellipse_center`) is where
     the first eye found it; `warps` are the hypotheses (3×3 affine) of how the other eye's image is
     related to it there (the disparity and its gradient over the sign's plane); the one that fits
     the number read best is judged.
@@ -773,6 +794,8 @@ def other_eye_objects(grey: np.ndarray, center, shape_matrix: np.ndarray, first:
     # reading needs (λ). A view that fits nothing (the sign hidden from that eye, S 0.52) has no say.
     t[best[1:] < required_score(first.radius_px)] = -np.inf
     k = int(np.argmax(t))
+    if confirm > 0.0:
+        return candidates[k + 1] if -float(t[k]) <= confirm else None
     return candidates[k + 1] if float(t[k]) >= OTHER_EYE_MARGIN else None
 
 

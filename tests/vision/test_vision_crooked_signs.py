@@ -70,6 +70,10 @@ def test_a_mirror_image_of_a_sign_is_not_read(numbers):
 # L/1, Z/2, O/0) alone and in strings. Not here: "S" and "B", which in this font fit a 5 and an 8
 # within 0.02 of the digits themselves at 2–3 m (no score on the view tells them apart).
 LETTER_SIGNS = ["J", "T", "q", "b", "E", "L", "TT", "ZO", "JOD", "OTB", "Lg", "bT"]
+# … and symbols: "<" is a 4's open side, "#" and "&" an 8 blurred, "+" a 4's cross, "%" a 0/8
+# ("&" and "8&" were read as 8 and 88 before the symbols were matched in each cell). Not here: "?",
+# which at 3 m fits a 7 within 0.02 of the "?" itself, as "S" and "B" do 5 and 8.
+LETTER_SIGNS += ["<<", "#", "&", "+", "%", "@", "<>", "#4", "8&"]
 
 
 @pytest.mark.parametrize("text", LETTER_SIGNS)

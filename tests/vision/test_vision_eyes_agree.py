@@ -143,3 +143,41 @@ def test_the_right_eye_does_not_object_to_clean_signs_near_or_far_turned_or_not(
             objected += right_eye_objects(right, det, disp, CALIB.fx) is not None
     assert judged >= 35
     assert objected == 0
+
+
+def test_a_reading_the_digits_do_not_accept_needs_the_other_eye_to_lean_to_it():
+    """`confirmation_needed`: a reading the digit rule accepts only needs the other eye not to
+    object; one the whole-sign rule alone took needs the other eye's view to prefer it by half the
+    margin a reading needs, and a right view that prefers it by less then objects. Clean signs read
+    by both rules, judged with that stricter margin, are still all confirmed by their right view."""
+    rng = np.random.default_rng(4343)
+    judged = 0
+    for z, yaw in [(z, yaw) for z in (1.0, 1.8, 3.0) for yaw in (-0.6, 0.0, 0.6)]:
+        number, uv, left, right = _clean_pair(rng, z, yaw)
+        lg, rg = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
+        for det in ocr.read_detections(left, detect(left)):
+            if det.number is None:
+                continue
+            disp, _ = sign_disparity(lg, rg, det, CALIB.fx * CALIB.baseline / MIN_DEPTH_M)
+            if disp is None:
+                continue
+            judged += 1
+            assert ocr.confirmation_needed(det.read) == 0.0   # clean: the digits accept it
+            mu = ocr.required_margin(det.radius_px)
+            assert right_eye_objects(right, det, disp, CALIB.fx, ocr.OTHER_EYE_CONFIRM * mu) is None
+            # asked for more than any view can give (the margin is at most 1), the right eye objects
+            assert right_eye_objects(right, det, disp, CALIB.fx, 1.5) is not None
+    assert judged >= 6
+
+
+def test_only_a_reading_the_digit_rule_refuses_needs_confirmation():
+    from backend.vision import digits
+    sure = [digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("2", 0.95, 0.6, "7")]
+    unsure = [digits.DigitRead("4", 0.95, 0.6, "9"), digits.DigitRead("2", 0.95, 0.05, "7")]
+    def details(cells, radius=30.0):
+        return ocr.ReadDetails(radius_px=radius, whole=42, whole_score=0.97, whole_margin=0.8, seg_count=2,
+                               seg_width=28.0, digits=cells, sigma=0.8)
+    assert ocr.decide(details(sure)) == 42 and ocr.confirmation_needed(details(sure)) == 0.0
+    assert ocr.decide(details(unsure)) == 42   # the whole-sign rule alone accepts it
+    assert ocr.confirmation_needed(details(unsure)) == pytest.approx(ocr.OTHER_EYE_CONFIRM * ocr.required_margin(30.0))
+    assert ocr.confirmation_needed(details(unsure, 18.0)) > ocr.confirmation_needed(details(unsure))   # μ(r) grows
