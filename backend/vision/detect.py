@@ -721,7 +721,10 @@ def mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width=None, outer
     if coverage < MENDED_MIN_COVERAGE or support < MENDED_MIN_SUPPORT:
         return None   # too little of the outer edge is seen (a ring on a violet wall): the hole alone tells more
     res = np.abs(coords_near.rho - 1.0) * b2
-    return _candidate_from_outer(hsv, mask, pts, [hole], (c2, a2, b2, th2), res, coverage, None, image_width)
+    # Only the contour near the ring matters from here on (its inner edge lies at 0.63-0.88 of the
+    # outer one); a wall's contour can be thousands of points.
+    ring_pts = pts[coords.rho2 < 1.44]
+    return _candidate_from_outer(hsv, mask, ring_pts, [hole], (c2, a2, b2, th2), res, coverage, None, image_width)
 
 
 def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None, image_width=None, fit=None) -> Detection | None:
