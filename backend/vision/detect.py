@@ -607,8 +607,11 @@ def _hole_too_small(hole: np.ndarray, min_r: float) -> bool:
     return hole.shape[0] < 10 or cv2.contourArea(hole) < 0.8 * np.pi * (min_r * RING_INNER_RATIO) ** 2 * MIN_AXIS_RATIO
 
 
-def _hole_fit(hole: np.ndarray):
-    """The robust ellipse fit (c, a, b, theta, coords) of a hole of the ring mask, or None."""
+def _hole_fit(hole: np.ndarray, min_r: float):
+    """The robust ellipse fit (c, a, b, theta, coords) of a hole of the ring mask, or None (also
+    when the hole is too small to be a white disk)."""
+    if _hole_too_small(hole, min_r):
+        return None
     return _fit_robust(hole.astype(np.float64), tol_px=1.2)
 
 
@@ -652,9 +655,7 @@ def _candidate_from_white_disk(hsv, mask, pts, hole, min_r, max_r, why=None, ima
     """A sign found from one hole of a blob that is not a sign as a whole (`_candidate` refused it):
     its outer edge mended from the hole (`mended_candidate`), else the hole alone
     (`_candidate_from_hole`). The hole is fitted once for both."""
-    if _hole_too_small(hole, min_r):
-        return None
-    fit = _hole_fit(hole)
+    fit = _hole_fit(hole, min_r)
     if fit is None:
         return None
     return (mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width, fit_in=fit)
@@ -683,9 +684,7 @@ def mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width=None, outer
     if outer is not None and _hole_agrees(hole, outer):
         return None   # the outer fit is where the hole says: nothing to mend (the common case, cheaply)
     if fit_in is None:
-        if _hole_too_small(hole, min_r):
-            return None
-        fit_in = _hole_fit(hole)
+        fit_in = _hole_fit(hole, min_r)
         if fit_in is None:
             return None
     inl_frac, coverage, _res = _hole_fit_quality(fit_in)
@@ -730,9 +729,7 @@ def mended_candidate(hsv, mask, pts, hole, min_r, max_r, image_width=None, outer
 def _candidate_from_hole(hsv, mask, hole, min_r, max_r, why=None, image_width=None, fit=None) -> Detection | None:
     """A sign found from its white disk alone (`hole`; `fit`: its `_hole_fit`, when known)."""
     if fit is None:
-        if _hole_too_small(hole, min_r):
-            return None
-        fit = _hole_fit(hole)
+        fit = _hole_fit(hole, min_r)
         if fit is None:
             return None
     ci, ai, bi, thi, coords = fit

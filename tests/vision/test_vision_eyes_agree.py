@@ -127,20 +127,26 @@ def test_the_left_to_right_warp_puts_the_sign_where_the_right_eye_sees_it(z, yaw
         assert error(shift) > 3 * best, (error(shift), best)
 
 
-def test_the_right_eye_does_not_object_to_clean_signs_near_or_far_turned_or_not():
-    rng = np.random.default_rng(4242)
-    judged = objected = 0
-    for z, yaw in [(z, yaw) for z in (0.6, 1.0, 1.8, 3.0, 4.0) for yaw in (-1.0, -0.5, 0.0, 0.5, 1.0)] * 2:
-        number, uv, left, right = _clean_pair(rng, z, yaw)
+def _left_readings_with_disparity(rng, cases):
+    """(left detection read, its disparity, the right image) of each clean pair's signs the left
+    eye read and the NCC matched, for `cases` of (distance m, yaw rad)."""
+    for z, yaw in cases:
+        _number, _uv, left, right = _clean_pair(rng, z, yaw)
         lg, rg = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
         for det in ocr.read_detections(left, detect(left)):
             if det.number is None:
                 continue
             disp, _ = sign_disparity(lg, rg, det, CALIB.fx * CALIB.baseline / MIN_DEPTH_M)
-            if disp is None:
-                continue
-            judged += 1
-            objected += right_eye_objects(right, det, disp, CALIB.fx) is not None
+            if disp is not None:
+                yield det, disp, right
+
+
+def test_the_right_eye_does_not_object_to_clean_signs_near_or_far_turned_or_not():
+    cases = [(z, yaw) for z in (0.6, 1.0, 1.8, 3.0, 4.0) for yaw in (-1.0, -0.5, 0.0, 0.5, 1.0)] * 2
+    judged = objected = 0
+    for det, disp, right in _left_readings_with_disparity(np.random.default_rng(4242), cases):
+        judged += 1
+        objected += right_eye_objects(right, det, disp, CALIB.fx) is not None
     assert judged >= 35
     assert objected == 0
 
@@ -150,23 +156,15 @@ def test_a_reading_the_digits_do_not_accept_needs_the_other_eye_to_lean_to_it():
     object; one the whole-sign rule alone took needs the other eye's view to prefer it by half the
     margin a reading needs, and a right view that prefers it by less then objects. Clean signs read
     by both rules, judged with that stricter margin, are still all confirmed by their right view."""
-    rng = np.random.default_rng(4343)
+    cases = [(z, yaw) for z in (1.0, 1.8, 3.0) for yaw in (-0.6, 0.0, 0.6)]
     judged = 0
-    for z, yaw in [(z, yaw) for z in (1.0, 1.8, 3.0) for yaw in (-0.6, 0.0, 0.6)]:
-        number, uv, left, right = _clean_pair(rng, z, yaw)
-        lg, rg = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)
-        for det in ocr.read_detections(left, detect(left)):
-            if det.number is None:
-                continue
-            disp, _ = sign_disparity(lg, rg, det, CALIB.fx * CALIB.baseline / MIN_DEPTH_M)
-            if disp is None:
-                continue
-            judged += 1
-            assert ocr.confirmation_needed(det.read) == 0.0   # clean: the digits accept it
-            mu = ocr.required_margin(det.radius_px)
-            assert right_eye_objects(right, det, disp, CALIB.fx, ocr.OTHER_EYE_CONFIRM * mu) is None
-            # asked for more than any view can give (the margin is at most 1), the right eye objects
-            assert right_eye_objects(right, det, disp, CALIB.fx, 1.5) is not None
+    for det, disp, right in _left_readings_with_disparity(np.random.default_rng(4343), cases):
+        judged += 1
+        assert ocr.confirmation_needed(det.read) == 0.0   # clean: the digits accept it
+        mu = ocr.required_margin(det.radius_px)
+        assert right_eye_objects(right, det, disp, CALIB.fx, ocr.OTHER_EYE_CONFIRM * mu) is None
+        # asked for more than any view can give (the margin is at most 1), the right eye objects
+        assert right_eye_objects(right, det, disp, CALIB.fx, 1.5) is not None
     assert judged >= 6
 
 
