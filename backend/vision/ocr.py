@@ -952,6 +952,20 @@ def upright_bases(shape_matrix: np.ndarray) -> list[float]:
     return out
 
 
+def _stage1(bank, grey, center, shape_matrix, ellipse_center, which):
+    """Stage 1 on the views `which` (indices of STAGE2_ROTATIONS) of a sign: (views, with those
+    filled; scores (candidates, views, transforms); the views' norms)."""
+    views = np.empty((len(_ROTATIONS), 2 * (_HALF + _PAD), 2 * (_HALF + _PAD)), np.float32)
+    rectify_views(grey, center, shape_matrix, which, ellipse_center, out=views)
+    # blurred, centred (one multi-channel blur)
+    blurred = np.empty((len(which),) + views.shape[1:], np.float32)
+    for i, k in enumerate(which):
+        cv2.GaussianBlur(views[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
+    O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
+    S1 = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, len(_STAGE1_TRANSFORM_IDX))
+    return views, S1, norms1
+
+
 def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=None):
     bank = template_bank(numbers)
     if grey.dtype != np.float32:
@@ -960,28 +974,20 @@ def _whole_sign(grey, center, shape_matrix, radius_px, numbers, ellipse_center=N
         ellipse_center = None  # the affine view is as good as the projective one, and less noisy
     # The views are made as they are needed: stage 1's three rotations now, the other two once the
     # sign's scale is known (at that scale), so a scale other than the fitted one costs no extra views.
-    n_views = len(_ROTATIONS)
-    n_tf = len(_STAGE1_TRANSFORM_IDX)
-    S1 = views = None
-    base = 0.0
-    for b_rot in upright_bases(shape_matrix):
-        # Stage 1 at each base rotation the sign may be seen at (`upright_bases`); the rest of the
-        # read goes on from the one whose views fit some candidate best, its shape matrix turned.
-        S_b = shape_matrix if b_rot == 0.0 else np.asarray(shape_matrix, float) @ _rotation(b_rot)
-        v = np.empty((n_views, 2 * (_HALF + _PAD), 2 * (_HALF + _PAD)), np.float32)
-        rectify_views(grey, center, S_b, _STAGE1_VIEWS, ellipse_center, out=v)
-        # Stage 1: blurred, centred, three rotations (one multi-channel blur).
-        blurred = np.empty((len(_STAGE1_VIEWS),) + v.shape[1:], np.float32)
-        for i, k in enumerate(_STAGE1_VIEWS):
-            cv2.GaussianBlur(v[k], (0, 0), STAGE1_SIGMA, dst=blurred[i])
-        O1, norms1 = _gather(blurred, _STAGE1_TRANSFORM_IDX)  # rows: (view, transform); a transform keeps the norm
-        if b_rot == 0.0 and float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
-            return None, 0.0, 0.0, None, None, None, 1.0, None, 0.0  # a blank disk (grey-level σ < 2): nothing printed to read
-        S1_b = _stage1_scores(bank, O1, norms1).reshape(len(bank.stage1), -1, n_tf)
-        if S1 is None or float(S1_b[:, :, 0].max()) > float(S1[:, :, 0].max()):
-            S1, views, base = S1_b, v, b_rot
+    views, S1, norms1 = _stage1(bank, grey, center, shape_matrix, ellipse_center, _STAGE1_VIEWS)
+    if float(norms1.max()) < 2.0 * np.sqrt(_MASK_IDX.size):
+        return None, 0.0, 0.0, None, None, None, 1.0, None, 0.0  # a blank disk (grey-level σ < 2): nothing printed to read
+    # The other base rotations the sign may be seen at (`upright_bases`), judged on their centre view
+    # alone; the read goes on from the base that fits some candidate best, its shape matrix turned.
+    base, best = 0.0, float(S1[:, :, 0].max())
+    for b_rot in upright_bases(shape_matrix)[1:]:
+        _v, S1_b, _n = _stage1(bank, grey, center, np.asarray(shape_matrix, float) @ _rotation(b_rot), ellipse_center,
+                               [_CENTRE_VIEW])
+        if float(S1_b[:, :, 0].max()) > best:
+            base, best = b_rot, float(S1_b[:, :, 0].max())
     if base != 0.0:
         shape_matrix = np.asarray(shape_matrix, float) @ _rotation(base)
+        views, S1, norms1 = _stage1(bank, grey, center, shape_matrix, ellipse_center, _STAGE1_VIEWS)
     # A mirror image of a sign (a wall mirror, a single-sided print seen through) has a valid ring
     # and digits that are some other number's, turned: the same view flipped left-right then fits a
     # candidate better than the view itself does. Such a view is not read. The read mask is
