@@ -18,6 +18,9 @@ pass every rule on its own and be the left eye's best guess too). The eyes' sens
 blocks are independent, so this reads about 3 % more of the signs at 2–4 m
 (bench/reports/vision.md) for the cost of reading only the signs the left eye refused.
 
+A near sign by the left image's left edge, which the right image shows cut by its border, is
+matched by the part of its window right of its centre (`cut_sign_disparity`).
+
 The other eye's objection: a sign the left eye read is dropped when the right eye's view of it
 fits a one-digit variant better (`ocr.other_eye_objects`); glare is
 view-dependent, and a stroke whitened to the paper's level in one eye is not in the other.
@@ -55,6 +58,17 @@ DISPARITY_SIGMA_PER_NCC = 0.5   # … plus this per unit the NCC peak falls shor
 DISPARITY_SIGMA_PER_PX = 0.0025 # … plus this per px of radius beyond DISPARITY_CLOSE_RADIUS_PX
 DISPARITY_CLOSE_RADIUS_PX = 30.0
 MIN_DEPTH_M = 0.40    # nearest range searched (a 0.3 m sign nearer than this fills the frame)
+# A sign the right image shows cut by its left border (`cut_sign_disparity`): the right half of its
+# window must keep this share of the disk, and the wider window stops this far inside the border.
+PART_WINDOW_MIN_SHARE = 0.4
+PART_WINDOW_GUARD_PX = 2
+# Its disparity's σ, px: √(floor² + (k·(r − r₀)²)²). Measured (seeds 21–22, 300 signs 0.45–2.5 m
+# with 26–100 % of the disk in the right image, yaw ±57°, pitch ±17°, half of them harsh): rms
+# 0.10 px at radius < 40 px, 0.11 at 40–70, 0.39 at 70–100, 1.3 at 100–140 (the two views of a sign
+# this near differ in foreshortening, as for `centre_disparity`).
+PART_SIGMA_FLOOR_PX = 0.10
+PART_SIGMA_RADIUS_PX = 40.0
+PART_SIGMA_PER_PX2 = 1.7e-4
 # A close sign whose NCC match fails (its two views differ in foreshortening: at 0.55 m turned 60°
 # the disparity changes by ±20 px across it) takes its disparity from where the right image's
 # detector finds it: the difference of the two centres, both the image of the sign's centre
@@ -103,7 +117,17 @@ def detect(image_bgr: np.ndarray, numbers=None) -> list[Detection]:
 
 def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection, max_disparity: float):
     """(disparity px, peak NCC) of one detected sign, or (None, peak) when no reliable match."""
-    h, w = left_grey.shape
+    window = _sign_window(left_grey.shape, det)
+    if window is None:
+        return None, 0.0
+    x0, x1, y0, y1, mask = window
+    return _match_along_row(left_grey, right_grey, x0, x1, y0, y1, mask, max_disparity, det.radius_px)
+
+
+def _sign_window(shape, det: Detection):
+    """(x0, x1, y0, y1, mask) of the left window matched for a sign: a square of its size about its
+    centre (clipped symmetrically by the image's border), masked to its disk; None when too small."""
+    h, w = shape
     u, v = det.center_px
     r = math.ceil(det.radius_px) + 1
     x0, x1 = int(round(u)) - r, int(round(u)) + r + 1
@@ -112,9 +136,8 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
         # clip symmetrically about the centre so the window stays centred on it
         m = min(int(round(u)), w - 1 - int(round(u)), int(round(v)), h - 1 - int(round(v)), r)
         if m < 4:
-            return None, 0.0
+            return None
         x0, x1, y0, y1 = int(round(u)) - m, int(round(u)) + m + 1, int(round(v)) - m, int(round(v)) + m + 1
-    templ = left_grey[y0:y1, x0:x1]
     # |S⁻¹·(x − c)|² ≤ 1 inside the sign's disk; S = R·diag(a, b)·Rᵀ, so S⁻ᵀS⁻¹ = R·diag(1/a², 1/b²)·Rᵀ
     ct, st = math.cos(det.angle), math.sin(det.angle)
     ia, ib = 1.0 / det.axes_px[0] ** 2, 1.0 / det.axes_px[1] ** 2
@@ -123,14 +146,75 @@ def sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection
     dy = (np.arange(y0, y1) - v)[:, None]
     mask = (q00 * dx * dx + 2.0 * q01 * dx * dy + q11 * dy * dy <= 1.0).astype(np.uint8)
     if np.count_nonzero(mask) < 20:
+        return None
+    return x0, x1, y0, y1, mask
+
+
+def cut_sign_disparity(left_grey: np.ndarray, right_grey: np.ndarray, det: Detection, max_disparity: float):
+    """(disparity px, peak NCC) of a sign the right image shows cut by its left border, or
+    (None, peak). A near sign by the left image's left edge lies `disparity` px further left in
+    the right image, so the whole window (`sign_disparity`) cannot be matched at its disparity.
+
+    The window's part right of the sign's centre is matched over the disparities only it can reach
+    (those beyond the whole window's range; one the whole window could have seen and did not is
+    refused). That match is the disparity at the part's centroid: on the sign's plane d ∝ 1/Z, the
+    third coordinate of the inverse of the sign's homography (`left_to_right_warps`), which carries
+    it to the centre. Then every column the right image shows is matched again (more of the sign,
+    a centroid nearer the centre), kept when it agrees within 2 px. Measured: `PART_SIGMA_*`."""
+    window = _sign_window(left_grey.shape, det)
+    if window is None:
         return None, 0.0
+    x0, x1, y0, y1, mask = window
+    if x0 >= max_disparity:
+        return None, 0.0   # the whole window covered every disparity searched
+    u, v = det.center_px
+    xs = int(round(u))
+    part = mask[:, xs - x0:]
+    if np.count_nonzero(part) < max(20, PART_WINDOW_MIN_SHARE * np.count_nonzero(mask)):
+        return None, 0.0
+    d_part, peak = _match_along_row(left_grey, right_grey, xs, x1, y0, y1, part, max_disparity, 0.5 * det.radius_px)
+    if d_part is None or d_part < x0 - 1:
+        return None, peak
+    H = sign_homography(det.center_px, det.shape_matrix(), getattr(det, "ellipse_center_px", None))
+    h3 = np.linalg.inv(H)[2]
+    at_centre = float(h3 @ (u, v, 1.0))
+
+    def carried(d, x_first, part_mask):
+        ys, xs_ = np.nonzero(part_mask)
+        at_centroid = float(h3 @ (x_first + float(xs_.mean()), y0 + float(ys.mean()), 1.0))
+        return None if at_centroid <= 0.0 or at_centre <= 0.0 else d * at_centre / at_centroid
+
+    d0 = carried(d_part, xs, part)
+    if d0 is None:
+        return None, peak
+    xw = int(math.ceil(d0)) + PART_WINDOW_GUARD_PX
+    if x0 < xw < xs:
+        wider = mask[:, xw - x0:]
+        d_w, p_w = _match_along_row(left_grey, right_grey, xw, x1, y0, y1, wider, max_disparity, det.radius_px)
+        d_w0 = carried(d_w, xw, wider) if d_w is not None else None
+        if d_w0 is not None and abs(d_w0 - d0) <= 2.0:
+            return d_w0, p_w
+    return d0, peak
+
+
+def cut_sign_sigma(radius_px: float) -> float:
+    """σ of `cut_sign_disparity`, px (`PART_SIGMA_*`)."""
+    grow = PART_SIGMA_PER_PX2 * max(radius_px - PART_SIGMA_RADIUS_PX, 0.0) ** 2
+    return float(math.hypot(PART_SIGMA_FLOOR_PX, grow))
+
+
+def _match_along_row(left_grey, right_grey, x0, x1, y0, y1, mask, max_disparity: float, radius_px: float):
+    """(disparity, peak NCC) of the left window [y0:y1, x0:x1] (masked) along the same rows of the
+    right image, over disparities 0 … min(max_disparity, x0) (the window wholly in the right
+    image), sub-pixel by a parabola; (None, peak) when the peak is weak or at the range's end."""
+    templ = left_grey[y0:y1, x0:x1]
     dmax = int(min(math.ceil(max_disparity), x0))
     strip = right_grey[y0:y1, x0 - dmax:x1]
     if strip.shape[1] < templ.shape[1] + 2:
         return None, 0.0
     tw = templ.shape[1]
     n_off = strip.shape[1] - tw + 1
-    f = int(det.radius_px // COARSE_RADIUS_PX)
+    f = int(radius_px // COARSE_RADIUS_PX)
     a0 = 0
     if f >= 2:
         # A large sign: find the peak at 1/f resolution, then the full-resolution masked NCC (the
@@ -250,13 +334,18 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     out = []
     matches = [sign_disparity(lg, rg, det, max_disp) for det in dets]
     by_centre = [False] * len(dets)
+    cut = [False] * len(dets)
     for i, (det, (disp, peak)) in enumerate(zip(dets, matches)):
         if disp is None and det.radius_px >= CENTRE_DISPARITY_MIN_RADIUS_PX:
             d_centre = centre_disparity(right_bgr, det, max_disp)
             if d_centre is not None:
                 matches[i], by_centre[i] = (d_centre, peak), True
+        if matches[i][0] is None:
+            d_cut, peak_cut = cut_sign_disparity(lg, rg, det, max_disp)
+            if d_cut is not None:
+                matches[i], cut[i] = (d_cut, peak_cut), True
     matches = one_sign_per_right_image(dets, matches)
-    for det, centre, (disp, peak), from_centres in zip(dets, centres, matches, by_centre):
+    for det, centre, (disp, peak), from_centres, from_cut in zip(dets, centres, matches, by_centre, cut):
         number, score, margin = det.number, det.read_score, det.read_margin
         objected = (number is not None and second_eye and disp is not None
                     and right_eye_objects(right_bgr, det, disp, fx, confirmation_needed(det.read)) is not None)
@@ -276,6 +365,8 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
             sigma_px, sigma_d = measurement_sigmas(det.radius_px, peak)
             if from_centres:
                 sigma_d = CENTRE_DISPARITY_SIGMA_PX
+            elif from_cut:
+                sigma_d = max(sigma_d, cut_sign_sigma(det.radius_px))
             p, C = backproject(det.center_px[0], det.center_px[1], disp, fx, fy, cx, cy, b,
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
