@@ -350,6 +350,27 @@ def test_overlapping_tables_are_refused_before_saving_and_nothing_is_stored(page
     page.wait_for_function("() => document.querySelectorAll('#draft-problems li').length === 0", timeout=30000)
 
 
+def test_a_robot_driving_over_a_table_does_not_take_the_editors_drag(page, service):
+    # The simulated robot drives through the aisles, where an earlier test had moved table 1: its
+    # disc over the table took the editor's press, the drag panned the map and the table stayed put
+    # (the overlapping-tables test above failed whenever the robot passed, 36-39 s after start).
+    # A robot is put on the table from the page here, so the test does not wait for that moment.
+    m = active_map(service)
+    a, b = m["tables"][0], m["tables"][1]
+    start_editing(page, service)
+    page.evaluate("([x, y]) => window.tableside.mapView.updateRobot('robot-over-table', {x, y, yaw: 0}, 'good')",
+                  [a["x"], a["y"]])
+    start = element_centre(page, f"#map .table[data-number='{a['number']}'] .table-top")
+    # The robot is really on top there (outside editing, a press on it would take it) …
+    page.evaluate("() => document.body.classList.remove('editing')")
+    assert page.evaluate("([x, y]) => !!document.elementFromPoint(x, y).closest('.robot')", list(start))
+    page.evaluate("() => document.body.classList.add('editing')")
+    # … and while editing, the press goes through it to the table.
+    assert page.evaluate("([x, y]) => !!document.elementFromPoint(x, y).closest('.table')", list(start))
+    drag(page, start, world_to_client(page, b["x"] + 0.05, b["y"]), steps=15)
+    page.wait_for_selector("#draft-problems li", timeout=30000)
+
+
 def test_a_late_check_of_an_undone_edit_does_not_circle_problems_that_are_gone(page, service):
     # The editor checks the draft on the server after each change. Answers can arrive out of
     # order: here the check of an overlap arrives after the undo's check said the map is fine.

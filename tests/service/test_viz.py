@@ -9,24 +9,7 @@ import numpy as np
 import pytest
 
 from backend.bus import Bus
-
-# viser is imported when these tests run, not when pytest collects them: with viser loaded in the
-# test process before the browser tests (they run first), a dashboard test's drag of a table onto
-# another one stopped showing its problems list (reproduced on 2026-12-15 with a module that only
-# imports backend.viz; the cause is not understood yet).
-def VizScene(*args, **kwargs):
-    from backend.viz import VizScene as scene
-    return scene(*args, **kwargs)
-
-
-def camera_in_base(*args, **kwargs):
-    from backend.viz import camera_in_base as f
-    return f(*args, **kwargs)
-
-
-def covariance_ellipse(*args, **kwargs):
-    from backend.viz import covariance_ellipse as f
-    return f(*args, **kwargs)
+from backend.viz import VizScene, camera_in_base, covariance_ellipse
 from service_support import FakeFleet, make_pose, room_map
 
 
