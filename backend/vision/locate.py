@@ -35,7 +35,7 @@ import numpy as np
 from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 from backend.vision.calibration import StereoCalibration
-from backend.vision.detect import Detection, detect as _detect_signs, detect_near
+from backend.vision.detect import Detection, conic_matrix, detect as _detect_signs, detect_near
 from backend.vision.ocr import PROJECTIVE_MIN_RADIUS_PX, confirmation_needed, other_eye_objects, read_detections, \
     read_details, reported_margin, second_look, sign_homography, wholly_visible, worth_a_second_look
 
@@ -52,7 +52,9 @@ except ImportError:  # pragma: no cover - only before geometry lands
 
 MIN_NCC = 0.6         # a weaker peak is not the same sign
 COARSE_RADIUS_PX = 12.0  # signs larger than 2× this are first searched at reduced resolution
-CENTRE_SIGMA_PX = 0.35          # σ of the sign centre (u, v), px
+CENTRE_SIGMA_PX = 0.30          # σ of the sign centre (u, v), px (`sign_centre`)
+CENTRE_EXCESS_GAIN = 0.7        # … grown by this share of how far the fits disagree on it (`sign_centre`) …
+CENTRE_EXCESS_ALLOWANCE_PX = 0.5  # … beyond a clean sign's own noise
 DISPARITY_SIGMA_FLOOR = 0.035   # σ of a sign's sub-pixel NCC disparity, px
 DISPARITY_SIGMA_PER_NCC = 0.5   # … plus this per unit the NCC peak falls short of 1
 DISPARITY_SIGMA_PER_PX = 0.0025 # … plus this per px of radius beyond DISPARITY_CLOSE_RADIUS_PX
@@ -289,12 +291,73 @@ def _diagonal_sums(C: np.ndarray, n_off: int) -> np.ndarray:
                       writeable=False).sum(axis=1)
 
 
+def perspective_centres(det: Detection, fx: float, fy: float, cx: float, cy: float) -> list[np.ndarray]:
+    """The two images (u, v) the centre of a circle can have whose image is the sign's outer
+    ellipse, seen by a camera of focal lengths fx, fy and principal point (cx, cy).
+
+    The ellipse and the camera fix the circle's plane up to a two-fold ambiguity (the circle's
+    cone: Q = Kᵀ·C·K with eigenvalues λ1 ≥ λ2 > 0 > λ3 and eigenvectors V; the centre's ray is
+    V·(±√(λ3(λ2 − λ1) / (λ1(λ1 − λ3))), 0, √(λ1(λ2 − λ3) / (λ3(λ3 − λ1))))), and so its centre's image
+    up to the same two choices; which one, only the inner edge tells (`detect.concentric_centre`).
+    Exact to 10⁻¹¹ px on projected circles (tests/vision/test_vision_rim_occluder.py)."""
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    Q = K.T @ conic_matrix(det.ellipse_center_px, det.axes_px[0], det.axes_px[1], det.angle) @ K
+    w, V = np.linalg.eigh(Q)
+    if np.count_nonzero(w > 0) == 1:
+        w = -w
+    order = np.argsort(-w)
+    (l1, l2, l3), V = w[order], V[:, order]
+    if not (l1 >= l2 > 0.0 > l3):
+        return [np.asarray(det.ellipse_center_px, float)]
+    x = math.sqrt(max(l3 * (l2 - l1) / (l1 * (l1 - l3)), 0.0))
+    z = math.sqrt(l1 * (l2 - l3) / (l3 * (l3 - l1)))
+    out = []
+    for sign in (1.0, -1.0):
+        ray = K @ (V @ np.array([sign * x, 0.0, z]))
+        out.append(ray[:2] / ray[2])
+    return out
+
+
+def sign_centre(det: Detection, fx: float, fy: float, cx: float, cy: float) -> tuple[tuple[float, float], float]:
+    """(the image (u, v) of a sign's centre, its σ in px) for the back-projection.
+
+    The detector's centre comes from the outer and inner ellipses together (`detect.
+    concentric_centre`), which amplifies a fault of either fit about 2.4 times: a stick across the
+    rim straightens a stretch of the outer edge by a pixel, and the centre moved 2–3 px while its σ
+    said 0.35. With the camera known, the outer ellipse alone puts the centre at one of two points
+    (`perspective_centres`; the perspective offset is a second-order quantity, barely moved by such
+    a fault), and the detector's centre tells which: the nearer is taken. How far the detector's
+    centre lies from it beyond a clean sign's own noise (CENTRE_EXCESS_ALLOWANCE_PX) says the fits
+    disagree, and CENTRE_EXCESS_GAIN of it is added to the σ. A sign whose centre the detector took
+    from its ellipse alone (no usable inner edge) keeps it, with the σ grown by the larger of the
+    two perspective offsets it ignored.
+
+    Measured (seeds 1–2 of a sweep, 1,770 signs 0.45–5 m, turned ≤ 65°, pitched ≤ 26°, a third of
+    them with a 2–6 px stick across the rim, 30 % harsh), centre error median / p90, px:
+    clean 0.38 / 0.77 → 0.27 / 0.61, with a stick 0.47 / 1.07 → 0.28 / 0.74 (0.44 / 1.98 → 0.25 / 0.65
+    within 1 m). Beyond χ²₂'s 99.9 % point (σ 0.35 before, CENTRE_SIGMA_PX now): clean 1.1 % →
+    0.7 %, with a stick 6.1 % → 0.8 %. On `bench/vision.py --stereo-noise`'s seeds 3000–3001 the
+    centre's rms error is 0.20–0.39 px by size (0.31–0.38 before), hence CENTRE_SIGMA_PX 0.30. In 3-D
+    (tests' stick scenes, seeds 1, 7, 13, 100 each), positions beyond χ²₃'s 99 % point went from 9 %,
+    10 %, 9 % to 5 %, 2 %, 2 % with a stick, and stay ≤ 2 % without."""
+    centre = np.asarray(det.center_px, float)
+    candidates = perspective_centres(det, fx, fy, cx, cy)
+    distances = [float(np.hypot(*(centre - c))) for c in candidates]
+    if np.allclose(centre, det.ellipse_center_px, rtol=0.0, atol=1e-9):
+        excess, out = max(distances), centre
+    else:
+        k = int(np.argmin(distances))
+        excess, out = distances[k], candidates[k]
+    sigma = math.hypot(CENTRE_SIGMA_PX, CENTRE_EXCESS_GAIN * max(excess - CENTRE_EXCESS_ALLOWANCE_PX, 0.0))
+    return (float(out[0]), float(out[1])), sigma
+
+
 def measurement_sigmas(radius_px: float, ncc_peak: float) -> tuple[float, float]:
     """(σ of the sign centre's pixel coordinates, σ of its disparity), px, for the covariance.
 
     Measured on rendered signs with known truth (`bench/vision.py --stereo-noise`, seeds
     3000–3001, 0.6–5 m, ±57°, gain/gamma/blur ≤ 1 px/noise ≤ 5/JPEG 60–95): the centre's error is
-    ≈ 0.31–0.38 px rms at every size (the ellipse fit averages over the whole edge); the sign's
+    ≈ 0.2–0.4 px rms at every size (`sign_centre`; the ellipse fit averages over the whole edge); the sign's
     disparity error ≈ 0.036 px rms up to 50 px radius, growing for close signs whose two views
     differ in foreshortening (≈ 0.12 px robust σ at 50–200 px), which also lowers the NCC peak.
     """
@@ -330,7 +393,8 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
     fx, fy, cx, cy, b = calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline
     max_disp = fx * b / MIN_DEPTH_M
     R1t = calib.R1.T  # rectified-left → raw-left frame
-    centres = [d.center_px for d in dets] if rectified else _rectified_to_raw_left(calib, [d.center_px for d in dets])
+    refined = [sign_centre(d, fx, fy, cx, cy) for d in dets]   # (centre, its σ) from the outer ellipse and the camera
+    centres = [c for c, _s in refined] if rectified else _rectified_to_raw_left(calib, [c for c, _s in refined])
     out = []
     matches = [sign_disparity(lg, rg, det, max_disp) for det in dets]
     by_centre = [False] * len(dets)
@@ -345,7 +409,8 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
             if d_cut is not None:
                 matches[i], cut[i] = (d_cut, peak_cut), True
     matches = one_sign_per_right_image(dets, matches)
-    for det, centre, (disp, peak), from_centres, from_cut in zip(dets, centres, matches, by_centre, cut):
+    for det, centre, ((u_c, v_c), sigma_c), (disp, peak), from_centres, from_cut in zip(dets, centres, refined, matches,
+                                                                                           by_centre, cut):
         number, score, margin = det.number, det.read_score, det.read_margin
         objected = (number is not None and second_eye and disp is not None
                     and right_eye_objects(right_bgr, det, disp, fx, confirmation_needed(det.read)) is not None)
@@ -363,17 +428,18 @@ def locate(left_bgr: np.ndarray, right_bgr: np.ndarray, calib: StereoCalibration
         pos = cov = None
         if disp is not None and disp > 0.5:
             sigma_px, sigma_d = measurement_sigmas(det.radius_px, peak)
+            sigma_px = max(sigma_px, sigma_c)
             if from_centres:
                 sigma_d = CENTRE_DISPARITY_SIGMA_PX
             elif from_cut:
                 sigma_d = max(sigma_d, cut_sign_sigma(det.radius_px))
-            p, C = backproject(det.center_px[0], det.center_px[1], disp, fx, fy, cx, cy, b,
+            p, C = backproject(u_c, v_c, disp, fx, fy, cx, cy, b,
                                sigma_px=sigma_px, sigma_disparity=sigma_d)
             pos = R1t @ np.asarray(p, float)
             cov = R1t @ np.asarray(C, float) @ R1t.T
         out.append(SignObservation(number=number, center_px=centre, radius_px=det.radius_px,
                                    score=score, position=pos, cov=cov, disparity=disp,
-                                   read_margin=margin, ncc=peak, center_rectified_px=det.center_px, read_eye=eye))
+                                   read_margin=margin, ncc=peak, center_rectified_px=(u_c, v_c), read_eye=eye))
     return out
 
 

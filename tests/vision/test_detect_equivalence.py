@@ -277,8 +277,9 @@ def test_concentric_centre_is_that_of_the_general_eigensolver():
 
 def test_locate_end_to_end_is_that_of_the_original_steps():
     """locate (which now converts only the right image's sign rows to grey) gives the disparities
-    and positions of the original detector + original sign disparity on the full grey images."""
-    from backend.vision.locate import locate
+    and positions of the original detector + original sign disparity on the full grey images (its
+    centres those of `sign_centre`, the camera's step after the detector, on the original's)."""
+    from backend.vision.locate import locate, sign_centre
     from backend.vision.ocr import read_detections
     rng = np.random.default_rng(61600)
     max_disp = CALIB.fx * CALIB.baseline / MIN_DEPTH_M
@@ -293,7 +294,8 @@ def test_locate_end_to_end_is_that_of_the_original_steps():
         assert len(obs) == len(dets)
         for o, d in zip(obs, dets):
             assert o.number == d.number
-            np.testing.assert_allclose(o.center_rectified_px, d.center_px, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(o.center_rectified_px, sign_centre(d, CALIB.fx, CALIB.fy, CALIB.cx, CALIB.cy)[0],
+                                       rtol=1e-9, atol=1e-9)
             disp, peak = REF_DISP.sign_disparity(lg, rg, d, max_disp)
             assert abs(o.ncc - peak) < 1e-4
             if disp is None or o.disparity is None:
