@@ -302,20 +302,16 @@ def perspective_centres(det: Detection, fx: float, fy: float, cx: float, cy: flo
     Exact to 10⁻¹¹ px on projected circles (tests/vision/test_vision_rim_occluder.py)."""
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     Q = K.T @ conic_matrix(det.ellipse_center_px, det.axes_px[0], det.axes_px[1], det.angle) @ K
-    w, V = np.linalg.eigh(Q)
-    if np.count_nonzero(w > 0) == 1:
-        w = -w
-    order = np.argsort(-w)
-    (l1, l2, l3), V = w[order], V[:, order]
+    w, V = np.linalg.eigh(Q)          # ascending
+    if w[1] < 0.0:                    # two negative, one positive: the same cone, negated
+        w, V = -w[::-1], V[:, ::-1]
+    l1, l2, l3 = float(w[2]), float(w[1]), float(w[0])
     if not (l1 >= l2 > 0.0 > l3):
         return [np.asarray(det.ellipse_center_px, float)]
     x = math.sqrt(max(l3 * (l2 - l1) / (l1 * (l1 - l3)), 0.0))
     z = math.sqrt(l1 * (l2 - l3) / (l3 * (l3 - l1)))
-    out = []
-    for sign in (1.0, -1.0):
-        ray = K @ (V @ np.array([sign * x, 0.0, z]))
-        out.append(ray[:2] / ray[2])
-    return out
+    rays = K @ (V[:, 2:3] * np.array([[x, -x]]) + V[:, 0:1] * z)   # the two rays, one per column
+    return [rays[:2, 0] / rays[2, 0], rays[:2, 1] / rays[2, 1]]
 
 
 def sign_centre(det: Detection, fx: float, fy: float, cx: float, cy: float) -> tuple[tuple[float, float], float]:
@@ -340,13 +336,13 @@ def sign_centre(det: Detection, fx: float, fy: float, cx: float, cy: float) -> t
     centre's rms error is 0.20–0.39 px by size (0.31–0.38 before), hence CENTRE_SIGMA_PX 0.30. In 3-D
     (tests' stick scenes, seeds 1, 7, 13, 100 each), positions beyond χ²₃'s 99 % point went from 9 %,
     10 %, 9 % to 5 %, 2 %, 2 % with a stick, and stay ≤ 2 % without."""
-    centre = np.asarray(det.center_px, float)
+    (u, v), (eu, ev) = det.center_px, det.ellipse_center_px
     candidates = perspective_centres(det, fx, fy, cx, cy)
-    distances = [float(np.hypot(*(centre - c))) for c in candidates]
-    if np.allclose(centre, det.ellipse_center_px, rtol=0.0, atol=1e-9):
-        excess, out = max(distances), centre
+    distances = [math.hypot(u - float(c[0]), v - float(c[1])) for c in candidates]
+    if abs(u - eu) <= 1e-9 and abs(v - ev) <= 1e-9:
+        excess, out = max(distances), (u, v)
     else:
-        k = int(np.argmin(distances))
+        k = distances.index(min(distances))
         excess, out = distances[k], candidates[k]
     sigma = math.hypot(CENTRE_SIGMA_PX, CENTRE_EXCESS_GAIN * max(excess - CENTRE_EXCESS_ALLOWANCE_PX, 0.0))
     return (float(out[0]), float(out[1])), sigma
