@@ -64,6 +64,17 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+def random_sign_in_view(rng: np.random.Generator, z_range: tuple[float, float],
+                        spread: tuple[float, float]) -> tuple[int, np.ndarray]:
+    """(a random table number 1–999, a random sign centre in the camera frame): depth uniform in
+    `z_range` m, x and y uniform within ±spread·z (so the sign stays in a cone about the axis).
+    Drawn in that order (number, z, x, y), as the scene loops of the tests draw them."""
+    n = int(rng.integers(1, 1000))
+    z = rng.uniform(*z_range)
+    p = np.array([rng.uniform(-spread[0], spread[0]) * z, rng.uniform(-spread[1], spread[1]) * z, z])
+    return n, p
+
+
 def facing_camera(position, yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0,
                   aim: bool = False) -> np.ndarray:
     """T_camera_patch of a patch at `position` (camera frame) facing the camera, then turned.

@@ -24,7 +24,7 @@ from backend.vision.detect import detect
 from backend.vision.locate import locate
 from backend.vision.ocr import READ_MAX_OCCLUDED, wholly_visible
 from backend.vision.signs import RING_HUE_OPENCV
-from backend.vision.synth import Conditions, Patch, facing_camera, project_point, render_stereo_pair
+from backend.vision.synth import Conditions, Patch, facing_camera, project_point, random_sign_in_view, render_stereo_pair
 
 CALIB = StereoCalibration.ideal()
 FX = CALIB.fx
@@ -132,9 +132,8 @@ def test_a_sign_on_a_violet_wall_is_found_from_its_white_disk():
     rng = np.random.default_rng(77200)
     found = read = 0
     for _ in range(8):
-        n = int(rng.integers(1, 1000))
-        z = rng.uniform(0.8, 2.0)
-        p = np.array([rng.uniform(-0.2, 0.2) * z, rng.uniform(-0.15, 0.15) * z, z])
+        n, p = random_sign_in_view(rng, (0.8, 2.0), (0.2, 0.15))
+        z = p[2]
         T = facing_camera(p, yaw=rng.uniform(-0.3, 0.3), aim=True)
         wall = Patch(_ring_coloured_panel(rng, (32, 32)), facing_camera([0, 0, z + 0.5]), 4.0 * (z + 0.5), 3.0 * (z + 0.5))
         left, right = render_stereo_pair(CALIB, [(n, T, 0.30)], rng=rng, conditions=_conditions(rng), extra_patches=[wall])

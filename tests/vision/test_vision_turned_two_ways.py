@@ -21,7 +21,8 @@ import pytest
 from backend.vision.calibration import StereoCalibration
 from backend.vision.locate import locate
 from backend.vision.ocr import _rotation, upright_bases
-from backend.vision.synth import Conditions, facing_camera, pose_matrix, project_point, render_stereo_pair, rot_x, rot_y
+from backend.vision.synth import Conditions, facing_camera, pose_matrix, project_point, random_sign_in_view, \
+    render_stereo_pair, rot_x, rot_y
 
 CALIB = StereoCalibration.ideal()
 
@@ -77,9 +78,7 @@ def test_signs_turned_two_ways_are_read(model):
     rng = np.random.default_rng(5)
     read = total = 0
     for _ in range(24):
-        n = int(rng.integers(1, 1000))
-        z = rng.uniform(0.8, 2.5)
-        p = np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.2, 0.2) * z, z])
+        n, p = random_sign_in_view(rng, (0.8, 2.5), (0.25, 0.2))
         yaw = math.radians(rng.uniform(38, 50)) * rng.choice([-1, 1])
         pitch = math.radians(rng.uniform(30, 40)) * rng.choice([-1, 1])
         T = model(p, yaw, pitch, math.radians(rng.uniform(-8, 8)))
